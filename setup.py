@@ -1,0 +1,69 @@
+"""Build script of the tiny_decoupling ament_python package."""
+
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+package_name = 'tiny_decoupling'
+
+# Executable name -> module whose main() it runs.
+EXECUTABLES = {
+    'plant_node': 'plant_node',
+    'reference_node': 'reference_node',
+    'controller_node': 'controller_node',
+    'recorder': 'recorder',
+    'sim': 'sim',
+    'plot': 'plot',
+}
+
+
+def executable_wrappers():
+    """
+    Write one small launcher per executable for installs that bypass setup.cfg.
+
+    colcon puts console scripts into lib/<package> through setup.cfg; pip puts them into
+    bin/ only. These launchers, installed as data files, give pip installs the same
+    lib/<package>/<executable> layout, which is where `ros2 run` looks.
+    """
+    out = Path(__file__).resolve().parent / 'build' / 'launchers'
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, module in EXECUTABLES.items():
+        path = out / name
+        path.write_text(
+            '#!/usr/bin/env python3\n'
+            'import sys\n'
+            f'from {package_name}.{module} import main\n'
+            'sys.exit(main())\n')
+        path.chmod(0o755)
+        paths.append(str(path.relative_to(Path(__file__).resolve().parent)))
+    return paths
+
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', [str(p) for p in sorted(Path('config').glob('*.yaml'))]),
+        ('lib/' + package_name, executable_wrappers()),
+    ],
+    install_requires=['setuptools', 'numpy', 'mcap>=1.1', 'matplotlib', 'PyYAML'],
+    extras_require={
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        'test': ['pytest', 'rosbags', 'colcon-common-extensions'],
+    },
+    zip_safe=True,
+    maintainer='tiny_decoupling maintainers',
+    maintainer_email='maintainers@tiny-decoupling.invalid',
+    description='Nonlinear decoupling control of a differential-drive cart, as ROS 2 nodes.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            f'{name} = {package_name}.{module}:main' for name, module in EXECUTABLES.items()
+        ],
+    },
+)

@@ -1,0 +1,1 @@
+"""Nonlinear decoupling control of a nonholonomic differential-drive cart."""

@@ -1,0 +1,235 @@
+"""
+Lagrangian model of the nonholonomic differential-drive platform (paper, section II).
+
+Generalised coordinates q = (x, y, theta): (x, y) is the point c at distance d ahead of the
+wheel axle, theta the heading. The wheels roll without slipping, A(q) q_dot = 0 with
+A = [-sin theta, cos theta, -d], so q_dot = S(q) (v, w) where v is the forward speed of the
+axle and w the yaw rate. The matrices below are the paper's M, C, E, A, S and lambda, as
+printed (friction F neglected).
+
+Multiplying the equation of motion (5) by S^T removes the constraint force and leaves the
+reduced dynamics
+
+    m v_dot = (tau_r + tau_l) / rho
+    (I - m d^2) w_dot = R (tau_r - tau_l) / rho
+
+which this module integrates on the state (x, y, theta, v, w). M is positive definite only
+if I > m d^2; the paper's numbers (m = 10, I = 5, d = 1) are not a physical cart.
+
+Everything here is numpy or plain floats: no ROS.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CartParameters:
+    """
+    Physical parameters of the cart, validated on construction.
+
+    Parameters
+    ----------
+    mass : float
+        m, kg.
+    inertia : float
+        I, moment of inertia about point c, kg m^2.
+    wheel_radius : float
+        rho, m.
+    half_track : float
+        R, distance from the cart's centre line to each wheel, m.
+    com_offset : float
+        d, distance of point c ahead of the wheel axle, m.
+    """
+
+    mass: float = 10.0
+    inertia: float = 5.0
+    wheel_radius: float = 0.05
+    half_track: float = 0.5
+    com_offset: float = 1.0
+
+    def __post_init__(self):
+        for name in ('mass', 'inertia', 'wheel_radius', 'half_track'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
+        if not (math.isfinite(self.com_offset) and self.com_offset >= 0.0):
+            raise ValueError(
+                f'com_offset must be a finite number >= 0, got {self.com_offset!r}')
+        if math.isclose(self.reduced_inertia, 0.0, abs_tol=1e-12 * self.inertia):
+            raise ValueError(
+                f'inertia must differ from mass*com_offset^2 = {self.mass * self.com_offset**2!r}'
+                ' (the mass matrix is singular there)')
+
+    @property
+    def reduced_inertia(self):
+        """I - m d^2: the yaw inertia of the reduced dynamics (about the wheel axle)."""
+        return self.inertia - self.mass * self.com_offset ** 2
+
+    @property
+    def is_physical(self):
+        """True when the mass matrix M is positive definite (I > m d^2)."""
+        return self.reduced_inertia > 0.0
+
+
+def mass_matrix(q, params):
+    """Paper's M(q), 3x3."""
+    m, d, s, c = params.mass, params.com_offset, math.sin(q[2]), math.cos(q[2])
+    return np.array([
+        [m, 0.0, m * d * s],
+        [0.0, m, -m * d * c],
+        [m * d * s, -m * d * c, params.inertia],
+    ])
+
+
+def coriolis_matrix(q, q_dot, params):
+    """Paper's C(q, q_dot), 3x3."""
+    md_w = params.mass * params.com_offset * q_dot[2]
+    return np.array([
+        [0.0, 0.0, md_w * math.cos(q[2])],
+        [0.0, 0.0, md_w * math.sin(q[2])],
+        [0.0, 0.0, 0.0],
+    ])
+
+
+def input_matrix(q, params):
+    """Paper's E(q), 3x2: generalised forces of (tau_r, tau_l)."""
+    c, s, rho, r = math.cos(q[2]), math.sin(q[2]), params.wheel_radius, params.half_track
+    return np.array([[c, c], [s, s], [r, -r]]) / rho
+
+
+def constraint_matrix(q, params):
+    """Paper's A(q), 1x3: A q_dot = 0 is the no-side-slip constraint (1)."""
+    return np.array([[-math.sin(q[2]), math.cos(q[2]), -params.com_offset]])
+
+
+def kinematics_matrix(q, params):
+    """Paper's S(q), 3x2: q_dot = S(q) (v, w), eq. (7). Spans the null space of A(q)."""
+    c, s, d = math.cos(q[2]), math.sin(q[2]), params.com_offset
+    return np.array([[c, -d * s], [s, d * c], [0.0, 1.0]])
+
+
+def constraint_force(q, q_dot, params):
+    """Paper's lambda = -m (x_dot cos theta + y_dot sin theta) theta_dot: the lateral wheel force."""
+    c, s = math.cos(q[2]), math.sin(q[2])
+    return -params.mass * (q_dot[0] * c + q_dot[1] * s) * q_dot[2]
+
+
+def generalized_velocity(state, params):
+    """q_dot = S(q) (v, w) of a state (x, y, theta, v, w), as a numpy 3-vector."""
+    return kinematics_matrix(state, params) @ np.asarray(state[3:5], dtype=float)
+
+
+def generalized_acceleration(state, torque, params):
+    """
+    q_ddot of the reduced dynamics: d/dt (S(q) nu) = S_dot nu + S nu_dot.
+
+    Used to check the reduced model against the full equation of motion (5).
+    """
+    _, _, theta, v, w = state
+    d = params.com_offset
+    v_dot, w_dot = body_acceleration(v, w, torque, params)
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([
+        -s * w * v - d * c * w * w + c * v_dot - d * s * w_dot,
+        c * w * v - d * s * w * w + s * v_dot + d * c * w_dot,
+        w_dot,
+    ])
+
+
+def body_acceleration(v, w, torque, params, friction=(0.0, 0.0)):
+    """
+    (v_dot, w_dot) of the reduced dynamics S^T M S nu_dot = S^T E tau.
+
+    ``friction`` holds viscous coefficients (b_v, b_w) acting on v and w (0 in the paper).
+    """
+    tau_r, tau_l = torque
+    rho = params.wheel_radius
+    # m v_dot = (tau_r + tau_l) / rho - b_v v
+    v_dot = ((tau_r + tau_l) / rho - friction[0] * v) / params.mass
+    # (I - m d^2) w_dot = R (tau_r - tau_l) / rho - b_w w
+    w_dot = (params.half_track * (tau_r - tau_l) / rho - friction[1] * w) / params.reduced_inertia
+    return v_dot, w_dot
+
+
+def state_derivative(t, state, torque, params):
+    """
+    Right-hand side f(t, x, u, params) of the cart on x = (x, y, theta, v, w).
+
+    Returns a tuple of floats (plain floats are ~3x faster than small numpy arrays here).
+    """
+    _, _, theta, v, w = state
+    d = params.com_offset
+    c, s = math.cos(theta), math.sin(theta)
+    v_dot, w_dot = body_acceleration(v, w, torque, params)
+    return (
+        v * c - d * w * s,  # x_dot: point c moves with the axle plus d w sideways
+        v * s + d * w * c,  # y_dot
+        w,                  # theta_dot
+        v_dot,              # v_dot
+        w_dot,              # w_dot
+    )
+
+
+class CartIntegrator:
+    """
+    Fixed-step RK4 of the reduced dynamics under a zero-order-hold torque.
+
+    Parameters
+    ----------
+    params : CartParameters
+        The cart.
+    substeps : int
+        RK4 steps per call of :meth:`step` (the torque is held over all of them).
+    friction : tuple of float
+        Viscous coefficients (b_v, b_w) in N s and N m s (0 in the paper).
+    """
+
+    def __init__(self, params, substeps=1, friction=(0.0, 0.0)):
+        if substeps < 1:
+            raise ValueError(f'substeps must be >= 1, got {substeps!r}')
+        self.params = params
+        self.substeps = int(substeps)
+        self.friction = (float(friction[0]), float(friction[1]))
+
+    def step(self, state, torque, period):
+        """
+        Advance state (x, y, theta, v, w) by ``period`` seconds; returns a new tuple.
+
+        A state that blows up comes back as NaNs rather than raising.
+        """
+        p = self.params
+        d = p.com_offset
+        b_v, b_w = self.friction
+        # Under a held torque the wheel force and yaw moment are constant over the period.
+        force = (torque[0] + torque[1]) / p.wheel_radius
+        moment = p.half_track * (torque[0] - torque[1]) / p.wheel_radius
+        inv_m, inv_j = 1.0 / p.mass, 1.0 / p.reduced_inertia
+        cos, sin = math.cos, math.sin
+
+        def derivative(th, v, w):
+            c, s = cos(th), sin(th)
+            return (v * c - d * w * s,              # x_dot
+                    v * s + d * w * c,              # y_dot
+                    w,                              # theta_dot
+                    (force - b_v * v) * inv_m,      # v_dot
+                    (moment - b_w * w) * inv_j)     # w_dot
+
+        h = period / self.substeps
+        x = list(state)
+        try:
+            for _ in range(self.substeps):
+                # Classical RK4; the derivative depends on (theta, v, w) only.
+                k1 = derivative(x[2], x[3], x[4])
+                k2 = derivative(x[2] + 0.5 * h * k1[2], x[3] + 0.5 * h * k1[3],
+                                x[4] + 0.5 * h * k1[4])
+                k3 = derivative(x[2] + 0.5 * h * k2[2], x[3] + 0.5 * h * k2[3],
+                                x[4] + 0.5 * h * k2[4])
+                k4 = derivative(x[2] + h * k3[2], x[3] + h * k3[3], x[4] + h * k3[4])
+                for i in range(5):
+                    x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        except (ValueError, OverflowError):  # cos(inf): the state has blown up
+            return (math.nan,) * 5
+        return tuple(x)

@@ -1,0 +1,88 @@
+"""
+Conversions between ROS messages and the math core's plain tuples, and the topics' QoS.
+
+Odometry follows REP-105: the pose of point c in ``odom``, the twist in the child frame
+(linear.x = v, linear.y = d w, angular.z = w). Torques are std_msgs/Float64MultiArray with
+data = [tau_right, tau_left], as ros2_control's effort forward-command controller takes.
+"""
+
+import math
+
+from builtin_interfaces.msg import Time
+from nav_msgs.msg import Odometry
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# Reliable and deep enough that a lockstep loop never loses a step.
+CONTROL_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+# Latched, for paths that RViz and Foxglove show whenever they connect.
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def time_from_ns(nanoseconds):
+    """builtin_interfaces/Time of an integer count of nanoseconds."""
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def ns_from_time(stamp):
+    """Integer nanoseconds of a builtin_interfaces/Time."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def fill_odometry(msg, stamp, pose, twist):
+    """
+    Write a planar pose (x, y, theta) and body twist (v_x, v_y, w) into ``msg`` in place.
+
+    Only the fields that change from step to step are touched, so one message object can be
+    reused for every step.
+    """
+    msg.header.stamp = stamp
+    position, orientation = msg.pose.pose.position, msg.pose.pose.orientation
+    position.x, position.y = float(pose[0]), float(pose[1])
+    half = 0.5 * pose[2]
+    orientation.z, orientation.w = math.sin(half), math.cos(half)
+    linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
+    linear.x, linear.y, angular.z = float(twist[0]), float(twist[1]), float(twist[2])
+    return msg
+
+
+def make_odometry(frame_id, child_frame_id):
+    """An Odometry message with its frames set, ready for :func:`fill_odometry`."""
+    msg = Odometry()
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    return msg
+
+
+def planar_from_odometry(msg):
+    """
+    (stamp_ns, pose, twist) of an Odometry message, or raise ValueError saying what is wrong.
+
+    The yaw is read from the quaternion of a planar pose; a quaternion that is not of unit
+    length, or any non-finite field, is refused.
+    """
+    position, q = msg.pose.pose.position, msg.pose.pose.orientation
+    linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
+    values = (position.x, position.y, q.x, q.y, q.z, q.w, linear.x, linear.y, angular.z)
+    if not all(math.isfinite(value) for value in values):
+        raise ValueError('odometry has a non-finite field')
+    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(f'odometry orientation is not a unit quaternion (norm {norm:.6g})')
+    yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return (ns_from_time(msg.header.stamp), (position.x, position.y, yaw),
+            (linear.x, linear.y, angular.z))
+
+
+def torque_from_message(msg):
+    """(tau_right, tau_left) of a Float64MultiArray, or raise ValueError saying what is wrong."""
+    data = msg.data
+    if len(data) != 2:
+        raise ValueError(f'wheel torque array must have 2 entries, got {len(data)}')
+    tau_right, tau_left = float(data[0]), float(data[1])
+    if not (math.isfinite(tau_right) and math.isfinite(tau_left)):
+        raise ValueError('wheel torque is not finite')
+    return tau_right, tau_left

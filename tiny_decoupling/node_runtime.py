@@ -1,0 +1,215 @@
+"""
+What the package's nodes share: declared parameters, a start gate, and the executable's main.
+
+Parameters are declared from a table with descriptions and ranges. Every node turns its
+parameter values into one immutable configuration through a pure ``build`` function that
+raises ValueError naming the parameter; the same function validates start-up values and run-
+time changes, so a refused ``ros2 param set`` leaves the old configuration in place.
+"""
+
+from dataclasses import dataclass
+import os
+import sys
+
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from .model import CartParameters
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One declared ROS parameter: its default (which fixes its type) and its constraints."""
+
+    name: str
+    default: object
+    description: str
+    low: float = None
+    high: float = None
+    choices: tuple = None
+    read_only: bool = False
+
+    def descriptor(self):
+        """The ParameterDescriptor that ROS tools show and rclpy enforces."""
+        descriptor = ParameterDescriptor(
+            name=self.name, description=self.description, read_only=self.read_only)
+        if self.choices:
+            descriptor.additional_constraints = 'one of: ' + ', '.join(self.choices)
+        if self.low is not None and isinstance(self.default, float):
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=self.low, to_value=self.high, step=0.0)]
+        elif self.low is not None and isinstance(self.default, int):
+            descriptor.integer_range = [
+                IntegerRange(from_value=int(self.low), to_value=int(self.high), step=1)]
+        return descriptor
+
+    def check(self, value):
+        """Raise ValueError when ``value`` breaks a rule rclpy does not check itself."""
+        if self.choices and value not in self.choices:
+            raise ValueError(f'{self.name} must be one of {", ".join(self.choices)}, '
+                             f'got {value!r}')
+
+
+# Parameters every node of the loop has.
+WAIT_FOR_RECORDER = Parameter(
+    'wait_for_recorder', False,
+    'Start only once a recorder also subscribes to each of this node\'s topics', read_only=True)
+
+
+# The cart's model, as the plant simulates it and as the controller assumes it.
+CART_PARAMETERS = [
+    Parameter('mass', 10.0, 'Cart mass m (kg)', 1e-6, 1e6),
+    Parameter('inertia', 5.0, 'Moment of inertia I about point c (kg m^2)', 1e-9, 1e9),
+    Parameter('wheel_radius', 0.05, 'Wheel radius rho (m)', 1e-6, 1e3),
+    Parameter('half_track', 0.5, 'Half the distance between the wheels, R (m)', 1e-6, 1e3),
+    Parameter('com_offset', 1.0, 'Distance d of point c ahead of the wheel axle (m)', 0.0, 1e3),
+]
+
+
+def cart_parameters(values):
+    """CartParameters from a node's parameter values (ValueError names the bad one)."""
+    return CartParameters(**{spec.name: float(values[spec.name]) for spec in CART_PARAMETERS})
+
+
+class ConfigurationError(ValueError):
+    """A parameter value the node cannot run with; the message names the parameter."""
+
+
+class ConfiguredNode(Node):
+    """
+    A node whose parameters are declared from a table and validated as one configuration.
+
+    Subclasses pass ``parameters`` (a list of :class:`Parameter`) and ``build``, a function
+    from {name: value} to a configuration object that raises ValueError for bad values, and
+    may override :meth:`on_configuration` to apply a changed configuration.
+    """
+
+    def __init__(self, node_name, parameters, build, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._parameter_table = {spec.name: spec for spec in parameters}
+        self._build = build
+        try:
+            for spec in parameters:
+                self.declare_parameter(spec.name, spec.default, spec.descriptor())
+        except ParameterException as error:
+            raise ConfigurationError(str(error)) from None
+        try:
+            self.configuration = self._build_from(self._current_values())
+        except ValueError as error:
+            raise ConfigurationError(str(error)) from None
+        self.add_on_set_parameters_callback(self._validate_change)
+        self.add_post_set_parameters_callback(self._apply_change)
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+
+    def _current_values(self):
+        return {name: self.get_parameter(name).value for name in self._parameter_table}
+
+    def _build_from(self, values):
+        for name, value in values.items():
+            self._parameter_table[name].check(value)
+        return self._build(values)
+
+    def _validate_change(self, changes):
+        values = self._current_values()
+        for parameter in changes:
+            if parameter.name in values:
+                values[parameter.name] = parameter.value
+        try:
+            self._build_from(values)
+        except (ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_change(self, changes):
+        if any(parameter.name in self._parameter_table for parameter in changes):
+            self.configuration = self._build_from(self._current_values())
+            self.on_configuration(self.configuration)
+
+    def on_configuration(self, configuration):
+        """Apply a configuration changed at run time (default: nothing more to do)."""
+
+    def create_wall_timer(self, period, callback):
+        """A timer on the steady clock, whatever ``use_sim_time`` says."""
+        return self.create_timer(period, callback, clock=self._steady_clock)
+
+
+class StartGate:
+    """
+    Call ``start`` once every listed publisher has enough matched subscriptions.
+
+    Matching is seen from the publisher's side, which is the side that decides whether a
+    reliable, volatile message reaches a subscriber; a node that starts talking only after
+    its own gate has opened therefore loses no message at start-up.
+    """
+
+    POLL_PERIOD = 0.01  # s, wall time
+
+    def __init__(self, node, requirements, start):
+        self._node = node
+        self._requirements = [(pub, count) for pub, count in requirements if count > 0]
+        self._start = start
+        self._timer = node.create_wall_timer(self.POLL_PERIOD, self._poll)
+        self._waited = 0
+
+    @property
+    def is_open(self):
+        """True once ``start`` has been called."""
+        return self._timer is None
+
+    def _poll(self):
+        missing = [(pub.topic_name, pub.get_subscription_count(), count)
+                   for pub, count in self._requirements if pub.get_subscription_count() < count]
+        if missing:
+            self._waited += 1
+            if self._waited % int(5.0 / self.POLL_PERIOD) == 0:
+                self._node.get_logger().info('waiting for subscribers: ' + ', '.join(
+                    f'{topic} {have}/{need}' for topic, have, need in missing))
+            return
+        self._node.destroy_timer(self._timer)
+        self._timer = None
+        self._start()
+
+
+def make_executor(context=None):
+    """EventsExecutor, or SingleThreadedExecutor if TINY_DECOUPLING_EXECUTOR=single."""
+    if os.environ.get('TINY_DECOUPLING_EXECUTOR', 'events') == 'single':
+        return SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor(context=context)
+
+
+def run(node_class, args=None):
+    """
+    Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
+
+    A node may expose ``done``, an rclpy Future it completes when its work is over (a plant
+    that has run its ``duration``); otherwise it runs until stopped. A configuration error
+    prints one line naming the parameter and exits with 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = node_class()
+        except ConfigurationError as error:
+            print(f'error: {error}', file=sys.stderr)
+            return 2
+        executor = make_executor()
+        executor.add_node(node)
+        done = getattr(node, 'done', None)
+        if done is None:
+            executor.spin()
+        else:
+            executor.spin_until_future_complete(done)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,36 @@
+"""
+Shared test set-up: DDS traffic stays on this machine and in a domain of the test run's own.
+
+Every ROS test builds its nodes on a fresh rclpy Context (the ``ros_context`` fixture) and
+shuts it down afterwards, so nothing crosses between tests or between test runs.
+"""
+
+import os
+import time
+
+import pytest
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# A domain of this run's own: runs side by side on one machine do not hear each other.
+os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh, initialised rclpy Context, shut down after the test."""
+    import rclpy
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
+
+
+def spin_until(executor, condition, timeout=20.0):
+    """Spin ``executor`` until ``condition()`` holds; fail the test after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f'condition not met within {timeout} s')
+        executor.spin_once(timeout_sec=0.05)

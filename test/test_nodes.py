@@ -1,0 +1,203 @@
+"""The three nodes over real DDS topics, each on its own context, and the lockstep loop."""
+
+import math
+
+from conftest import spin_until
+from nav_msgs.msg import Odometry
+import numpy as np
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling.closed_loop import run_closed_loop
+from tiny_decoupling.control import PaperLaw, world_velocity
+from tiny_decoupling.controller_node import ControllerNode
+from tiny_decoupling.messages import (
+    CONTROL_QOS, fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
+from tiny_decoupling.model import CartParameters
+from tiny_decoupling.node_runtime import ConfigurationError, make_executor
+from tiny_decoupling.plant_node import PlantNode
+from tiny_decoupling.reference_node import ReferenceNode
+from tiny_decoupling.trajectory import Circle, ReferenceSample
+
+
+@pytest.fixture
+def second_context():
+    """A second context, so the node under test and the test's own node are separate peers."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
+
+
+class Harness:
+    """A test node on its own context that records what it receives, per topic."""
+
+    def __init__(self, context, subscriptions):
+        self.node = rclpy.create_node('harness', context=context)
+        self.received = {topic: [] for topic in subscriptions}
+        for topic, msg_type in subscriptions.items():
+            self.node.create_subscription(
+                msg_type, topic, lambda msg, topic=topic: self.received[topic].append(msg),
+                CONTROL_QOS)
+
+    def publisher(self, msg_type, topic):
+        return self.node.create_publisher(msg_type, topic, CONTROL_QOS)
+
+
+def spin_pair(node, node_context, harness, harness_context):
+    executors = [make_executor(node_context), make_executor(harness_context)]
+    executors[0].add_node(node)
+    executors[1].add_node(harness.node)
+    return executors
+
+
+def spin_both(executors, condition, timeout=20.0):
+    def step():
+        executors[0].spin_once(timeout_sec=0.005)
+        return condition()
+    spin_until(executors[1], step, timeout)
+
+
+def test_plant_answers_torques_with_odometry(ros_context, second_context):
+    plant = PlantNode(context=ros_context)
+    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
+    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
+    executors = spin_pair(plant, ros_context, harness, second_context)
+    try:
+        # The plant starts once /clock and odom are matched, with step 0: the cart at rest.
+        spin_both(executors, lambda: len(harness.received['odom']) == 1
+                  and len(harness.received['/clock']) == 1)
+        stamp, pose, twist = planar_from_odometry(harness.received['odom'][0])
+        assert stamp == 0 and pose == pytest.approx((0.1, 1.0, 0.0)) and twist == (0, 0, 0)
+        assert harness.received['/clock'][0].clock.sec == 0
+        # Equal torques: straight acceleration (tau_r + tau_l) / (rho m) = 4 m/s^2.
+        torques.publish(Float64MultiArray(data=[1.0, 1.0]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 2)
+        stamp, pose, twist = planar_from_odometry(harness.received['odom'][1])
+        assert stamp == 1_000_000
+        assert twist[0] == pytest.approx(4e-3) and twist[2] == 0.0
+        assert pose[0] == pytest.approx(0.1 + 0.5 * 4.0 * 1e-6)
+        # A malformed command is dropped and the step runs with zero torque.
+        torques.publish(Float64MultiArray(data=[1.0, math.nan]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 3)
+        _, _, twist = planar_from_odometry(harness.received['odom'][2])
+        assert twist[0] == pytest.approx(4e-3)
+        assert plant.step_index == 2
+    finally:
+        plant.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_reference_answers_the_clock(ros_context, second_context):
+    reference = ReferenceNode(context=ros_context)
+    harness = Harness(second_context, {'reference': Odometry})
+    clock = harness.publisher(Clock, '/clock')
+    executors = spin_pair(reference, ros_context, harness, second_context)
+    try:
+        spin_both(executors, lambda: clock.get_subscription_count() == 1)
+        clock.publish(Clock(clock=time_from_ns(1_500_000_000)))
+        spin_both(executors, lambda: len(harness.received['reference']) == 1)
+        stamp, pose, twist = planar_from_odometry(harness.received['reference'][0])
+        expected = Circle().sample(1.5)
+        assert stamp == 1_500_000_000
+        np.testing.assert_allclose(pose, expected.pose, atol=1e-12)
+        np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
+    finally:
+        reference.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_controller_answers_each_stamp_once_with_the_law(ros_context, second_context):
+    controller = ControllerNode(context=ros_context)
+    harness = Harness(second_context, {'wheel_torques': Float64MultiArray})
+    odometry = harness.publisher(Odometry, 'odom')
+    reference = harness.publisher(Odometry, 'reference')
+    executors = spin_pair(controller, ros_context, harness, second_context)
+    cart = make_odometry('odom', 'base_link')
+    target = make_odometry('odom', 'reference')
+    sample = Circle().sample(0.25)
+    pose, twist = (0.3, 1.1, 0.2), (0.5, 0.1, 0.1)
+    try:
+        spin_both(executors, lambda: odometry.get_subscription_count() == 1
+                  and reference.get_subscription_count() == 1)
+        # A reference of another stamp is not an answerable pair.
+        reference.publish(fill_odometry(target, time_from_ns(0), sample.pose, sample.twist))
+        stamp = time_from_ns(250_000_000)
+        odometry.publish(fill_odometry(cart, stamp, pose, twist))
+        reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
+        odometry.publish(fill_odometry(cart, stamp, pose, twist))  # a repeat: no second answer
+        spin_both(executors, lambda: len(harness.received['wheel_torques']) >= 1)
+        law = PaperLaw(CartParameters(), 1000.0, 100.0)
+        expected = law.torque(pose, world_velocity(pose, twist),
+                              ReferenceSample(sample.pose, sample.twist, (0.0, 0.0, 0.0)))
+        np.testing.assert_allclose(harness.received['wheel_torques'][0].data, expected,
+                                   rtol=1e-9)
+        # The next stamp is answered; the repeat of the last one never was.
+        stamp = time_from_ns(251_000_000)
+        odometry.publish(fill_odometry(cart, stamp, pose, twist))
+        reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
+        spin_both(executors, lambda: len(harness.received['wheel_torques']) >= 2)
+        assert len(harness.received['wheel_torques']) == 2
+    finally:
+        controller.destroy_node()
+        harness.node.destroy_node()
+
+
+@pytest.mark.parametrize('feedforward', [False, True])
+def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(ros_context, feedforward):
+    """Plant, reference and controller in one executor give the closed loop of the math."""
+    duration = 2.5
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('duration', value=duration)])
+    reference = ReferenceNode(context=ros_context)
+    controller = ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('feedforward', value=feedforward)])
+    executor = make_executor(ros_context)
+    for node in (plant, reference, controller):
+        executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
+        assert plant.done.result() == 'finished'
+        assert plant.step_index == 2500
+        cart = CartParameters()
+        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, feedforward), Circle(),
+                                   (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
+        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
+        error = math.dist(plant.state[:2], Circle().sample(duration).pose[:2])
+        assert error < (1e-3 if feedforward else 3e-3)
+    finally:
+        for node in (plant, reference, controller):
+            node.destroy_node()
+
+
+@pytest.mark.parametrize('node_class, name, value, words', [
+    (PlantNode, 'mass', -1.0, 'mass'),
+    (PlantNode, 'inertia', 10.0, 'singular'),
+    (PlantNode, 'mode', 'fast', 'mode must be one of lockstep, realtime'),
+    (PlantNode, 'initial_pose', [0.0, 1.0], 'initial_pose must be 3 finite numbers'),
+    (ControllerNode, 'law', 'magic', 'law must be one of'),
+    (ControllerNode, 'k0', -5.0, 'k0'),
+    (ReferenceNode, 'initial_pose', [0.0, math.nan, 0.0], 'initial_pose'),
+])
+def test_bad_parameters_are_refused_at_start(ros_context, node_class, name, value, words):
+    with pytest.raises(ConfigurationError, match=words):
+        node_class(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_bad_parameter_change_is_refused_and_the_old_value_stays(ros_context):
+    controller = ControllerNode(context=ros_context)
+    try:
+        result = controller.set_parameters([Parameter('inertia', value=10.0)])[0]
+        assert not result.successful and 'singular' in result.reason
+        assert controller.get_parameter('inertia').value == 5.0
+        result = controller.set_parameters([Parameter('k0', value=-1.0)])[0]
+        assert not result.successful and 'k0' in result.reason
+        assert controller.set_parameters([Parameter('k1', value=50.0)])[0].successful
+        assert controller.configuration.law.k1 == 50.0
+    finally:
+        controller.destroy_node()

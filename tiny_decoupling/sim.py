@@ -1,0 +1,238 @@
+"""
+Run a whole experiment: plant, reference and controller as separate processes, recorded.
+
+    sim --params-file config/paper.yaml --duration 20 --out runs/paper
+
+writes into --out: ``bag/`` (a rosbag2 MCAP bag of every topic of the run), ``summary.json``,
+the figures, and ``logs/`` with each node's output. The recorder runs in this process and
+the nodes start only once it is matched to each of their topics, so nothing is lost.
+"""
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.task import Future
+import yaml
+
+from .node_runtime import make_executor
+
+NODES = ('plant', 'reference', 'controller')
+TOPICS = {
+    '/clock': 'rosgraph_msgs/msg/Clock',
+    '/odom': 'nav_msgs/msg/Odometry',
+    '/joint_states': 'sensor_msgs/msg/JointState',
+    '/reference': 'nav_msgs/msg/Odometry',
+    '/reference_path': 'nav_msgs/msg/Path',
+    '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+}
+# Topics with one message per control step.
+STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
+
+
+class RunFailed(Exception):
+    """The experiment could not be run; the message is the one-line reason."""
+
+
+def node_parameters(params_file, node_name):
+    """The ros__parameters of ``node_name`` in a ROS 2 params file ({} if absent)."""
+    with open(params_file) as stream:
+        document = yaml.safe_load(stream) or {}
+    merged = {}
+    for key in ('/**', node_name, '/' + node_name):
+        merged.update((document.get(key) or {}).get('ros__parameters', {}))
+    return merged
+
+
+class Experiment:
+    """The processes and the recorder of one run, and the bookkeeping to end it cleanly."""
+
+    PROGRESS_PERIOD = 0.5  # s
+
+    def __init__(self, params_file, duration, out_dir, context):
+        from .recorder import Recorder  # imports rclpy message types, keep it lazy
+        self.params_file = str(params_file)
+        self.duration = duration
+        self.out_dir = Path(out_dir)
+        plant = node_parameters(params_file, 'plant')
+        self.period = float(plant.get('control_period', 0.001))
+        self.steps = int(round(duration / self.period))
+        self.context = context
+        self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
+        self.processes = {}
+        self.finished = Future()
+        self._plant_done_at = None
+        self._interactive = sys.stderr.isatty()
+
+    def start(self):
+        """Start the three nodes, each waiting for the recorder before it talks."""
+        logs = self.out_dir / 'logs'
+        logs.mkdir(parents=True, exist_ok=True)
+        extra = {'plant': ['-p', f'duration:={self.duration!r}']}
+        for name in NODES:
+            command = [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
+                       '--params-file', self.params_file, '-p', 'wait_for_recorder:=true',
+                       *extra.get(name, [])]
+            log = open(logs / f'{name}.log', 'w')
+            self.processes[name] = (subprocess.Popen(
+                command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL), log)
+        self.started = time.monotonic()
+        self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
+
+    def _poll(self):
+        """Show progress; finish when the plant is done and every step is recorded."""
+        counts = self.recorder.message_counts
+        recorded = min(counts.get(topic, 0) for topic in STEP_TOPICS)
+        self._show_progress(counts.get('/clock', 0))
+        for name, (process, _) in self.processes.items():
+            code = process.poll()
+            if code is not None and (name != 'plant' or code != 0):
+                self._fail(f'{name} exited with code {code}: {self._last_log_line(name)}')
+                return
+        if self.processes['plant'][0].poll() != 0:
+            return
+        if self._plant_done_at is None:
+            self._plant_done_at = time.monotonic()
+        # The plant has run its steps; wait for the last messages to reach the bag. What is
+        # still missing after a grace period is reported by the summary.
+        if recorded >= self.steps or time.monotonic() - self._plant_done_at > 5.0:
+            self._settle('finished')
+
+    def _show_progress(self, clock_messages):
+        sim_time = clock_messages * self.period
+        wall = time.monotonic() - self.started
+        fraction = min(1.0, clock_messages / max(1, self.steps))
+        line = (f'sim {sim_time:7.2f} / {self.duration:.2f} s  [{fraction:6.1%}]  '
+                f'wall {wall:6.1f} s')
+        if self._interactive:
+            print('\r' + line, end='', file=sys.stderr, flush=True)
+        elif int(wall / self.PROGRESS_PERIOD) % 10 == 0:
+            print(line, file=sys.stderr, flush=True)
+
+    def _last_log_line(self, name):
+        path = self.out_dir / 'logs' / f'{name}.log'
+        lines = [line for line in path.read_text(errors='replace').splitlines() if line.strip()]
+        return lines[-1] if lines else 'no output'
+
+    def _fail(self, reason):
+        if not self.finished.done():
+            self.finished.set_result(RunFailed(reason))
+
+    def _settle(self, outcome):
+        if not self.finished.done():
+            self.finished.set_result(outcome)
+
+    def stop(self):
+        """End every process (SIGINT, then SIGKILL if it hangs) and close the bag."""
+        for name, (process, log) in self.processes.items():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for name, (process, log) in self.processes.items():
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            log.close()
+        self.recorder.close()
+        if self._interactive:
+            print(file=sys.stderr)
+
+
+def run_experiment(params_file, duration, out_dir):
+    """Run, record, summarise and plot one experiment; returns the summary dict."""
+    from .analysis import load_run, summarize
+    from .plot import make_figures
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / 'bag').exists():
+        shutil.rmtree(out_dir / 'bag')
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    experiment = None
+    try:
+        experiment = Experiment(params_file, duration, out_dir, context)
+        executor = make_executor(context)
+        executor.add_node(experiment.recorder)
+        experiment.start()
+        executor.spin_until_future_complete(experiment.finished)
+        outcome = experiment.finished.result()
+    finally:
+        if experiment is not None:
+            experiment.stop()
+            experiment.recorder.destroy_node()
+        context.try_shutdown()
+    if isinstance(outcome, RunFailed):
+        raise outcome
+    run = load_run(out_dir / 'bag')
+    summary = summarize(run)
+    summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period))
+    summary['diverged'] = bool(summary['steps'] < experiment.steps or not all(
+        math.isfinite(value) for value in (summary['final_position_error_m'],)))
+    (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    figures = make_figures(run, out_dir)
+    return summary, figures
+
+
+def _timing(bag_dir, steps, period):
+    """Wall time of the stepping, from the first /clock to the last torque received."""
+    from .bag import read_messages
+    first = last = None
+    for topic, _, log_time, _ in read_messages(bag_dir, topics=['/clock', '/wheel_torques']):
+        if topic == '/clock' and first is None:
+            first = log_time
+        if topic == '/wheel_torques':
+            last = log_time
+    wall = (last - first) * 1e-9 if first is not None and last is not None else float('nan')
+    return {
+        'expected_steps': steps,
+        'control_period_s': period,
+        'wall_time_s': wall,
+        'real_time_factor': steps * period / wall if wall > 0 else float('nan'),
+        'step_time_us': wall / steps * 1e6 if steps else float('nan'),
+    }
+
+
+def main(args=None):
+    """Command line of ``sim``."""
+    parser = argparse.ArgumentParser(
+        prog='sim', description='Run plant, reference and controller in lockstep, record the '
+        'run to a rosbag2 MCAP bag, and write summary.json and the figures.')
+    parser.add_argument('--params-file', required=True, help='ROS 2 params file (config/*.yaml)')
+    parser.add_argument('--duration', type=float, default=20.0, help='sim time to run (s)')
+    parser.add_argument('--out', required=True, help='output directory (its bag/ is replaced)')
+    options = parser.parse_args(args)
+    if not os.path.isfile(options.params_file):
+        print(f'sim: no such params file: {options.params_file}', file=sys.stderr)
+        return 2
+    if not (options.duration > 0 and math.isfinite(options.duration)):
+        print('sim: --duration must be a positive number of seconds', file=sys.stderr)
+        return 2
+    try:
+        summary, figures = run_experiment(options.params_file, options.duration, options.out)
+    except RunFailed as error:
+        print(f'sim: run failed: {error}', file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print('sim: interrupted', file=sys.stderr)
+        return 130
+    print(json.dumps(summary, indent=2))
+    for path in figures:
+        print(f'wrote {path}')
+    if summary['diverged']:
+        print('sim: the run diverged', file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

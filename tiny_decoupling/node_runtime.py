@@ -9,6 +9,7 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 
 from dataclasses import dataclass
 import os
+import signal
 import sys
 
 from rcl_interfaces.msg import (
@@ -18,6 +19,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from .model import CartParameters
 
@@ -37,7 +40,9 @@ class Parameter:
     def descriptor(self):
         """The ParameterDescriptor that ROS tools show and rclpy enforces."""
         descriptor = ParameterDescriptor(
-            name=self.name, description=self.description, read_only=self.read_only)
+            name=self.name, description=self.description, read_only=self.read_only,
+            # A float parameter also takes an integer (`-p duration:=20`); check() does the rest.
+            dynamic_typing=isinstance(self.default, float))
         if self.choices:
             descriptor.additional_constraints = 'one of: ' + ', '.join(self.choices)
         if self.low is not None and isinstance(self.default, float):
@@ -47,6 +52,17 @@ class Parameter:
             descriptor.integer_range = [
                 IntegerRange(from_value=int(self.low), to_value=int(self.high), step=1)]
         return descriptor
+
+    def coerce(self, value):
+        """The value as the parameter's type, or raise ValueError naming the parameter."""
+        if isinstance(self.default, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f'{self.name} must be a number, got {value!r}')
+            value = float(value)
+            if self.low is not None and not self.low <= value <= self.high:
+                raise ValueError(f'{self.name} must be in [{self.low:g}, {self.high:g}], '
+                                 f'got {value!r}')
+        return value
 
     def check(self, value):
         """Raise ValueError when ``value`` breaks a rule rclpy does not check itself."""
@@ -110,6 +126,8 @@ class ConfiguredNode(Node):
         return {name: self.get_parameter(name).value for name in self._parameter_table}
 
     def _build_from(self, values):
+        values = {name: self._parameter_table[name].coerce(value)
+                  for name, value in values.items()}
         for name, value in values.items():
             self._parameter_table[name].check(value)
         return self._build(values)
@@ -188,10 +206,21 @@ def run(node_class, args=None):
     Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
 
     A node may expose ``done``, an rclpy Future it completes when its work is over (a plant
-    that has run its ``duration``); otherwise it runs until stopped. A configuration error
+    that has run its ``duration``), and ``on_exit()``, called while the context is still up
+    (a controller's last zero torque, a recorder closing its bag). A configuration error
     prints one line naming the parameter and exits with 2.
     """
-    rclpy.init(args=args)
+    # The signals are handled here rather than by rclpy, so that the context outlives them
+    # and a node can still publish its last word.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = Future()
+
+    def request_stop(signum, frame):
+        if not stop.done():
+            stop.set_result(signal.Signals(signum).name)
+
+    previous = {number: signal.signal(number, request_stop)
+                for number in (signal.SIGINT, signal.SIGTERM)}
     node = None
     try:
         try:
@@ -199,17 +228,25 @@ def run(node_class, args=None):
         except ConfigurationError as error:
             print(f'error: {error}', file=sys.stderr)
             return 2
+        # Python runs signal handlers only between bytecodes of the main thread, and the
+        # executor waits in C++: a no-op timer lets a pending handler run within 0.1 s.
+        node.create_wall_timer(0.1, lambda: None)
+        done = getattr(node, 'done', None)
+        if done is not None:
+            done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
         executor = make_executor()
         executor.add_node(node)
-        done = getattr(node, 'done', None)
-        if done is None:
-            executor.spin()
-        else:
-            executor.spin_until_future_complete(done)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.done():
+            # EventsExecutor processes nothing when this is called without a timeout.
+            executor.spin_until_future_complete(stop, timeout_sec=3600.0)
+        if hasattr(node, 'on_exit'):
+            node.on_exit()
+    except ExternalShutdownException:
         pass
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+    return getattr(node, 'exit_code', 0)

@@ -9,6 +9,7 @@ and goes on with step k + 1. Runs are deterministic and as fast as the loop allo
 
 from dataclasses import dataclass
 import math
+import time
 
 from nav_msgs.msg import Odometry
 from rclpy.task import Future
@@ -104,7 +105,7 @@ class PlantNode(ConfiguredNode):
         if config.mode == 'lockstep':
             needs = [(self._clock_publisher, 1 + recorder), (self._odometry_publisher, 1 + recorder),
                      (self._joint_publisher, recorder)]
-            self._gate = StartGate(self, needs, self._publish_step)
+            self._gate = StartGate(self, needs, self._start_lockstep)
         else:
             needs = [(self._odometry_publisher, recorder), (self._joint_publisher, recorder)]
             self._gate = StartGate(self, needs, self._start_realtime)
@@ -155,10 +156,16 @@ class PlantNode(ConfiguredNode):
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:
             x, y, theta, v, w = self.state
+            wall = time.monotonic() - self._started_at
             self.get_logger().info(
-                f'ran {steps} steps; final state x={x:.4f} y={y:.4f} theta={theta:.4f} '
-                f'v={v:.4f} w={w:.4f}')
+                f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
+                f'real time, {wall / steps * 1e6:.0f} us a step); final state x={x:.4f} '
+                f'y={y:.4f} theta={theta:.4f} v={v:.4f} w={w:.4f}')
             self.done.set_result('finished')
+
+    def _start_lockstep(self):
+        self._started_at = time.monotonic()
+        self._publish_step()
 
     def _publish_step(self):
         """Publish the current step (lockstep) and wait for its torque."""
@@ -182,6 +189,7 @@ class PlantNode(ConfiguredNode):
         self._joint_publisher.publish(joint)
 
     def _start_realtime(self):
+        self._started_at = time.monotonic()
         self._realtime_timer = self.create_wall_timer(
             self.configuration.control_period, self._realtime_tick)
         self._publish_state(self.get_clock().now().to_msg())

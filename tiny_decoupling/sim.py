@@ -164,7 +164,9 @@ def run_experiment(params_file, duration, out_dir):
         executor = make_executor(context)
         executor.add_node(experiment.recorder)
         experiment.start()
-        executor.spin_until_future_complete(experiment.finished)
+        while not experiment.finished.done():
+            # EventsExecutor processes nothing when this is called without a timeout.
+            executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
         outcome = experiment.finished.result()
     finally:
         if experiment is not None:

@@ -1,0 +1,94 @@
+"""
+Both install paths put every executable where `ros2 run` looks for it.
+
+`ros2 run tiny_decoupling <exe>` finds the package's prefix through the ament index and runs
+`<prefix>/lib/tiny_decoupling/<exe>`. A colcon workspace gets there through setup.cfg; a pip
+install (the .venv of `make demo`) through the launchers installed as data files.
+"""
+
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXECUTABLES = ['plant_node', 'reference_node', 'controller_node', 'recorder', 'sim', 'plot']
+SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'tiny_decoupling', 'config']
+
+
+def copy_package(destination):
+    destination.mkdir(parents=True)
+    for name in SOURCES:
+        source = REPO / name
+        if source.is_dir():
+            shutil.copytree(source, destination / name,
+                            ignore=shutil.ignore_patterns('__pycache__'))
+        else:
+            shutil.copy2(source, destination / name)
+
+
+def assert_ros2_run_layout(prefix):
+    index = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'tiny_decoupling'
+    assert index.is_file()
+    assert (prefix / 'share' / 'tiny_decoupling' / 'package.xml').is_file()
+    assert (prefix / 'share' / 'tiny_decoupling' / 'config' / 'paper.yaml').is_file()
+    for name in EXECUTABLES:
+        path = prefix / 'lib' / 'tiny_decoupling' / name
+        assert path.is_file(), f'{path} is missing'
+        assert os.access(path, os.X_OK), f'{path} is not executable'
+
+
+def run_like_ros2_run(environment, executable, *arguments):
+    """Resolve the package through the ament index, as ros2run does, and run ``executable``."""
+    script = (
+        'from ament_index_python.packages import get_package_prefix; '
+        "print(get_package_prefix('tiny_decoupling'))")
+    prefix = subprocess.run([sys.executable, '-c', script], env=environment, check=True,
+                            capture_output=True, text=True).stdout.strip()
+    path = Path(prefix) / 'lib' / 'tiny_decoupling' / executable
+    return subprocess.run([str(path), *arguments], env=environment, capture_output=True,
+                          text=True, timeout=60)
+
+
+def test_colcon_build_installs_executables_where_ros2_run_looks(tmp_path):
+    colcon = shutil.which('colcon', path=str(Path(sys.executable).parent)) or shutil.which('colcon')
+    if colcon is None:
+        pytest.skip('colcon is not installed (pip install colcon-common-extensions)')
+    copy_package(tmp_path / 'src' / 'tiny_decoupling')
+    subprocess.run([colcon, 'build', '--event-handlers', 'console_direct-'], cwd=tmp_path,
+                   check=True, capture_output=True, timeout=300)
+    prefix = tmp_path / 'install' / 'tiny_decoupling'
+    assert_ros2_run_layout(prefix)
+    # What `source install/setup.bash` sets up, then a real run of an executable.
+    environment = dict(os.environ)
+    environment['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        [str(prefix), environment.get('AMENT_PREFIX_PATH', sys.prefix)])
+    environment['PYTHONPATH'] = os.pathsep.join(
+        [str(next(prefix.glob('lib/python*/site-packages'))), environment.get('PYTHONPATH', '')])
+    result = run_like_ros2_run(environment, 'plant_node', '--ros-args', '-p', 'mass:=-1.0')
+    assert result.returncode == 2, result.stderr
+    assert 'mass' in result.stderr and 'Traceback' not in result.stderr
+
+
+def test_pip_install_puts_launchers_where_ros2_run_looks(tmp_path):
+    """A non-editable pip install (what `make` does in .venv) into a fresh prefix."""
+    build = tmp_path / 'source'
+    copy_package(build)
+    prefix = tmp_path / 'prefix'
+    subprocess.run([sys.executable, '-m', 'pip', 'install', '--quiet', '--no-deps',
+                    '--prefix', str(prefix), str(build)],
+                   check=True, capture_output=True, timeout=300)
+    assert_ros2_run_layout(prefix)
+    environment = dict(os.environ)
+    environment['AMENT_PREFIX_PATH'] = str(prefix)
+    environment['PYTHONPATH'] = str(next(prefix.glob('lib/python*/site-packages')))
+    # The launcher runs on the interpreter first on PATH, as in an activated venv.
+    environment['PATH'] = os.pathsep.join([str(Path(sys.executable).parent),
+                                           environment.get('PATH', '')])
+    result = run_like_ros2_run(environment, 'controller_node', '--ros-args',
+                               '-p', 'law:=magic')
+    assert result.returncode == 2, result.stderr
+    assert 'law must be one of' in result.stderr and 'Traceback' not in result.stderr

@@ -1,0 +1,522 @@
+"""
+Load a recorded run and measure how well the cart tracked the reference cart.
+
+A run is a rosbag2 bag with the topics (under an optional namespace such as ``/cart1``)
+
+- ``odom``, ``reference``: ``nav_msgs/msg/Odometry`` of the cart and of the reference cart,
+  pose = (x, y, theta) of point c, twist in the child frame (``linear.x = v``,
+  ``angular.z = w``), ``header.stamp`` = sim time of the step;
+- ``wheel_torques``: ``std_msgs/msg/Float64MultiArray``, ``data = [tau_right, tau_left]``.
+
+`load_run` turns it into a `RunData` of numpy arrays, `tracking_error` pairs the cart's
+samples with the reference's, and `summarize` reduces a run to a few numbers. Only
+`load_run` needs rclpy (to deserialize CDR), and it imports it when called.
+"""
+
+from dataclasses import dataclass, field
+import math
+from pathlib import Path
+
+import numpy as np
+
+ODOM_TYPE = 'nav_msgs/msg/Odometry'
+TORQUE_TYPE = 'std_msgs/msg/Float64MultiArray'
+
+# Relative topic names, resolved under the namespace the caller chooses.
+ODOM_TOPIC = 'odom'
+REFERENCE_TOPIC = 'reference'
+TORQUE_TOPIC = 'wheel_torques'
+
+# Exact stamp pairing is used when at least this fraction of the cart's samples that lie
+# inside the reference's time span have a reference sample with the very same stamp.
+_EXACT_PAIRING_FRACTION = 0.5
+
+
+def _empty():
+    return np.empty(0, dtype=float)
+
+
+@dataclass
+class RunData:
+    """
+    Time series of one run; every array is empty where its topic is missing.
+
+    Times are in seconds of the clock that stamped the messages (sim time in lockstep).
+    Arrays of one group (odom, reference, torque) have the same length.
+
+    Attributes
+    ----------
+    odom_time, odom_x, odom_y, odom_theta, odom_v, odom_w : numpy.ndarray
+        The cart: header stamp in s, position of point c in m, heading in rad wrapped to
+        (-pi, pi], forward speed v in m/s and yaw rate w in rad/s.
+    reference_time, reference_x, reference_y, reference_theta, reference_v, reference_w
+        The reference cart, same units.
+    torque_time, tau_right, tau_left : numpy.ndarray
+        Time in s the torque command belongs to, right and left wheel torques in N m.
+        ``Float64MultiArray`` has no stamp: `load_run` gives the k-th command the stamp of the
+        k-th odometry message (the one it answers in lockstep).
+    source : str
+        Where the run came from (bag directory), for titles and messages.
+    namespace : str
+        Namespace of the cart's topics in that bag ('' for the root).
+    notes : list of str
+        What the loader noticed: missing topics, how torques were timed, skipped messages.
+    """
+
+    odom_time: np.ndarray = field(default_factory=_empty)
+    odom_x: np.ndarray = field(default_factory=_empty)
+    odom_y: np.ndarray = field(default_factory=_empty)
+    odom_theta: np.ndarray = field(default_factory=_empty)
+    odom_v: np.ndarray = field(default_factory=_empty)
+    odom_w: np.ndarray = field(default_factory=_empty)
+    reference_time: np.ndarray = field(default_factory=_empty)
+    reference_x: np.ndarray = field(default_factory=_empty)
+    reference_y: np.ndarray = field(default_factory=_empty)
+    reference_theta: np.ndarray = field(default_factory=_empty)
+    reference_v: np.ndarray = field(default_factory=_empty)
+    reference_w: np.ndarray = field(default_factory=_empty)
+    torque_time: np.ndarray = field(default_factory=_empty)
+    tau_right: np.ndarray = field(default_factory=_empty)
+    tau_left: np.ndarray = field(default_factory=_empty)
+    source: str = ''
+    namespace: str = ''
+    notes: list = field(default_factory=list)
+
+    def __post_init__(self):
+        for group in ('odom', 'reference', 'torque'):
+            names = _GROUPS[group]
+            for name in names:
+                setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(-1))
+            lengths = {name: getattr(self, name).size for name in names}
+            if len(set(lengths.values())) > 1:
+                raise ValueError(f'{group} arrays differ in length: {lengths}')
+
+    @property
+    def has_odom(self):
+        """Whether the run holds at least one sample of the cart."""
+        return self.odom_time.size > 0
+
+    @property
+    def has_reference(self):
+        """Whether the run holds at least one sample of the reference cart."""
+        return self.reference_time.size > 0
+
+    @property
+    def has_torque(self):
+        """Whether the run holds at least one wheel torque command."""
+        return self.torque_time.size > 0
+
+    @property
+    def start_time(self):
+        """Earliest time of any sample in s, or 0.0 for an empty run."""
+        firsts = [t[0] for t in (self.odom_time, self.reference_time, self.torque_time)
+                  if t.size]
+        return float(min(firsts)) if firsts else 0.0
+
+
+_GROUPS = {
+    'odom': ('odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w'),
+    'reference': ('reference_time', 'reference_x', 'reference_y', 'reference_theta',
+                  'reference_v', 'reference_w'),
+    'torque': ('torque_time', 'tau_right', 'tau_left'),
+}
+
+
+@dataclass
+class TrackingError:
+    """
+    The cart's error against the reference cart at paired samples, in time order.
+
+    Attributes
+    ----------
+    time : numpy.ndarray
+        Stamp of the cart's sample, s.
+    position_error : numpy.ndarray
+        Euclidean distance between the cart's and the reference's point c, m.
+    heading_error : numpy.ndarray
+        theta_r - theta wrapped to (-pi, pi], rad.
+    method : str
+        'stamp' (equal stamps), 'interpolated' (reference interpolated at the cart's stamps)
+        or 'none' (nothing to pair).
+    """
+
+    time: np.ndarray
+    position_error: np.ndarray
+    heading_error: np.ndarray
+    method: str
+
+
+def wrap_angle(angle):
+    """
+    Wrap angles to (-pi, pi].
+
+    Parameters
+    ----------
+    angle : array_like
+        Angles in rad.
+
+    Returns
+    -------
+    numpy.ndarray or float
+        angle + 2 pi k in (-pi, pi].
+    """
+    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
+
+
+def yaw_from_quaternion(z, w):
+    """
+    Heading of a planar pose from its quaternion, wrapped to (-pi, pi].
+
+    Parameters
+    ----------
+    z, w : array_like
+        Quaternion components of a rotation about the z axis, (0, 0, sin(theta/2),
+        cos(theta/2)).
+
+    Returns
+    -------
+    numpy.ndarray or float
+        theta = 2 atan2(z, w), wrapped.
+    """
+    return wrap_angle(2.0 * np.arctan2(z, w))
+
+
+def resolve_topic(namespace, name):
+    """
+    Fully qualified name of a relative topic under a namespace.
+
+    Parameters
+    ----------
+    namespace : str
+        '' or '/' for the root, else e.g. '/cart1' or 'cart1' (slashes are normalised).
+    name : str
+        Relative topic name, e.g. 'odom'.
+
+    Returns
+    -------
+    str
+        E.g. '/cart1/odom', or '/odom' for the root namespace.
+    """
+    parts = [part for part in namespace.split('/') if part]
+    return '/' + '/'.join(parts + [name.strip('/')])
+
+
+def tracking_error(run):
+    """
+    Pair the cart's samples with the reference's and compute the errors.
+
+    Lockstep publishes both odometries with the same header stamp, so samples are paired
+    by equal stamps. If too few stamps match (fewer than half of the cart's samples inside
+    the reference's time span, e.g. a real cart on wall time), the reference is linearly
+    interpolated at the cart's stamps inside its time span instead (heading unwrapped
+    first); nothing is extrapolated.
+
+    Parameters
+    ----------
+    run : RunData
+        The run.
+
+    Returns
+    -------
+    TrackingError
+        Errors at the paired samples, empty with method 'none' if there are none.
+    """
+    none = TrackingError(_empty(), _empty(), _empty(), 'none')
+    if not (run.has_odom and run.has_reference):
+        return none
+    common, odom_index, reference_index = np.intersect1d(
+        run.odom_time, run.reference_time, return_indices=True)
+    inside = ((run.odom_time >= np.min(run.reference_time))
+              & (run.odom_time <= np.max(run.reference_time)))
+    if common.size and common.size >= _EXACT_PAIRING_FRACTION * np.count_nonzero(inside):
+        method = 'stamp'
+        time = common
+        x_r = run.reference_x[reference_index]
+        y_r = run.reference_y[reference_index]
+        theta_r = run.reference_theta[reference_index]
+    else:
+        odom_index = np.flatnonzero(inside)
+        if odom_index.size == 0:
+            return none
+        method = 'interpolated'
+        # Sort the reference by time and drop repeated stamps before interpolating.
+        reference_time, first = np.unique(run.reference_time, return_index=True)
+        time = run.odom_time[odom_index]
+        order = np.argsort(time, kind='stable')
+        time, odom_index = time[order], odom_index[order]
+        x_r = np.interp(time, reference_time, run.reference_x[first])
+        y_r = np.interp(time, reference_time, run.reference_y[first])
+        theta_r = np.interp(time, reference_time, np.unwrap(run.reference_theta[first]))
+    position_error = np.hypot(x_r - run.odom_x[odom_index], y_r - run.odom_y[odom_index])
+    heading_error = wrap_angle(theta_r - run.odom_theta[odom_index])
+    return TrackingError(time, position_error, heading_error, method)
+
+
+def settling_time(time, error, threshold):
+    """
+    First time after which an error stays below a threshold for the rest of the series.
+
+    Parameters
+    ----------
+    time : array_like
+        Sample times, increasing, s.
+    error : array_like
+        Non-negative error at those times; NaN counts as not below the threshold.
+    threshold : float
+        Threshold, same unit as the error.
+
+    Returns
+    -------
+    float or None
+        Time since ``time[0]`` in s: 0.0 if every sample is below the threshold, None if the
+        last one is not (or the series is empty). Otherwise, with j the last sample not
+        below the threshold, the crossing between samples j and j + 1, linearly
+        interpolated in the error (sample j + 1 itself if error j is not finite).
+    """
+    time = np.asarray(time, dtype=float)
+    error = np.asarray(error, dtype=float)
+    if error.size == 0:
+        return None
+    below = error < threshold  # False for NaN
+    if not below[-1]:
+        return None
+    above = np.flatnonzero(~below)
+    if above.size == 0:
+        return 0.0
+    j = int(above[-1])
+    fraction = 1.0  # not interpolable (error j is NaN or infinite): take sample j + 1
+    if np.isfinite(error[j]):
+        fraction = (error[j] - threshold) / (error[j] - error[j + 1])
+    crossing = time[j] + fraction * (time[j + 1] - time[j])
+    return float(crossing - time[0])
+
+
+def fit_circle(x, y):
+    """
+    Least-squares circle through planar points (algebraic fit of Kasa).
+
+    Solves 2 a x + 2 b y + c = x^2 + y^2 in the least-squares sense; the centre is (a, b)
+    and the radius sqrt(c + a^2 + b^2).
+
+    Parameters
+    ----------
+    x, y : array_like
+        Point coordinates, m; at least three points not on one line.
+
+    Returns
+    -------
+    tuple of float or None
+        (x_centre, y_centre, radius, rms_residual), the residual being the rms of
+        |distance to centre| - radius; None if the points do not determine a circle.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    finite = np.isfinite(x) & np.isfinite(y)
+    x, y = x[finite], y[finite]
+    if x.size < 3:
+        return None
+    design = np.column_stack([2.0 * x, 2.0 * y, np.ones_like(x)])
+    solution, _, rank, _ = np.linalg.lstsq(design, x * x + y * y, rcond=None)
+    if rank < 3:
+        return None
+    x_centre, y_centre, offset = solution
+    radius_squared = offset + x_centre ** 2 + y_centre ** 2
+    if not radius_squared > 0.0:
+        return None
+    radius = math.sqrt(radius_squared)
+    residual = np.hypot(x - x_centre, y - y_centre) - radius
+    return (float(x_centre), float(y_centre), radius,
+            float(np.sqrt(np.mean(residual ** 2))))
+
+
+def _optional_float(value):
+    return None if value is None else float(value)
+
+
+def summarize(run, *, settle_threshold_m=0.01):
+    """
+    Reduce a run to the numbers that say whether the cart tracked the reference.
+
+    Errors are taken at the samples paired by `tracking_error` (equal stamps in lockstep).
+
+    Parameters
+    ----------
+    run : RunData
+        The run.
+    settle_threshold_m : float
+        Position error threshold of ``time_to_1cm_s``, m (1 cm by default).
+
+    Returns
+    -------
+    dict
+        ``steps``
+            Number of cart (odom) samples.
+        ``sim_duration_s``
+            Last minus first odom stamp, s; None without odom.
+        ``paired_samples``, ``pairing``
+            Number of cart/reference pairs and how they were paired ('stamp',
+            'interpolated' or 'none').
+        ``final_position_error_m``
+            |p_r - p| at the last paired sample, m.
+        ``final_heading_error_rad``
+            theta_r - theta wrapped to (-pi, pi] at the last paired sample, rad.
+        ``rms_position_error_m``
+            sqrt(mean |p_r - p|^2) over every paired sample of the run, start transient
+            included, m.
+        ``tail_rms_position_error_m``
+            The same over the paired samples in the second half of the paired time span
+            (t >= (t_first + t_last) / 2): the steady-state error, m.
+        ``max_position_error_m``
+            Largest |p_r - p| over the paired samples, m.
+        ``time_to_1cm_s``
+            `settling_time` of the position error with ``settle_threshold_m``: seconds since
+            the first paired sample after which the error stays below the threshold to
+            the end of the run; None if it never does.
+        ``settle_threshold_m``
+            The threshold used, m.
+        ``max_abs_torque_nm``
+            max(|tau_right|, |tau_left|) over all commands, N m; None without torques.
+        ``torque_samples``
+            Number of torque commands.
+        ``finite``
+            Whether every recorded state and torque is finite (False after a divergence).
+
+        Errors are None when nothing could be paired; NaN where the cart's state is NaN.
+    """
+    error = tracking_error(run)
+    summary = {
+        'steps': int(run.odom_time.size),
+        'sim_duration_s': (float(run.odom_time[-1] - run.odom_time[0]) if run.has_odom
+                           else None),
+        'paired_samples': int(error.time.size),
+        'pairing': error.method,
+        'final_position_error_m': None,
+        'final_heading_error_rad': None,
+        'rms_position_error_m': None,
+        'tail_rms_position_error_m': None,
+        'max_position_error_m': None,
+        'time_to_1cm_s': None,
+        'settle_threshold_m': float(settle_threshold_m),
+        'max_abs_torque_nm': None,
+        'torque_samples': int(run.torque_time.size),
+        'finite': all(bool(np.all(np.isfinite(getattr(run, name))))
+                      for names in _GROUPS.values() for name in names),
+    }
+    if error.time.size:
+        tail = error.time >= 0.5 * (error.time[0] + error.time[-1])
+        summary.update({
+            'final_position_error_m': float(error.position_error[-1]),
+            'final_heading_error_rad': float(error.heading_error[-1]),
+            'rms_position_error_m': float(np.sqrt(np.mean(error.position_error ** 2))),
+            'tail_rms_position_error_m': float(
+                np.sqrt(np.mean(error.position_error[tail] ** 2))),
+            'max_position_error_m': float(np.max(error.position_error)),
+            'time_to_1cm_s': _optional_float(
+                settling_time(error.time, error.position_error, settle_threshold_m)),
+        })
+    if run.has_torque:
+        summary['max_abs_torque_nm'] = float(
+            np.max(np.abs(np.concatenate([run.tau_right, run.tau_left]))))
+    return summary
+
+
+def _stamp_seconds(stamp):
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _odometry_row(message):
+    pose = message.pose.pose
+    twist = message.twist.twist
+    q = pose.orientation
+    # Yaw of the quaternion; 2 atan2(z, w) for a planar pose, tolerant of a slight tilt.
+    yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return (_stamp_seconds(message.header.stamp), pose.position.x, pose.position.y, yaw,
+            twist.linear.x, twist.angular.z)
+
+
+def _torque_times(odom_log_ns, odom_time, torque_log_ns, notes):
+    """Time each torque command by the odometry message it answers."""
+    count, odom_count = len(torque_log_ns), len(odom_log_ns)
+    if count == odom_count:
+        notes.append('torques timed by index: the k-th command has the stamp of the k-th odom')
+        return np.asarray(odom_time, dtype=float)
+    if odom_count == 0:
+        notes.append('no odom: torques timed by their log time')
+        return np.asarray(torque_log_ns, dtype=float) * 1e-9
+    # The answer to odom k is logged after odom k and before odom k + 1.
+    odom_log_ns = np.asarray(odom_log_ns)
+    order = np.argsort(odom_log_ns, kind='stable')
+    index = np.searchsorted(odom_log_ns[order], np.asarray(torque_log_ns), side='right') - 1
+    notes.append(f'{count} torques for {odom_count} odom messages: each command has the '
+                 'stamp of the last odom logged before it')
+    return np.asarray(odom_time, dtype=float)[order][np.clip(index, 0, None)]
+
+
+def load_run(bag_dir, namespace=''):
+    """
+    Read a run from a rosbag2 bag directory.
+
+    Missing topics give empty arrays (and a note); messages of an unexpected type or
+    torque arrays of the wrong length are skipped with a note. A bag cut short gives the
+    samples it holds.
+
+    Parameters
+    ----------
+    bag_dir : str or os.PathLike
+        The bag directory (metadata.yaml and .mcap files).
+    namespace : str
+        Namespace of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
+
+    Returns
+    -------
+    RunData
+        The run.
+    """
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from tiny_decoupling.bag import read_messages
+
+    topics = {
+        resolve_topic(namespace, ODOM_TOPIC): ('odom', ODOM_TYPE),
+        resolve_topic(namespace, REFERENCE_TOPIC): ('reference', ODOM_TYPE),
+        resolve_topic(namespace, TORQUE_TOPIC): ('torque', TORQUE_TYPE),
+    }
+    rows = {'odom': [], 'reference': [], 'torque': []}
+    log_ns = {'odom': [], 'torque': []}
+    skipped = {}
+    for topic, type_name, log_time_ns, data in read_messages(bag_dir, topics=list(topics)):
+        if topic not in topics:
+            continue
+        group, expected_type = topics[topic]
+        if type_name != expected_type:
+            skipped[topic] = f'type {type_name}, expected {expected_type}'
+            continue
+        if group == 'torque':
+            values = deserialize_message(data, Float64MultiArray).data
+            if len(values) != 2:
+                skipped[topic] = f'{len(values)} values, expected [tau_right, tau_left]'
+                continue
+            rows[group].append((values[0], values[1]))
+        else:
+            rows[group].append(_odometry_row(deserialize_message(data, Odometry)))
+        if group in log_ns:
+            log_ns[group].append(log_time_ns)
+
+    notes = [f'skipped messages on {topic}: {reason}' for topic, reason in skipped.items()]
+    for topic, (group, _) in topics.items():
+        if not rows[group]:
+            notes.append(f'no usable messages on {topic}')
+    arrays = {}
+    for group in ('odom', 'reference'):
+        values = np.array(rows[group], dtype=float).reshape(-1, 6)
+        values[:, 3] = wrap_angle(values[:, 3])
+        for name, column in zip(_GROUPS[group], values.T):
+            arrays[name] = column
+    torques = np.array(rows['torque'], dtype=float).reshape(-1, 2)
+    arrays['tau_right'], arrays['tau_left'] = torques[:, 0], torques[:, 1]
+    arrays['torque_time'] = (
+        _torque_times(log_ns['odom'], arrays['odom_time'], log_ns['torque'], notes)
+        if torques.size else _empty())
+    return RunData(**arrays, source=str(Path(bag_dir)), namespace=namespace, notes=notes)

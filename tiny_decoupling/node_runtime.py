@@ -230,7 +230,7 @@ def run(node_class, args=None):
             return 2
         # Python runs signal handlers only between bytecodes of the main thread, and the
         # executor waits in C++: a no-op timer lets a pending handler run within 0.1 s.
-        node.create_wall_timer(0.1, lambda: None)
+        node.create_timer(0.1, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
         done = getattr(node, 'done', None)
         if done is not None:
             done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))

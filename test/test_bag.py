@@ -1,0 +1,373 @@
+"""
+Tests of the rosbag2-compatible MCAP bag writer and reader (no ROS nodes).
+"""
+
+import shutil
+
+from builtin_interfaces.msg import Time
+from mcap.reader import make_reader
+from nav_msgs.msg import Odometry
+import pytest
+from rclpy.duration import Duration
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import get_typestore, get_types_from_msg, Stores
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from tiny_decoupling import bag
+import yaml
+
+ODOMETRY = 'nav_msgs/msg/Odometry'
+TORQUES = 'std_msgs/msg/Float64MultiArray'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+JOINTS = 'sensor_msgs/msg/JointState'
+TOPICS = {'/odom': ODOMETRY, '/wheel_torques': TORQUES, '/clock': CLOCK, '/joint_states': JOINTS}
+INFINITE = {'sec': 9223372036, 'nsec': 854775807}
+START_NS = 1_700_000_000_000_000_000
+STEP_NS = 1_000_000
+
+
+def make_message(topic, index):
+    """
+    Build message number ``index`` of a topic, with contents that identify it.
+    """
+    stamp = Time(sec=1000 + index // 1000, nanosec=(index % 1000) * 1_000_000)
+    if topic == '/odom':
+        message = Odometry()
+        message.header.stamp = stamp
+        message.header.frame_id = 'odom'
+        message.child_frame_id = 'base_link'
+        message.pose.pose.position.x = 0.5 * index
+        message.twist.twist.angular.z = -0.25 * index
+        return message
+    if topic == '/wheel_torques':
+        return Float64MultiArray(data=[float(index), -float(index)])
+    if topic == '/clock':
+        return Clock(clock=stamp)
+    return JointState(
+        name=['right_wheel_joint', 'left_wheel_joint'],
+        position=[0.1 * index, -0.1 * index], velocity=[1.0, 2.0], effort=[3.0, float(index)])
+
+
+def write_bag(directory, count=50, **writer_options):
+    """
+    Write ``count`` messages on each of the four topics, interleaved, and return them.
+
+    Returns a list of (topic, type_name, log_time_ns, data) in write (= log-time) order.
+    """
+    written = []
+    with bag.BagWriter(directory, **writer_options) as writer:
+        for topic, type_name in TOPICS.items():
+            writer.add_topic(topic, type_name, [QoSProfile(depth=10)])
+        for index in range(count):
+            for offset, topic in enumerate(TOPICS):
+                log_time = START_NS + index * STEP_NS + offset
+                data = serialize_message(make_message(topic, index))
+                writer.write(topic, data, log_time)
+                written.append((topic, TOPICS[topic], log_time, data))
+    return written
+
+
+@pytest.fixture
+def written(tmp_path):
+    """A closed bag of 50 messages on each topic."""
+    directory = tmp_path / 'run'
+    return directory, write_bag(directory)
+
+
+def test_definition_has_every_nested_type_once():
+    text = bag.message_definition(ODOMETRY)
+    assert text.startswith('# This represents an estimate of a position and velocity')
+    headers = [line for line in text.splitlines() if line.startswith('MSG: ')]
+    assert sorted(headers) == sorted(set(headers))
+    assert set(headers) == {
+        'MSG: std_msgs/Header', 'MSG: builtin_interfaces/Time',
+        'MSG: geometry_msgs/PoseWithCovariance', 'MSG: geometry_msgs/Pose',
+        'MSG: geometry_msgs/Point', 'MSG: geometry_msgs/Quaternion',
+        'MSG: geometry_msgs/TwistWithCovariance', 'MSG: geometry_msgs/Twist',
+        'MSG: geometry_msgs/Vector3'}
+    # Each section: a blank line, 80 '=' and the MSG line, as rosbag2 writes it.
+    assert text.count('\n\n' + '=' * 80 + '\nMSG: ') == len(headers)
+    # Depth first in sorted order: Pose's dependencies right after Pose.
+    assert headers[:4] == [
+        'MSG: geometry_msgs/PoseWithCovariance', 'MSG: geometry_msgs/Pose',
+        'MSG: geometry_msgs/Point', 'MSG: geometry_msgs/Quaternion']
+
+
+@pytest.mark.parametrize('type_name, nested', [
+    (TORQUES, {'std_msgs/MultiArrayLayout', 'std_msgs/MultiArrayDimension'}),
+    (CLOCK, {'builtin_interfaces/Time'}),
+    (JOINTS, {'std_msgs/Header', 'builtin_interfaces/Time'}),
+])
+def test_definition_of_other_types(type_name, nested):
+    headers = {
+        line[len('MSG: '):] for line in bag.message_definition(type_name).splitlines()
+        if line.startswith('MSG: ')}
+    assert headers == nested
+
+
+def test_unknown_type_is_refused():
+    with pytest.raises(LookupError):
+        bag.message_definition('nonexistent_msgs/msg/Nothing')
+    with pytest.raises(LookupError):
+        bag.type_hash('nonexistent_msgs/msg/Nothing')
+    with pytest.raises(ValueError):
+        bag.message_definition('not a type')
+
+
+def test_type_hash_comes_from_the_installed_description():
+    value = bag.type_hash(ODOMETRY)
+    assert value.startswith('RIHS01_')
+    assert len(value) == len('RIHS01_') + 64
+    assert value != bag.type_hash(TORQUES)
+
+
+def test_qos_profiles_serialise_like_rosbag2_version_9():
+    profile = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=7, reliability=ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL, liveliness=LivelinessPolicy.AUTOMATIC,
+        deadline=Duration(nanoseconds=2**63 - 1), lifespan=Duration(seconds=1.5))
+    assert bag.qos_profile_to_dict(profile) == {
+        'history': 'keep_last', 'depth': 7, 'reliability': 'best_effort',
+        'durability': 'transient_local', 'deadline': INFINITE,
+        'lifespan': {'sec': 1, 'nsec': 500_000_000}, 'liveliness': 'automatic',
+        'liveliness_lease_duration': {'sec': 0, 'nsec': 0},
+        'avoid_ros_namespace_conventions': False}
+    plain = {'history': 3, 'depth': 0, 'reliability': 'RELIABLE', 'deadline': INFINITE}
+    converted = bag.qos_profile_to_dict(plain)
+    assert converted['history'] == 'unknown'
+    assert converted['reliability'] == 'reliable'
+    assert converted['durability'] == 'volatile'
+    assert converted['deadline'] == INFINITE
+    text = bag.serialize_qos_profiles([plain])
+    assert text.startswith('- history: unknown\n  depth: 0\n  reliability: reliable\n')
+    assert yaml.safe_load(text) == [converted]
+    assert bag.serialize_qos_profiles([]) == '[]'
+    with pytest.raises(ValueError):
+        bag.qos_profile_to_dict({'reliability': 'sometimes'})
+
+
+def test_mcap_library_reads_the_bag(written):
+    directory, messages = written
+    files = sorted(directory.iterdir())
+    assert [f.name for f in files] == ['metadata.yaml', 'run_0.mcap']
+    with open(directory / 'run_0.mcap', 'rb') as stream:
+        reader = make_reader(stream)
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == set(TOPICS.values())
+        for name, schema in schemas.items():
+            assert schema.encoding == 'ros2msg'
+            assert schema.data.decode() == bag.message_definition(name)
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert set(channels) == set(TOPICS)
+        for topic, channel in channels.items():
+            assert channel.message_encoding == 'cdr'
+            assert summary.schemas[channel.schema_id].name == TOPICS[topic]
+            assert channel.metadata['topic_type_hash'] == bag.type_hash(TOPICS[topic])
+            profiles = yaml.safe_load(channel.metadata['offered_qos_profiles'])
+            assert profiles[0]['history'] == 'keep_last'
+            assert profiles[0]['depth'] == 10
+            assert profiles[0]['reliability'] == 'reliable'
+            assert summary.statistics.channel_message_counts[channel.id] == 50
+        assert summary.statistics.message_count == len(messages)
+        read = [
+            (channel.topic, schema.name, message.log_time, message.data)
+            for schema, channel, message in reader.iter_messages(log_time_order=True)]
+        assert read == messages
+        records = [m for m in reader.iter_metadata() if m.name == 'rosbag2']
+        assert len(records) == 2
+        final = yaml.safe_load(records[-1].metadata['serialized_metadata'])
+        assert final['version'] == 9
+        assert final['message_count'] == len(messages)
+
+
+def test_metadata_yaml_has_the_jazzy_layout(written):
+    directory, messages = written
+    document = yaml.safe_load((directory / 'metadata.yaml').read_text())
+    info = document['rosbag2_bagfile_information']
+    assert list(info) == [
+        'version', 'storage_identifier', 'duration', 'starting_time', 'message_count',
+        'topics_with_message_count', 'compression_format', 'compression_mode',
+        'relative_file_paths', 'files', 'custom_data', 'ros_distro']
+    assert info['version'] == 9
+    assert info['storage_identifier'] == 'mcap'
+    assert info['message_count'] == len(messages)
+    assert info['starting_time']['nanoseconds_since_epoch'] == messages[0][2]
+    assert info['duration']['nanoseconds'] == messages[-1][2] - messages[0][2]
+    assert info['relative_file_paths'] == ['run_0.mcap']
+    assert info['files'][0]['path'] == 'run_0.mcap'
+    assert info['files'][0]['message_count'] == len(messages)
+    assert info['compression_format'] == info['compression_mode'] == ''
+    topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
+    assert set(topics) == set(TOPICS)
+    for name, entry in topics.items():
+        assert entry['message_count'] == 50
+        metadata = entry['topic_metadata']
+        assert metadata['type'] == TOPICS[name]
+        assert metadata['serialization_format'] == 'cdr'
+        assert metadata['type_description_hash'] == bag.type_hash(TOPICS[name])
+        assert metadata['offered_qos_profiles'][0]['durability'] == 'volatile'
+    assert bag.read_metadata(directory) == info
+
+
+def test_rosbags_decodes_every_message_from_the_bags_own_schemas(written):
+    directory, messages = written
+    typestore = get_typestore(Stores.EMPTY)
+    with Reader(directory) as reader:
+        assert reader.message_count == len(messages)
+        for connection in reader.connections:
+            assert connection.msgdef.format.name == 'MSG'
+            typestore.register(get_types_from_msg(connection.msgdef.data, connection.msgtype))
+        decoded = [
+            (connection.topic, log_time, typestore.deserialize_cdr(data, connection.msgtype))
+            for connection, log_time, data in reader.messages()]
+    assert [(topic, log_time) for topic, log_time, _ in decoded] == [
+        (topic, log_time) for topic, _, log_time, _ in messages]
+    for topic, log_time, message in decoded:
+        index = (log_time - START_NS) // STEP_NS
+        if topic == '/odom':
+            assert message.child_frame_id == 'base_link'
+            assert message.pose.pose.position.x == 0.5 * index
+        elif topic == '/wheel_torques':
+            assert list(message.data) == [float(index), -float(index)]
+        elif topic == '/clock':
+            assert message.clock.sec == 1000 + index // 1000
+        else:
+            assert list(message.name) == ['right_wheel_joint', 'left_wheel_joint']
+            assert message.effort[1] == float(index)
+
+
+def test_read_messages_filters_topics_and_reads_bare_files(written):
+    directory, messages = written
+    assert list(bag.read_messages(directory)) == messages
+    odometry = [m for m in messages if m[0] == '/odom']
+    assert list(bag.read_messages(directory / 'run_0.mcap', topics=['/odom'])) == odometry
+
+
+def chunk_ends(path):
+    """
+    Return (end offset, message_end_time) of every chunk of a complete file.
+    """
+    with open(path, 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    return sorted(
+        (index.chunk_start_offset + index.chunk_length, index.message_end_time)
+        for index in summary.chunk_indexes)
+
+
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_truncated_file_yields_its_complete_chunks(tmp_path, compression):
+    directory = tmp_path / 'killed'
+    messages = write_bag(directory, count=400, chunk_size=8 * 1024, compression=compression)
+    source = directory / 'killed_0.mcap'
+    ends = chunk_ends(source)
+    assert len(ends) > 5
+    data = source.read_bytes()
+    # Cut in the middle of the fourth chunk, as a writer killed there would leave the file.
+    cut = (ends[2][0] + ends[3][0]) // 2
+    copy = tmp_path / 'copy'
+    copy.mkdir()
+    (copy / 'copy_0.mcap').write_bytes(data[:cut])
+    complete = [m for m in messages if m[2] <= ends[2][1]]
+    assert 0 < len(complete) < len(messages)
+    assert list(bag.read_messages(copy)) == complete
+    assert list(bag.read_messages(copy, topics=['/clock'])) == [
+        m for m in complete if m[0] == '/clock']
+    # Without metadata.yaml the metadata is rebuilt from what the file holds.
+    info = bag.read_metadata(copy)
+    assert info['message_count'] == len(complete)
+    assert {t['topic_metadata']['name']: t['message_count']
+            for t in info['topics_with_message_count']} == {
+        topic: sum(1 for m in complete if m[0] == topic) for topic in TOPICS}
+    assert info['starting_time']['nanoseconds_since_epoch'] == complete[0][2]
+    # A file cut inside its first chunk, or inside its header, holds no message.
+    (copy / 'copy_0.mcap').write_bytes(data[:ends[0][0] - 10])
+    assert list(bag.read_messages(copy)) == []
+    (copy / 'copy_0.mcap').write_bytes(data[:5])
+    assert list(bag.read_messages(copy)) == []
+
+
+def test_messages_come_back_in_log_time_order(tmp_path):
+    directory = tmp_path / 'shuffled'
+    data = serialize_message(Float64MultiArray(data=[1.0]))
+    # Log times go backwards within and across chunks.
+    times = [START_NS + ((7 * i) % 200) * STEP_NS for i in range(200)]
+    with bag.BagWriter(directory, chunk_size=512) as writer:
+        writer.add_topic('/wheel_torques', TORQUES)
+        for log_time in times:
+            writer.write('/wheel_torques', data, log_time)
+    assert [m[2] for m in bag.read_messages(directory)] == sorted(times)
+    # The same without the summary: drop the footer as a killed writer would.
+    source = directory / 'shuffled_0.mcap'
+    copy = tmp_path / 'copy.mcap'
+    copy.write_bytes(source.read_bytes()[:-40])
+    read = [m[2] for m in bag.read_messages(copy)]
+    assert read == sorted(read)
+    assert len(read) == len(times)
+
+
+def test_unclosed_writer_leaves_flushed_chunks_readable(tmp_path):
+    directory = tmp_path / 'open'
+    writer = bag.BagWriter(directory)
+    writer.add_topic('/clock', CLOCK)
+    data = serialize_message(Clock(clock=Time(sec=3)))
+    for index in range(10):
+        writer.write('/clock', data, START_NS + index)
+    assert list(bag.read_messages(directory)) == []
+    writer.flush()
+    assert len(list(bag.read_messages(directory))) == 10
+    writer.write('/clock', data, START_NS + 10)
+    writer.close()
+    writer.close()
+    assert len(list(bag.read_messages(directory))) == 11
+    assert bag.read_metadata(directory)['message_count'] == 11
+    with pytest.raises(ValueError):
+        writer.write('/clock', data, START_NS + 11)
+
+
+def test_existing_bags_are_not_overwritten(written, tmp_path):
+    directory, _ = written
+    with pytest.raises(FileExistsError, match='not empty'):
+        bag.BagWriter(directory)
+    empty = tmp_path / 'empty'
+    empty.mkdir()
+    with bag.BagWriter(empty) as writer:
+        writer.add_topic('/clock', CLOCK)
+    info = bag.read_metadata(empty)
+    assert info['message_count'] == 0
+    assert info['topics_with_message_count'][0]['message_count'] == 0
+    assert list(bag.read_messages(empty)) == []
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(ValueError):
+        bag.BagWriter(tmp_path / 'a', compression='lz4')
+    with bag.BagWriter(tmp_path / 'b') as writer:
+        writer.add_topic('/clock', CLOCK)
+        with pytest.raises(ValueError):
+            writer.add_topic('/clock', CLOCK)
+        with pytest.raises(KeyError):
+            writer.write('/nowhere', b'', 0)
+
+
+def test_zstd_chunks_are_compressed(tmp_path):
+    messages = write_bag(tmp_path / 'small', count=200, compression='zstd')
+    with open(tmp_path / 'small' / 'small_0.mcap', 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    assert {index.compression for index in summary.chunk_indexes} == {'zstd'}
+    assert list(bag.read_messages(tmp_path / 'small')) == messages
+    info = bag.read_metadata(tmp_path / 'small')
+    assert info['compression_format'] == info['compression_mode'] == ''
+
+
+def test_copy_of_a_bag_directory_is_still_a_bag(written, tmp_path):
+    directory, messages = written
+    # metadata.yaml names files relative to the bag, so a renamed copy still reads.
+    moved = tmp_path / 'moved'
+    shutil.copytree(directory, moved)
+    assert list(bag.read_messages(moved)) == messages

@@ -1,0 +1,245 @@
+"""
+Tests of the recorder node, in process and as the command-line program.
+"""
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+from geometry_msgs.msg import PoseStamped
+from mcap.reader import make_reader
+from nav_msgs.msg import Odometry, Path as PathMessage
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import (
+    DurabilityPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+from tiny_decoupling import bag
+from tiny_decoupling.recorder import Recorder
+import yaml
+
+ODOMETRY = 'nav_msgs/msg/Odometry'
+TORQUES = 'std_msgs/msg/Float64MultiArray'
+TIMEOUT = 20.0
+REPOSITORY = Path(__file__).resolve().parents[1]
+EXECUTORS = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
+
+
+@pytest.fixture
+def context():
+    """A fresh, initialised rclpy context, shut down after the test."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        ctx.try_shutdown()
+
+
+def spin_until(executor, condition, timeout=TIMEOUT):
+    """
+    Spin until ``condition()`` holds; fail after ``timeout`` seconds of wall time.
+    """
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, 'timed out waiting for a condition'
+        executor.spin_once(timeout_sec=0.05)
+
+
+def odometry(index):
+    message = Odometry()
+    message.header.frame_id = 'odom'
+    message.child_frame_id = 'base_link'
+    message.pose.pose.position.x = float(index)
+    return message
+
+
+def channel_metadata(directory):
+    with open(next(Path(directory).glob('*.mcap')), 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    return {c.topic: c.metadata for c in summary.channels.values()}
+
+
+@pytest.mark.parametrize('executor_name', sorted(EXECUTORS))
+def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
+    count = 300
+    publisher_node = rclpy.create_node('publisher', context=context)
+    reliable = QoSProfile(depth=count)
+    publishers = {
+        '/odom': publisher_node.create_publisher(Odometry, 'odom', reliable),
+        '/wheel_torques': publisher_node.create_publisher(
+            Float64MultiArray, 'wheel_torques', reliable),
+    }
+    # A raw subscription of the test's own sees the bytes as they arrive: CDR padding is not
+    # zeroed, so bytes from serialize_message here may differ from those on the wire.
+    arrived = {'/odom': [], '/wheel_torques': []}
+    for topic, message_type in (('/odom', Odometry), ('/wheel_torques', Float64MultiArray)):
+        publisher_node.create_subscription(
+            message_type, topic, lambda data, topic=topic: arrived[topic].append(data),
+            reliable, raw=True)
+    recorder = Recorder(
+        tmp_path / 'bag', {'odom': ODOMETRY, 'wheel_torques': TORQUES}, context=context)
+    executor = EXECUTORS[executor_name](context=context)
+    executor.add_node(publisher_node)
+    executor.add_node(recorder)
+    try:
+        spin_until(executor, lambda: min(recorder.matched_publishers().values()) >= 1)
+        spin_until(executor, lambda: all(p.get_subscription_count() == 2
+                                         for p in publishers.values()))
+        assert set(recorder.matched_publishers()) == set(publishers)
+        sent = {'/odom': [], '/wheel_torques': []}
+        for index in range(count):
+            messages = {
+                '/odom': odometry(index),
+                '/wheel_torques': Float64MultiArray(data=[float(index), -float(index)]),
+            }
+            for topic, message in messages.items():
+                publishers[topic].publish(message)
+                sent[topic].append(message)
+        spin_until(executor, lambda: min(recorder.message_counts.values()) >= count)
+        spin_until(executor, lambda: min(len(a) for a in arrived.values()) >= count)
+        assert recorder.message_counts == {'/odom': count, '/wheel_torques': count}
+        recorder.close()
+        recorder.close()
+    finally:
+        executor.shutdown()
+        recorder.destroy_node()
+        publisher_node.destroy_node()
+    read = list(bag.read_messages(tmp_path / 'bag'))
+    for topic, message_type in (('/odom', Odometry), ('/wheel_torques', Float64MultiArray)):
+        recorded = [m[3] for m in read if m[0] == topic]
+        assert recorded == arrived[topic]
+        assert [deserialize_message(d, message_type) for d in recorded] == sent[topic]
+    assert {m[1] for m in read} == {ODOMETRY, TORQUES}
+    log_times = [m[2] for m in read]
+    assert log_times == sorted(log_times)
+    info = bag.read_metadata(tmp_path / 'bag')
+    assert info['message_count'] == 2 * count
+    metadata = channel_metadata(tmp_path / 'bag')
+    assert metadata['/odom']['topic_type_hash'] == bag.type_hash(ODOMETRY)
+    offered = yaml.safe_load(metadata['/odom']['offered_qos_profiles'])
+    assert len(offered) == 1
+    assert offered[0]['reliability'] == 'reliable'
+    assert offered[0]['durability'] == 'volatile'
+
+
+def test_records_everything_with_qos_adapted_to_the_offers(context, tmp_path):
+    node = rclpy.create_node('talker', namespace='cart1', context=context)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    path_publisher = node.create_publisher(PathMessage, 'reference_path', latched)
+    clock_publisher = node.create_publisher(
+        Clock, '/clock', QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    path = PathMessage()
+    path.header.frame_id = 'odom'
+    path.poses = [PoseStamped() for _ in range(3)]
+    # Published before the recorder exists: only a transient-local subscription gets it.
+    path_publisher.publish(path)
+    recorder = Recorder(tmp_path / 'all', context=context)
+    executor = EventsExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(recorder)
+    try:
+        spin_until(executor, lambda: recorder.message_counts.get('/cart1/reference_path'))
+        spin_until(executor, lambda: recorder.matched_publishers().get('/clock'))
+        subscriptions = {s.topic_name: s for s in recorder.subscriptions}
+        assert subscriptions['/cart1/reference_path'].qos_profile.durability == (
+            DurabilityPolicy.TRANSIENT_LOCAL)
+        assert subscriptions['/clock'].qos_profile.reliability == (
+            ReliabilityPolicy.BEST_EFFORT)
+        assert subscriptions['/clock'].qos_profile.depth >= 1000
+        assert '/rosout' not in recorder.matched_publishers()
+        assert '/parameter_events' not in recorder.matched_publishers()
+        recorder.close()
+    finally:
+        executor.shutdown()
+        recorder.destroy_node()
+        node.destroy_node()
+    read = list(bag.read_messages(tmp_path / 'all', topics=['/cart1/reference_path']))
+    assert [m[3] for m in read] == [serialize_message(path)]
+    topics = {t['topic_metadata']['name']
+              for t in bag.read_metadata(tmp_path / 'all')['topics_with_message_count']}
+    assert topics == {'/cart1/reference_path', '/clock'}
+
+
+def test_names_resolve_against_the_namespace(context, tmp_path):
+    recorder = Recorder(
+        tmp_path / 'names', {'odom': ODOMETRY, '/clock': None}, namespace='/cart2',
+        context=context)
+    try:
+        assert recorder.matched_publishers() == {'/cart2/odom': 0, '/clock': 0}
+        assert recorder.message_counts == {'/cart2/odom': 0, '/clock': 0}
+    finally:
+        recorder.destroy_node()
+    assert bag.read_metadata(tmp_path / 'names')['message_count'] == 0
+
+
+def test_existing_bag_is_refused(context, tmp_path):
+    (tmp_path / 'full').mkdir()
+    (tmp_path / 'full' / 'metadata.yaml').write_text('')
+    with pytest.raises(FileExistsError):
+        Recorder(tmp_path / 'full', {'odom': ODOMETRY}, context=context)
+
+
+def recorded_count(directory):
+    """
+    Count the messages readable so far in a bag that may still be being written.
+    """
+    if not any(directory.glob('*.mcap')):
+        return 0
+    return sum(1 for _ in bag.read_messages(directory))
+
+
+def recorder_environment():
+    environment = dict(os.environ)
+    environment['PYTHONPATH'] = os.pathsep.join(
+        [str(REPOSITORY)] + [p for p in environment.get('PYTHONPATH', '').split(os.pathsep) if p])
+    return environment
+
+
+@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
+def test_command_line_recorder_closes_the_bag_on_a_signal(context, tmp_path, stop_signal):
+    out = tmp_path / 'cli'
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', '/odom', '--out',
+         str(out)],
+        cwd=REPOSITORY, env=recorder_environment(), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    node = rclpy.create_node('odometry_source', context=context)
+    publisher = node.create_publisher(Odometry, '/odom', QoSProfile(depth=100))
+    sent = []
+
+    def publish():
+        if publisher.get_subscription_count() > 0:
+            message = odometry(len(sent))
+            publisher.publish(message)
+            sent.append(message)
+
+    node.create_timer(0.01, publish)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        # The recorder hands its chunk to the OS every second: read the bag while it is open.
+        spin_until(executor, lambda: recorded_count(out) >= 5)
+        process.send_signal(stop_signal)
+        output, _ = process.communicate(timeout=TIMEOUT)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        executor.shutdown()
+        node.destroy_node()
+    assert process.returncode == 0, output
+    assert 'Traceback' not in output
+    assert (out / 'metadata.yaml').is_file()
+    info = bag.read_metadata(out)
+    recorded = [deserialize_message(m[3], Odometry) for m in bag.read_messages(out)]
+    assert info['message_count'] == len(recorded) >= 5
+    assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
+    assert recorded == sent[:len(recorded)]

@@ -1,0 +1,89 @@
+"""`sim` end to end: three node processes in lockstep, recorded, summarised and plotted."""
+
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+from mcap.reader import make_reader
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+STEP_TOPICS = {
+    '/clock': 'rosgraph_msgs/msg/Clock',
+    '/odom': 'nav_msgs/msg/Odometry',
+    '/joint_states': 'sensor_msgs/msg/JointState',
+    '/reference': 'nav_msgs/msg/Odometry',
+    '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+}
+
+
+def run_sim(out, *arguments, duration='1.5'):
+    return subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+         str(REPO / 'config' / 'paper.yaml'), '--duration', duration, '--out', str(out),
+         *arguments], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope='module')
+def paper_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp('paper')
+    result = run_sim(out)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_bag_holds_every_step_of_every_topic(paper_run):
+    bag = paper_run / 'bag'
+    assert (bag / 'metadata.yaml').is_file()
+    counts, stamps, schemas = {}, {}, {}
+    with open(bag / 'bag_0.mcap', 'rb') as stream:
+        reader = make_reader(stream)
+        assert reader.get_header().profile == 'ros2'
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = (schema.name, schema.encoding)
+            assert channel.message_encoding == 'cdr'
+            stamps.setdefault(channel.topic, []).append(message.log_time)
+    for topic, type_name in STEP_TOPICS.items():
+        assert counts[topic] == 1500, topic
+        assert schemas[topic] == (type_name, 'ros2msg')
+    assert counts['/reference_path'] == 1
+
+
+def test_summary_reports_tracking_and_timing(paper_run):
+    summary = json.loads((paper_run / 'summary.json').read_text())
+    assert summary['steps'] == 1500 and not summary['diverged']
+    assert summary['time_to_1cm_s'] < 2.0 * 0.75  # after 1.5 s the error is below 1 cm
+    assert summary['final_position_error_m'] < 0.01
+    assert summary['real_time_factor'] > 0 and summary['wall_time_s'] > 0
+    for key in ('rms_position_error_m', 'max_abs_torque_nm'):
+        assert summary[key] > 0
+
+
+def test_figures_are_written(paper_run):
+    for name in ('fig3_reference_path', 'fig4_tracking_path', 'fig5_velocity',
+                 'position_error', 'wheel_torques'):
+        path = paper_run / f'{name}.png'
+        assert path.is_file() and path.stat().st_size > 10_000, name
+
+
+def test_plot_remakes_the_figures_from_the_bag(paper_run, tmp_path):
+    result = subprocess.run([sys.executable, '-m', 'tiny_decoupling.plot',
+                             str(paper_run / 'bag'), '--out', str(tmp_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert len(list(tmp_path.glob('*.png'))) == 5
+
+
+def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path):
+    params = tmp_path / 'bad.yaml'
+    params.write_text((REPO / 'config' / 'paper.yaml').read_text().replace(
+        'inertia: 5.0', 'inertia: 10.0', 1))  # the plant's: singular
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(params),
+         '--duration', '1', '--out', str(tmp_path / 'out')],
+        capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith('sim: run failed: plant exited with code 2') and 'singular' in last

@@ -1,0 +1,942 @@
+"""
+rosbag2-compatible MCAP bags, written and read without rosbag2.
+
+A bag is a directory holding ``metadata.yaml`` and ``<name>_0.mcap`` (``<name>`` is the
+directory's own name), laid out as rosbag2 on Jazzy writes them:
+
+- MCAP profile ``ros2``; one schema per message type with encoding ``ros2msg``, the ``.msg``
+  text followed by the text of every nested type, each once, under a line of 80 ``=`` and a
+  ``MSG: pkg/Type`` line (rosbag2_cpp ``LocalMessageDefinitionSource``); message encoding
+  ``cdr``, the serialized bytes exactly as received.
+- Channel metadata ``offered_qos_profiles`` (the publishers' QoS profiles as a YAML sequence
+  in a string) and ``topic_type_hash`` (``RIHS01_...``).
+- A Metadata record named ``rosbag2`` whose ``serialized_metadata`` holds the bag metadata as
+  YAML, written when a file is opened and again when it is closed, so a lone ``.mcap`` file
+  describes itself.
+- ``metadata.yaml`` in the version 9 layout: QoS profiles as a YAML sequence with policy
+  names (``keep_last``, ``reliable``, ...), ``type_description_hash`` per topic, ``files``,
+  ``custom_data`` and ``ros_distro``.
+
+This module imports no ROS package, so plotting and analysis tools can use it on a machine
+without ROS. The message definitions and type hashes come from the ``.msg`` and ``.json``
+files the message packages install under ``<prefix>/share/<package>/msg/``.
+"""
+
+import functools
+import heapq
+import itertools
+import os
+from pathlib import Path
+import re
+import struct
+import sys
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple
+
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk, StreamReader
+from mcap.writer import CompressionType, MCAP0_MAGIC as MCAP_MAGIC, Writer
+import yaml
+
+__all__ = [
+    'BagWriter',
+    'message_definition',
+    'read_messages',
+    'read_metadata',
+    'type_hash',
+]
+
+# Version of the metadata.yaml layout written (rosbag2 Jazzy writes 9).
+METADATA_VERSION = 9
+METADATA_FILE = 'metadata.yaml'
+STORAGE_IDENTIFIER = 'mcap'
+SERIALIZATION_FORMAT = 'cdr'
+PROFILE = 'ros2'
+# Name and key of the MCAP Metadata record in which rosbag2 keeps the bag metadata.
+METADATA_RECORD_NAME = 'rosbag2'
+SERIALIZED_METADATA_KEY = 'serialized_metadata'
+DEFAULT_CHUNK_SIZE = 256 * 1024
+DEFAULT_ROS_DISTRO = 'jazzy'
+
+_DELIMITER = '=' * 80 + '\n'
+# Field types in .msg text ('foo_msgs/Bar' in 'foo_msgs/Bar[] bar'), as rosbag2 parses them.
+_MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
+# Included types in .idl text ('foo_msgs/msg/Bar' in '#include "foo_msgs/msg/Bar.idl"').
+_IDL_INCLUDE = re.compile(r'(?:^|\n)#include\s+(?:"|<)([a-zA-Z0-9_/]+)\.idl(?:"|>)')
+_ROS_NAME = '[a-zA-Z][a-zA-Z0-9_]*'
+_TYPE_NAME = re.compile(f'^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$')
+# rosbag2's list, plus wstring: rosbag2 would look for a message named 'wstring' and fail.
+_PRIMITIVE_TYPES = frozenset({
+    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
+    'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'})
+_MAX_DEFINITION_DEPTH = 50
+
+# QoS policy values (rmw enums) and the names rosbag2 writes for them since version 9.
+_HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all', 3: 'unknown'}
+_RELIABILITY = {
+    0: 'system_default', 1: 'reliable', 2: 'best_effort', 3: 'unknown', 4: 'best_available'}
+_DURABILITY = {
+    0: 'system_default', 1: 'transient_local', 2: 'volatile', 3: 'unknown', 4: 'best_available'}
+_LIVELINESS = {
+    0: 'system_default', 1: 'automatic', 3: 'manual_by_topic', 4: 'unknown',
+    5: 'best_available'}
+_POLICIES = {
+    'history': _HISTORY,
+    'reliability': _RELIABILITY,
+    'durability': _DURABILITY,
+    'liveliness': _LIVELINESS,
+}
+_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
+# rmw_qos_profile_default, used for keys a plain dict leaves out.
+_DEFAULT_QOS = {
+    'history': 'keep_last',
+    'depth': 10,
+    'reliability': 'reliable',
+    'durability': 'volatile',
+    'deadline': {'sec': 0, 'nsec': 0},
+    'lifespan': {'sec': 0, 'nsec': 0},
+    'liveliness': 'system_default',
+    'liveliness_lease_duration': {'sec': 0, 'nsec': 0},
+    'avoid_ros_namespace_conventions': False,
+}
+_NANOSECONDS_PER_SECOND = 1_000_000_000
+# rosbag2 reads these after a record was cut short.
+_TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, IndexError, OSError)
+
+
+# ----------------------------------------------------------------------------------------------
+# Message definitions and type hashes
+
+def _prefixes() -> List[Path]:
+    """
+    List the install prefixes to search, AMENT_PREFIX_PATH first, then sys.prefix.
+    """
+    entries = [e for e in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if e]
+    entries.append(sys.prefix)
+    prefixes = []
+    for entry in entries:
+        path = Path(entry)
+        if path not in prefixes:
+            prefixes.append(path)
+    return prefixes
+
+
+def _interface_file(package: str, namespace: str, name: str, extension: str) -> Optional[Path]:
+    """
+    Find ``<prefix>/share/<package>/<namespace>/<name><extension>`` in the first prefix that has it.
+    """
+    for prefix in _prefixes():
+        path = prefix / 'share' / package / namespace / f'{name}{extension}'
+        if path.is_file():
+            return path
+    return None
+
+
+def _split_type_name(type_name: str) -> Tuple[str, str, str]:
+    """
+    Split 'pkg/msg/Type' or 'pkg/Type' into (package, namespace, name).
+    """
+    match = _TYPE_NAME.match(type_name)
+    if match is None:
+        raise ValueError(f'not a ROS interface type name: {type_name!r}')
+    package, namespace, name = match.groups()
+    return package, namespace or 'msg', name
+
+
+@functools.lru_cache(maxsize=None)
+def _interface_text(type_name: str, extension: str) -> Tuple[str, str]:
+    """
+    Return (text, package) of the installed interface file of ``type_name``.
+    """
+    package, namespace, name = _split_type_name(type_name)
+    path = _interface_file(package, namespace, name, extension)
+    if path is None:
+        raise LookupError(
+            f'no {extension} file for {type_name} in any of '
+            f'{", ".join(str(p / "share") for p in _prefixes())}')
+    return path.read_text(encoding='utf-8'), package
+
+
+def _dependencies(text: str, package: str, extension: str) -> List[str]:
+    """
+    List the types a definition refers to, sorted as rosbag2's std::set sorts them.
+    """
+    if extension == '.idl':
+        return sorted(set(_IDL_INCLUDE.findall(text)))
+    found = set()
+    for field_type in _MSG_FIELD_TYPE.findall(text):
+        if field_type in _PRIMITIVE_TYPES:
+            continue
+        found.add(field_type if '/' in field_type else f'{package}/{field_type}')
+    return sorted(found)
+
+
+def _full_text(type_name: str, extension: str) -> str:
+    """
+    Concatenate a definition with the definitions it depends on, depth first, each once.
+    """
+    label = 'IDL: ' if extension == '.idl' else 'MSG: '
+    seen = set()
+
+    def append(name: str, depth: int) -> str:
+        if depth <= 0:
+            raise RecursionError(f'definition of {type_name} nests too deep')
+        text, package = _interface_text(name, extension)
+        parts = [text]
+        for dependency in _dependencies(text, package, extension):
+            if dependency in seen:
+                continue
+            seen.add(dependency)
+            parts.append(f'\n{_DELIMITER}{label}{dependency}\n')
+            parts.append(append(dependency, depth - 1))
+        return ''.join(parts)
+
+    result = append(type_name, _MAX_DEFINITION_DEPTH)
+    if extension == '.idl':
+        result = f'{_DELIMITER}{label}{type_name}\n{result}'
+    return result
+
+
+@functools.lru_cache(maxsize=None)
+def schema_for(type_name: str) -> Tuple[str, str]:
+    """
+    Return (schema encoding, schema text) for a type, as rosbag2 stores it.
+
+    The ``.msg`` definition (encoding ``ros2msg``) when installed, else the ``.idl`` one
+    (``ros2idl``), else ``('unknown', '')`` like rosbag2 when it finds neither.
+    """
+    try:
+        return 'ros2msg', _full_text(type_name, '.msg')
+    except LookupError:
+        pass
+    try:
+        return 'ros2idl', _full_text(type_name, '.idl')
+    except LookupError:
+        return 'unknown', ''
+
+
+def message_definition(type_name: str) -> str:
+    """
+    Return the ``ros2msg`` schema text of a message type with all its nested types.
+
+    Parameters
+    ----------
+    type_name : str
+        For example ``'nav_msgs/msg/Odometry'``.
+
+    Raises
+    ------
+    LookupError
+        If the ``.msg`` file of the type or of one of its dependencies is not installed.
+
+    """
+    return _full_text(type_name, '.msg')
+
+
+@functools.lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """
+    Return the RIHS01 type description hash of an interface type from its installed JSON.
+
+    Raises
+    ------
+    LookupError
+        If the type description JSON is not installed or does not list the type.
+
+    """
+    import json
+
+    package, namespace, name = _split_type_name(type_name)
+    path = _interface_file(package, namespace, name, '.json')
+    if path is None:
+        raise LookupError(f'no type description JSON for {type_name}')
+    full_name = f'{package}/{namespace}/{name}'
+    for entry in json.loads(path.read_text(encoding='utf-8')).get('type_hashes', []):
+        if entry.get('type_name') == full_name:
+            return entry['hash_string']
+    raise LookupError(f'{path} holds no hash for {full_name}')
+
+
+# ----------------------------------------------------------------------------------------------
+# QoS profiles
+
+def _policy_name(key: str, value: Any) -> str:
+    """
+    Turn a policy value (rmw integer, enum or name) into the name rosbag2 writes.
+    """
+    names = _POLICIES[key]
+    if isinstance(value, str):
+        name = value.strip().lower()
+        if name not in names.values():
+            raise ValueError(f'unknown {key} policy {value!r}')
+        return name
+    number = int(getattr(value, 'value', value))
+    if number not in names:
+        raise ValueError(f'unknown {key} policy {value!r}')
+    return names[number]
+
+
+def _duration(key: str, value: Any) -> Dict[str, int]:
+    """
+    Turn a duration (dict, nanoseconds or rclpy Duration) into rosbag2's {sec, nsec}.
+    """
+    if isinstance(value, Mapping):
+        return {'sec': int(value['sec']), 'nsec': int(value['nsec'])}
+    nanoseconds = int(getattr(value, 'nanoseconds', value))
+    if nanoseconds < 0:
+        raise ValueError(f'negative {key} duration {value!r}')
+    return {
+        'sec': nanoseconds // _NANOSECONDS_PER_SECOND,
+        'nsec': nanoseconds % _NANOSECONDS_PER_SECOND,
+    }
+
+
+def qos_profile_to_dict(profile: Any) -> Dict[str, Any]:
+    """
+    Serialise one QoS profile the way rosbag2 (metadata version 9) does.
+
+    ``profile`` is a plain dict (missing keys default to ``rmw_qos_profile_default``) or an
+    object with the attributes of ``rclpy.qos.QoSProfile``.
+    """
+    result = {}
+    for key, default in _DEFAULT_QOS.items():
+        if isinstance(profile, Mapping):
+            value = profile.get(key, default)
+        else:
+            value = getattr(profile, key, default)
+        if value is None:
+            value = default
+        if key in _POLICIES:
+            result[key] = _policy_name(key, value)
+        elif key in _DURATIONS:
+            result[key] = _duration(key, value)
+        elif key == 'depth':
+            result[key] = int(value)
+        else:
+            result[key] = bool(value)
+    return result
+
+
+def serialize_qos_profiles(profiles: Iterable[Any]) -> str:
+    """
+    Serialise QoS profiles to the YAML string rosbag2 puts into channel metadata.
+    """
+    dumped = [qos_profile_to_dict(p) for p in profiles]
+    if not dumped:
+        return '[]'
+    return yaml.safe_dump(dumped, default_flow_style=False, sort_keys=False).rstrip('\n')
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+
+class _Topic:
+    """A topic registered in a bag, with its rosbag2 topic metadata."""
+
+    def __init__(self, name: str, type_name: str, profiles: List[Dict[str, Any]], hash_: str):
+        self.name = name
+        self.type_name = type_name
+        self.offered_qos_profiles = profiles
+        self.type_description_hash = hash_
+        self.message_count = 0
+
+    def metadata(self, message_count: int) -> Dict[str, Any]:
+        return {
+            'topic_metadata': {
+                'name': self.name,
+                'type': self.type_name,
+                'serialization_format': SERIALIZATION_FORMAT,
+                'offered_qos_profiles': self.offered_qos_profiles,
+                'type_description_hash': self.type_description_hash,
+            },
+            'message_count': message_count,
+        }
+
+
+class _FlushingStream:
+    """
+    A write-only file that hands every write to the OS at once.
+
+    The MCAP writer writes whole records (a chunk with its message indexes at a time), so a
+    writer killed at any moment leaves every finished chunk on disk.
+    """
+
+    def __init__(self, path: Path):
+        self._file = open(path, 'xb')
+
+    def write(self, data) -> int:
+        written = self._file.write(data)
+        self._file.flush()
+        return written
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _BagFile:
+    """One ``.mcap`` file of a bag and what rosbag2 records about it."""
+
+    def __init__(self, path: Path, compression: Optional[str], chunk_size: int):
+        self.path = path
+        self.stream = _FlushingStream(path)
+        self.writer = Writer(
+            self.stream,
+            chunk_size=chunk_size,
+            compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE)
+        self.writer.start(profile=PROFILE, library=_library())
+        self.schema_ids: Dict[str, int] = {}
+        self.channel_ids: Dict[str, int] = {}
+        self.message_counts: Dict[str, int] = {}
+        self.message_count = 0
+        self.first_time: Optional[int] = None
+        self.last_time: Optional[int] = None
+
+    def add_topic(self, topic: _Topic) -> None:
+        schema_id = self.schema_ids.get(topic.type_name)
+        if schema_id is None:
+            encoding, text = schema_for(topic.type_name)
+            schema_id = self.writer.register_schema(
+                name=topic.type_name, encoding=encoding, data=text.encode('utf-8'))
+            self.schema_ids[topic.type_name] = schema_id
+        self.channel_ids[topic.name] = self.writer.register_channel(
+            topic=topic.name,
+            message_encoding=SERIALIZATION_FORMAT,
+            schema_id=schema_id,
+            metadata={
+                'offered_qos_profiles': serialize_qos_profiles(topic.offered_qos_profiles),
+                'topic_type_hash': topic.type_description_hash,
+            })
+        self.message_counts[topic.name] = 0
+
+    def write(self, topic: str, data: bytes, log_time: int, publish_time: int,
+              sequence: int) -> None:
+        self.writer.add_message(
+            channel_id=self.channel_ids[topic], log_time=log_time, data=data,
+            publish_time=publish_time, sequence=sequence)
+        self.message_counts[topic] += 1
+        self.message_count += 1
+        if self.first_time is None or log_time < self.first_time:
+            self.first_time = log_time
+        if self.last_time is None or log_time > self.last_time:
+            self.last_time = log_time
+
+    def information(self, directory: Path) -> Dict[str, Any]:
+        start = self.first_time if self.first_time is not None else 0
+        end = self.last_time if self.last_time is not None else start
+        return {
+            'path': self.path.relative_to(directory).as_posix(),
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'duration': {'nanoseconds': end - start},
+            'message_count': self.message_count,
+        }
+
+    def add_metadata_record(self, metadata: Dict[str, Any]) -> None:
+        self.writer.add_metadata(METADATA_RECORD_NAME, {
+            SERIALIZED_METADATA_KEY: _dump_yaml(metadata),
+        })
+
+    def close(self) -> None:
+        self.writer.finish()
+        self.stream.close()
+
+
+def _library() -> str:
+    """
+    Name the software writing the file, for the MCAP header.
+    """
+    from mcap import __version__ as mcap_version
+
+    return f'tiny_decoupling bag.py; mcap-python {mcap_version}'
+
+
+def _dump_yaml(data: Any) -> str:
+    return yaml.safe_dump(data, default_flow_style=False, sort_keys=False, allow_unicode=True)
+
+
+class BagWriter:
+    """
+    Write a rosbag2 (Jazzy layout) MCAP bag directory.
+
+    Use as a context manager or call :meth:`close`; only a closed bag has ``metadata.yaml``
+    and the MCAP summary, but every finished chunk of an unclosed one can still be read back
+    with :func:`read_messages`.
+
+    Parameters
+    ----------
+    directory : str or Path
+        The bag directory. It is created; an existing non-empty one is refused.
+    compression : {None, 'zstd'}
+        MCAP chunk compression (what rosbag2's ``zstd_fast``/``zstd_small`` storage presets
+        do; ``compression_mode`` in ``metadata.yaml`` stays empty, as rosbag2 writes it then).
+    chunk_size : int
+        Bytes of messages per MCAP chunk. Small chunks bound what a killed writer loses.
+    custom_data : dict of str to str, optional
+        Free-form ``custom_data`` for ``metadata.yaml``.
+
+    """
+
+    def __init__(
+        self,
+        directory,
+        *,
+        compression: Optional[str] = None,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        custom_data: Optional[Mapping[str, str]] = None,
+    ):
+        if compression not in (None, 'zstd'):
+            raise ValueError(f"compression must be None or 'zstd', not {compression!r}")
+        if int(chunk_size) <= 0:
+            raise ValueError(f'chunk_size must be positive, not {chunk_size!r}')
+        self.directory = Path(directory)
+        if self.directory.exists():
+            if not self.directory.is_dir():
+                raise FileExistsError(f'cannot write a bag to {self.directory}: it is a file')
+            if any(self.directory.iterdir()):
+                raise FileExistsError(
+                    f'refusing to overwrite {self.directory}: the directory is not empty')
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.compression = compression
+        self.chunk_size = int(chunk_size)
+        self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
+        self.ros_distro = os.environ.get('ROS_DISTRO') or DEFAULT_ROS_DISTRO
+        self._topics: Dict[str, _Topic] = {}
+        self._files: List[_BagFile] = []
+        self._closed = False
+        self._open_file()
+
+    # Splitting (issue 4) will close the current file and call _open_file again: the topics
+    # live in the bag, each file registers all of them and counts its own messages.
+    def _open_file(self) -> None:
+        index = len(self._files)
+        path = self.directory / f'{self.directory.name}_{index}.mcap'
+        bag_file = _BagFile(path, self.compression, self.chunk_size)
+        self._files.append(bag_file)
+        for topic in self._topics.values():
+            bag_file.add_topic(topic)
+        bag_file.add_metadata_record(self._metadata())
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def topics(self) -> Dict[str, str]:
+        """Map each registered topic to its type."""
+        return {name: topic.type_name for name, topic in self._topics.items()}
+
+    @property
+    def message_counts(self) -> Dict[str, int]:
+        """Count the messages written on each topic."""
+        return {name: topic.message_count for name, topic in self._topics.items()}
+
+    @property
+    def paths(self) -> List[Path]:
+        """List the bag's ``.mcap`` files."""
+        return [f.path for f in self._files]
+
+    def add_topic(
+        self,
+        name: str,
+        type_name: str,
+        offered_qos_profiles: Sequence[Any] = (),
+        *,
+        type_description_hash: Optional[str] = None,
+    ) -> None:
+        """
+        Register a topic (a schema for its type, once, and a channel).
+
+        ``offered_qos_profiles`` are the publishers' profiles, plain dicts or
+        ``rclpy.qos.QoSProfile``-like objects. ``type_description_hash`` defaults to the
+        installed RIHS01 hash of the type (empty if none is installed).
+        """
+        self._check_open()
+        if name in self._topics:
+            raise ValueError(f'topic {name} is already in the bag')
+        _split_type_name(type_name)
+        if type_description_hash is None:
+            try:
+                type_description_hash = type_hash(type_name)
+            except LookupError:
+                type_description_hash = ''
+        topic = _Topic(
+            name, type_name, [qos_profile_to_dict(p) for p in offered_qos_profiles],
+            str(type_description_hash))
+        self._topics[name] = topic
+        self._files[-1].add_topic(topic)
+
+    def write(
+        self,
+        topic: str,
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: Optional[int] = None,
+        *,
+        sequence: int = 0,
+    ) -> None:
+        """
+        Write one serialized (CDR) message.
+
+        ``log_time_ns`` is the receive time (rosbag2's ``recv_timestamp``), ``publish_time_ns``
+        the send time, defaulting to the log time.
+        """
+        self._check_open()
+        entry = self._topics.get(topic)
+        if entry is None:
+            raise KeyError(f'topic {topic} was not added to the bag')
+        log_time = int(log_time_ns)
+        publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
+        self._files[-1].write(topic, bytes(data), log_time, publish_time, int(sequence))
+        entry.message_count += 1
+
+    def flush(self) -> None:
+        """
+        End the chunk in progress and hand it to the OS, so a killed writer keeps it.
+        """
+        self._check_open()
+        self._files[-1].writer.flush()
+
+    def close(self) -> None:
+        """
+        Finish the MCAP file and write ``metadata.yaml``. Does nothing on a closed bag.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        current = self._files[-1]
+        try:
+            current.add_metadata_record(self._metadata())
+        finally:
+            current.close()
+        text = _dump_yaml({'rosbag2_bagfile_information': self._metadata()})
+        partial = self.directory / f'.{METADATA_FILE}.partial'
+        partial.write_text(text, encoding='utf-8')
+        partial.replace(self.directory / METADATA_FILE)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f'the bag {self.directory} is closed')
+
+    def _metadata(self) -> Dict[str, Any]:
+        """
+        Build the rosbag2 bag metadata (the body of ``metadata.yaml``).
+        """
+        starts = [f.first_time for f in self._files if f.first_time is not None]
+        ends = [f.last_time for f in self._files if f.last_time is not None]
+        start = min(starts) if starts else 0
+        end = max(ends) if ends else start
+        return {
+            'version': METADATA_VERSION,
+            'storage_identifier': STORAGE_IDENTIFIER,
+            'duration': {'nanoseconds': end - start},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': sum(f.message_count for f in self._files),
+            'topics_with_message_count': [
+                t.metadata(t.message_count) for t in self._topics.values()],
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [f.path.name for f in self._files],
+            'files': [f.information(self.directory) for f in self._files],
+            'custom_data': dict(self.custom_data) or None,
+            'ros_distro': self.ros_distro,
+        }
+
+    def __enter__(self) -> 'BagWriter':
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+def _mcap_files(bag) -> List[Path]:
+    """
+    List the ``.mcap`` files of a bag directory (or a bare ``.mcap`` path) in order.
+    """
+    path = Path(bag)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise FileNotFoundError(f'no bag at {path}')
+    metadata_path = path / METADATA_FILE
+    if metadata_path.is_file():
+        info = _load_metadata_yaml(metadata_path)
+        files = [path / name for name in info.get('relative_file_paths') or []]
+        present = [f for f in files if f.is_file()]
+        if present:
+            return present
+
+    def split_index(candidate: Path) -> Tuple[int, str]:
+        match = re.search(r'_(\d+)$', candidate.stem)
+        return (int(match.group(1)) if match else -1, candidate.name)
+
+    found = sorted(path.glob('*.mcap'), key=split_index)
+    if not found:
+        raise FileNotFoundError(f'no .mcap file in {path}')
+    return found
+
+
+def _load_metadata_yaml(path: Path) -> Dict[str, Any]:
+    with open(path, encoding='utf-8') as stream:
+        document = yaml.safe_load(stream) or {}
+    if 'rosbag2_bagfile_information' not in document:
+        raise ValueError(f'{path} is not a rosbag2 metadata file')
+    return document['rosbag2_bagfile_information']
+
+
+def _summary(stream) -> Tuple[Optional[SeekingReader], Optional[Any]]:
+    """
+    Return (reader, summary) of a complete MCAP file, or (None, None) for one cut short.
+    """
+    try:
+        stream.seek(-len(MCAP_MAGIC), os.SEEK_END)
+        if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            return None, None
+        stream.seek(0)
+        reader = SeekingReader(stream)
+        return reader, reader.get_summary()
+    except _TRUNCATION_ERRORS:
+        return None, None
+
+
+def _iter_indexed(reader, summary, topics) -> Iterator[Tuple[str, str, int, bytes]]:
+    for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+        type_name = schema.name if schema is not None else ''
+        yield channel.topic, type_name, message.log_time, bytes(message.data)
+
+
+def _records(stream) -> Iterator[Any]:
+    """
+    Yield the top-level records of an MCAP stream, stopping quietly where it is cut short.
+    """
+    stream.seek(0)
+    try:
+        for record in StreamReader(stream, emit_chunks=True).records:
+            yield record
+    except _TRUNCATION_ERRORS:
+        return
+
+
+def _iter_stream(stream, topics) -> Iterator[Tuple[str, str, int, bytes]]:
+    """
+    Read a file without its summary (a writer killed or still writing), in log-time order.
+
+    Every complete chunk is read. A first pass collects the time range of each chunk (and of
+    each message outside a chunk); the second releases a buffered message once no later
+    chunk can hold an earlier one, so memory stays bounded by the overlap of the chunks.
+    """
+    starts = []
+    for record in _records(stream):
+        if isinstance(record, Chunk):
+            starts.append(record.message_start_time)
+        elif isinstance(record, Message):
+            starts.append(record.log_time)
+    # Earliest log time of any unit from index i on.
+    earliest = list(itertools.accumulate(reversed(starts), min))[::-1]
+    schemas: Dict[int, Schema] = {}
+    channels: Dict[int, Channel] = {}
+    pending: List[Tuple[int, int, str, str, bytes]] = []
+    order = itertools.count()
+    unit = 0
+
+    def take(records) -> None:
+        for record in records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None or (topics is not None and channel.topic not in topics):
+                    continue
+                schema = schemas.get(channel.schema_id)
+                heapq.heappush(pending, (
+                    record.log_time, next(order), channel.topic,
+                    schema.name if schema is not None else '', bytes(record.data)))
+
+    for record in _records(stream):
+        if isinstance(record, (Chunk, Message)):
+            if unit >= len(starts):
+                break  # the file grew since the first pass
+            while pending and pending[0][0] < earliest[unit]:
+                log_time, _, topic, type_name, data = heapq.heappop(pending)
+                yield topic, type_name, log_time, data
+            unit += 1
+            if isinstance(record, Chunk):
+                try:
+                    take(breakup_chunk(record))
+                except _TRUNCATION_ERRORS:
+                    break
+            else:
+                take([record])
+        elif isinstance(record, (Schema, Channel)):
+            take([record])
+    while pending:
+        log_time, _, topic, type_name, data = heapq.heappop(pending)
+        yield topic, type_name, log_time, data
+
+
+def _iter_file(path: Path, topics) -> Iterator[Tuple[str, str, int, bytes]]:
+    with open(path, 'rb') as stream:
+        reader, summary = _summary(stream)
+        if summary is not None and summary.chunk_indexes:
+            yield from _iter_indexed(reader, summary, topics)
+        else:
+            yield from _iter_stream(stream, topics)
+
+
+def read_messages(
+    bag_dir, topics: Optional[Iterable[str]] = None
+) -> Iterator[Tuple[str, str, int, bytes]]:
+    """
+    Yield ``(topic, type_name, log_time_ns, data)`` of a bag in log-time order.
+
+    Works on any rosbag2 MCAP bag directory or a bare ``.mcap`` file. A file without its
+    summary (the writer was killed, or is still writing) is read up to its last complete
+    chunk.
+
+    Parameters
+    ----------
+    bag_dir : str or Path
+        The bag directory, or one ``.mcap`` file.
+    topics : iterable of str, optional
+        Only these topics (all when None).
+
+    """
+    wanted = None if topics is None else set(topics)
+    files = _mcap_files(bag_dir)
+    if len(files) == 1:
+        yield from _iter_file(files[0], wanted)
+        return
+    streams = [_iter_file(f, wanted) for f in files]
+    yield from heapq.merge(*streams, key=lambda item: item[2])
+
+
+def _scan_file(path: Path) -> Dict[str, Any]:
+    """
+    Count the messages of one file per channel, from its summary or by reading it through.
+    """
+    channels: Dict[int, Channel] = {}
+    schemas: Dict[int, Schema] = {}
+    counts: Dict[int, int] = {}
+    times: List[int] = []
+    serialized = None
+    with open(path, 'rb') as stream:
+        _, summary = _summary(stream)
+        if summary is not None and summary.statistics is not None:
+            channels.update(summary.channels)
+            schemas.update(summary.schemas)
+            counts.update(summary.statistics.channel_message_counts)
+            if summary.statistics.message_count:
+                times = [
+                    summary.statistics.message_start_time,
+                    summary.statistics.message_end_time]
+        else:
+            first = last = None
+            for record in _records(stream):
+                records = [record]
+                if isinstance(record, Chunk):
+                    try:
+                        records = breakup_chunk(record)
+                    except _TRUNCATION_ERRORS:
+                        break
+                for item in records:
+                    if isinstance(item, Schema):
+                        schemas[item.id] = item
+                    elif isinstance(item, Channel):
+                        channels[item.id] = item
+                    elif isinstance(item, Message):
+                        counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
+                        first = item.log_time if first is None else min(first, item.log_time)
+                        last = item.log_time if last is None else max(last, item.log_time)
+                    elif isinstance(item, Metadata) and item.name == METADATA_RECORD_NAME:
+                        serialized = item.metadata.get(SERIALIZED_METADATA_KEY, serialized)
+            if first is not None:
+                times = [first, last]
+    return {
+        'channels': channels, 'schemas': schemas, 'counts': counts, 'times': times,
+        'serialized': serialized,
+    }
+
+
+def _reconstruct_metadata(bag, files: List[Path]) -> Dict[str, Any]:
+    """
+    Build ``metadata.yaml`` content from the ``.mcap`` files, like ``ros2 bag reindex``.
+    """
+    directory = Path(bag) if Path(bag).is_dir() else Path(bag).parent
+    topics: Dict[str, Dict[str, Any]] = {}
+    file_entries = []
+    ros_distro = ''
+    for path in files:
+        scan = _scan_file(path)
+        if scan['serialized']:
+            try:
+                ros_distro = (yaml.safe_load(scan['serialized']) or {}).get('ros_distro', '')
+            except yaml.YAMLError:
+                pass
+        for channel_id, channel in scan['channels'].items():
+            schema = scan['schemas'].get(channel.schema_id)
+            entry = topics.get(channel.topic)
+            if entry is None:
+                try:
+                    profiles = yaml.safe_load(channel.metadata.get('offered_qos_profiles', ''))
+                except yaml.YAMLError:
+                    profiles = None
+                entry = {
+                    'topic_metadata': {
+                        'name': channel.topic,
+                        'type': schema.name if schema is not None else '',
+                        'serialization_format': channel.message_encoding,
+                        'offered_qos_profiles': profiles if isinstance(profiles, list) else [],
+                        'type_description_hash': channel.metadata.get('topic_type_hash', ''),
+                    },
+                    'message_count': 0,
+                }
+                topics[channel.topic] = entry
+            entry['message_count'] += scan['counts'].get(channel_id, 0)
+        start, end = scan['times'] if scan['times'] else (0, 0)
+        file_entries.append({
+            'path': path.relative_to(directory).as_posix(),
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'duration': {'nanoseconds': end - start},
+            'message_count': sum(scan['counts'].values()),
+        })
+    with_messages = [f for f in file_entries if f['message_count']]
+    start = min((f['starting_time']['nanoseconds_since_epoch'] for f in with_messages), default=0)
+    end = max((f['starting_time']['nanoseconds_since_epoch'] + f['duration']['nanoseconds']
+               for f in with_messages), default=start)
+    return {
+        'version': METADATA_VERSION,
+        'storage_identifier': STORAGE_IDENTIFIER,
+        'duration': {'nanoseconds': end - start},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': sum(f['message_count'] for f in file_entries),
+        'topics_with_message_count': list(topics.values()),
+        'compression_format': '',
+        'compression_mode': '',
+        'relative_file_paths': [f['path'] for f in file_entries],
+        'files': file_entries,
+        'custom_data': None,
+        'ros_distro': ros_distro,
+    }
+
+
+def read_metadata(bag_dir) -> Dict[str, Any]:
+    """
+    Return a bag's metadata: the ``rosbag2_bagfile_information`` mapping of ``metadata.yaml``.
+
+    Without ``metadata.yaml`` (a recorder killed before closing), or for a bare ``.mcap``
+    file, the same mapping is rebuilt from the MCAP files, as ``ros2 bag reindex`` would.
+    """
+    path = Path(bag_dir)
+    if path.is_dir() and (path / METADATA_FILE).is_file():
+        return _load_metadata_yaml(path / METADATA_FILE)
+    return _reconstruct_metadata(path, _mcap_files(path))

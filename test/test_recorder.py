@@ -134,7 +134,7 @@ def test_records_everything_with_qos_adapted_to_the_offers(context, tmp_path):
     node = rclpy.create_node('talker', namespace='cart1', context=context)
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     path_publisher = node.create_publisher(PathMessage, 'reference_path', latched)
-    clock_publisher = node.create_publisher(
+    node.create_publisher(
         Clock, '/clock', QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     path = PathMessage()
     path.header.frame_id = 'odom'
@@ -203,13 +203,17 @@ def recorder_environment():
     return environment
 
 
-@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
-def test_command_line_recorder_closes_the_bag_on_a_signal(context, tmp_path, stop_signal):
+@pytest.mark.parametrize('stop_signal, executor_name', [
+    (signal.SIGINT, 'events'), (signal.SIGTERM, 'events'), (signal.SIGINT, 'single')])
+def test_command_line_recorder_closes_the_bag_on_a_signal(
+        context, tmp_path, stop_signal, executor_name):
     out = tmp_path / 'cli'
+    environment = recorder_environment()
+    environment['TINY_DECOUPLING_EXECUTOR'] = executor_name
     process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', '/odom', '--out',
-         str(out)],
-        cwd=REPOSITORY, env=recorder_environment(), stdout=subprocess.PIPE,
+         str(out), '--ros-args', '-p', 'flush_period:=0.1'],
+        cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     node = rclpy.create_node('odometry_source', context=context)
     publisher = node.create_publisher(Odometry, '/odom', QoSProfile(depth=100))
@@ -225,7 +229,7 @@ def test_command_line_recorder_closes_the_bag_on_a_signal(context, tmp_path, sto
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
-        # The recorder hands its chunk to the OS every second: read the bag while it is open.
+        # The recorder hands its chunk to the OS every flush_period: read the open bag.
         spin_until(executor, lambda: recorded_count(out) >= 5)
         process.send_signal(stop_signal)
         output, _ = process.communicate(timeout=TIMEOUT)
@@ -243,3 +247,16 @@ def test_command_line_recorder_closes_the_bag_on_a_signal(context, tmp_path, sto
     assert info['message_count'] == len(recorded) >= 5
     assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
     assert recorded == sent[:len(recorded)]
+
+
+def test_command_line_recorder_refuses_an_existing_bag(tmp_path):
+    out = tmp_path / 'taken'
+    out.mkdir()
+    (out / 'metadata.yaml').write_text('')
+    finished = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.recorder', '--all', '--out', str(out)],
+        cwd=REPOSITORY, env=recorder_environment(), capture_output=True, text=True,
+        timeout=TIMEOUT)
+    assert finished.returncode == 2
+    assert 'not empty' in finished.stderr
+    assert 'Traceback' not in finished.stderr

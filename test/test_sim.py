@@ -8,6 +8,8 @@ import sys
 from mcap.reader import make_reader
 import pytest
 
+from tiny_decoupling.bag import read_messages
+
 REPO = Path(__file__).resolve().parents[1]
 STEP_TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
@@ -74,6 +76,22 @@ def test_plot_remakes_the_figures_from_the_bag(paper_run, tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert len(list(tmp_path.glob('*.png'))) == 5
+
+
+def payloads(bag_dir):
+    by_topic = {}
+    for topic, _, _, data in read_messages(bag_dir):
+        by_topic.setdefault(topic, []).append(bytes(data))
+    return by_topic
+
+
+def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path):
+    result = run_sim(tmp_path)
+    assert result.returncode == 0, result.stderr
+    first, second = payloads(paper_run / 'bag'), payloads(tmp_path / 'bag')
+    assert sorted(first) == sorted(second)
+    for topic in first:
+        assert first[topic] == second[topic], topic
 
 
 def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path):

@@ -124,7 +124,7 @@ def _prefixes() -> List[Path]:
 
 def _interface_file(package: str, namespace: str, name: str, extension: str) -> Optional[Path]:
     """
-    Find ``<prefix>/share/<package>/<namespace>/<name><extension>`` in the first prefix that has it.
+    Find ``<prefix>/share/<package>/<namespace>/<name><extension>`` in the first prefix with it.
     """
     for prefix in _prefixes():
         path = prefix / 'share' / package / namespace / f'{name}{extension}'

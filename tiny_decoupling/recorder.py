@@ -20,6 +20,7 @@ import importlib
 import sys
 from typing import Dict, Iterable, Mapping, Optional, Union
 
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -34,7 +35,8 @@ EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})
 QUEUE_DEPTH = 1000
 # Period of the graph poll that finds new publishers, in seconds of steady time.
 DISCOVERY_PERIOD = 0.1
-# Period at which the chunk in progress is handed to the OS, in seconds of steady time.
+# Default period at which the chunk in progress is handed to the OS, in seconds of steady
+# time (parameter flush_period).
 FLUSH_PERIOD = 1.0
 
 TopicSpec = Union[Mapping[str, Optional[str]], Iterable[str], None]
@@ -124,9 +126,17 @@ class Recorder(Node):
         self._counts: Dict[str, int] = {name: 0 for name in self._requested}
         self._skipped = set()
         self._closed = False
+        flush_period = self.declare_parameter(
+            'flush_period', FLUSH_PERIOD, ParameterDescriptor(
+                description='Seconds of wall time between hand-overs of the MCAP chunk in '
+                            'progress to the OS (what a killed recorder can lose at most)',
+                read_only=True,
+                floating_point_range=[
+                    FloatingPointRange(from_value=0.01, to_value=3600.0, step=0.0)],
+            )).value
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=steady)
-        self._flush_timer = self.create_timer(FLUSH_PERIOD, self._flush, clock=steady)
+        self._flush_timer = self.create_timer(flush_period, self._flush, clock=steady)
         self._discover()
 
     @property
@@ -160,9 +170,20 @@ class Recorder(Node):
         for timer in (self._discovery_timer, self._flush_timer):
             timer.cancel()
         self._bag.close()
-        self.get_logger().info(
+        report = (
             f'closed bag {self._bag.directory} '
             f'({sum(self._counts.values())} messages on {len(self._counts)} topics)')
+        if self.context.ok():
+            self.get_logger().info(report)
+        else:
+            # After shutdown the logger would fail to publish to /rosout.
+            print(f'[recorder] {report}', file=sys.stderr)
+
+    def on_exit(self) -> None:
+        """
+        Close the bag when the executable stops (node_runtime.run calls this).
+        """
+        self.close()
 
     def destroy_node(self) -> None:
         self.close()

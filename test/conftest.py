@@ -15,9 +15,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
 
 
-@pytest.fixture
-def ros_context():
-    """A fresh, initialised rclpy Context, shut down after the test."""
+def _fresh_context():
     import rclpy
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -25,6 +23,18 @@ def ros_context():
         yield context
     finally:
         context.try_shutdown()
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh, initialised rclpy Context, shut down after the test."""
+    yield from _fresh_context()
+
+
+@pytest.fixture
+def second_context():
+    """Another context, so that a node under test and the test's own node are separate peers."""
+    yield from _fresh_context()
 
 
 def spin_until(executor, condition, timeout=20.0):

@@ -7,12 +7,13 @@ import shutil
 from builtin_interfaces.msg import Time
 from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
+import numpy
 import pytest
 from rclpy.duration import Duration
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.serialization import serialize_message
-from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -371,3 +372,22 @@ def test_copy_of_a_bag_directory_is_still_a_bag(written, tmp_path):
     moved = tmp_path / 'moved'
     shutil.copytree(directory, moved)
     assert list(bag.read_messages(moved)) == messages
+
+
+def test_reads_a_bag_written_by_another_rosbag2_writer(tmp_path):
+    directory = tmp_path / 'rosbags'
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    written = []
+    with Writer(directory, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection('/wheel_torques', TORQUES, typestore=typestore)
+        for index in range(20):
+            message = typestore.types[TORQUES](
+                layout=typestore.types['std_msgs/msg/MultiArrayLayout'](dim=[], data_offset=0),
+                data=numpy.array([float(index), 1.0]))
+            data = bytes(typestore.serialize_cdr(message, TORQUES))
+            writer.write(connection, START_NS + index, data)
+            written.append(('/wheel_torques', TORQUES, START_NS + index, data))
+    assert list(bag.read_messages(directory)) == written
+    info = bag.read_metadata(directory)
+    assert info['message_count'] == 20
+    assert info['topics_with_message_count'][0]['topic_metadata']['type'] == TORQUES

@@ -23,17 +23,6 @@ from tiny_decoupling.reference_node import ReferenceNode
 from tiny_decoupling.trajectory import Circle, ReferenceSample
 
 
-@pytest.fixture
-def second_context():
-    """A second context, so the node under test and the test's own node are separate peers."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        yield context
-    finally:
-        context.try_shutdown()
-
-
 class Harness:
     """A test node on its own context that records what it receives, per topic."""
 

@@ -33,14 +33,9 @@ EXECUTORS = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
 
 
 @pytest.fixture
-def context():
-    """A fresh, initialised rclpy context, shut down after the test."""
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        ctx.try_shutdown()
+def context(ros_context):
+    """The test's rclpy context (see conftest.py)."""
+    return ros_context
 
 
 def spin_until(executor, condition, timeout=TIMEOUT):

@@ -14,6 +14,7 @@ EXECUTABLES = {
     'recorder': 'recorder',
     'sim': 'sim',
     'plot': 'plot',
+    'compare': 'compare',
 }
 
 

@@ -15,7 +15,8 @@ import sys
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = ['plant_node', 'reference_node', 'controller_node', 'recorder', 'sim', 'plot']
+EXECUTABLES = ['plant_node', 'reference_node', 'controller_node', 'recorder', 'sim', 'plot',
+               'compare']
 SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'tiny_decoupling', 'config']
 
 

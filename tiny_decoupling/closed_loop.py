@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .control import world_velocity
+from .control import saturate, world_velocity
 from .model import CartIntegrator
 
 
@@ -23,6 +23,7 @@ class ClosedLoopResult:
     reference: np.ndarray    # (n, 3) x_r, y_r, theta_r
     torque: np.ndarray       # (n, 2) tau_r, tau_l applied over the following period
     diverged: bool
+    reason: str = ''         # why the run stopped early, if it did
 
     @property
     def position_error(self):
@@ -30,28 +31,31 @@ class ClosedLoopResult:
         return np.hypot(*(self.state[:, :2] - self.reference[:, :2]).T)
 
 
-def run_closed_loop(plant_params, law, reference, initial_state, period, duration, substeps=1):
+def run_closed_loop(plant_params, law, reference, initial_state, period, duration, substeps=1,
+                    friction=(0.0, 0.0), max_torque=0.0, max_position_error=0.0):
     """
     Run ``law`` on a cart with ``plant_params`` tracking ``reference`` for ``duration`` s.
 
-    Returns a :class:`ClosedLoopResult`. Stops early, with ``diverged`` set, when the state
-    or the torque stops being finite.
+    ``friction`` is the plant's viscous friction (b_v, b_w), ``max_torque`` the limit of each
+    wheel's torque (0: none). Returns a :class:`ClosedLoopResult`. Stops early, with
+    ``diverged`` set, when the state or the torque stops being finite, or when the position
+    error exceeds ``max_position_error`` (0: no bound).
     """
-    integrator = CartIntegrator(plant_params, substeps)
+    integrator = CartIntegrator(plant_params, substeps, friction)
     steps = int(round(duration / period))
     times, states, refs, torques = [], [], [], []
     state = tuple(float(value) for value in initial_state)
-    diverged = False
+    reason = ''
     for k in range(steps):
         t = k * period
-        if not all(math.isfinite(value) for value in state):
-            diverged = True
-            break
         sample = reference.sample(t)
+        reason = divergence(state, sample.pose, max_position_error)
+        if reason:
+            break
         q_dot = world_velocity(state[:3], (state[3], plant_params.com_offset * state[4], state[4]))
-        torque = law.torque(state[:3], q_dot, sample)
+        torque = saturate(law.torque(state[:3], q_dot, sample), max_torque)
         if not all(math.isfinite(value) for value in torque):
-            diverged = True
+            reason = 'the torque is not finite'
             break
         times.append(t)
         states.append(state)
@@ -61,4 +65,14 @@ def run_closed_loop(plant_params, law, reference, initial_state, period, duratio
     return ClosedLoopResult(
         time=np.array(times), state=np.array(states).reshape(-1, 5),
         reference=np.array(refs).reshape(-1, 3), torque=np.array(torques).reshape(-1, 2),
-        diverged=diverged)
+        diverged=bool(reason), reason=reason)
+
+
+def divergence(state, reference_pose, max_position_error):
+    """Why a run has blown up ('' if it has not): a non-finite state or too large an error."""
+    if not all(math.isfinite(value) for value in state):
+        return 'the state is not finite'
+    error = math.hypot(state[0] - reference_pose[0], state[1] - reference_pose[1])
+    if max_position_error and error > max_position_error:
+        return f'position error {error:.3g} m exceeds max_position_error {max_position_error:g} m'
+    return ''

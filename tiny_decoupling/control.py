@@ -20,6 +20,13 @@ def wrap_angle(angle):
     return math.pi if wrapped == -math.pi else wrapped
 
 
+def saturate(torque, limit):
+    """Clamp each wheel's torque to [-limit, limit] (no limit if ``limit`` is 0 or None)."""
+    if not limit:
+        return torque
+    return (min(limit, max(-limit, torque[0])), min(limit, max(-limit, torque[1])))
+
+
 def world_velocity(pose, twist):
     """q_dot = (x_dot, y_dot, theta_dot) from a pose and its REP-105 body twist (v_x, v_y, w)."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -80,4 +87,50 @@ class PaperLaw:
         return (along + turn, along - turn)
 
 
-LAWS = {PaperLaw.name: PaperLaw}
+class IoLinearizationLaw:
+    """
+    Exact input-output linearization of point c: the paper's two loops, made exact.
+
+    Inner loop: the acceleration of p = (x, y) is an invertible affine map of the torques,
+    p_ddot = J(theta) D^-1 B tau + J_dot nu, with J = [[cos, -d sin], [sin, d cos]]
+    (det J = d), D = S^T M S = diag(m, I - m d^2) and B = S^T E = [[1, 1], [R, -R]] / rho.
+    Inverting it makes p_ddot = a for any a. Outer loop: a = k0 e + k1 e_dot [+ p_ddot_r],
+    so the position error obeys e_ddot + k1 e_dot + k0 e = 0 exactly; the heading is left
+    as internal dynamics. Needs d > 0.
+    """
+
+    name = 'io_linearization'
+
+    def __init__(self, params, k0, k1, feedforward=True):
+        if params.com_offset <= 0.0:
+            raise ValueError('com_offset must be > 0 for law io_linearization: the position '
+                             'of point c is not controllable through the torques when d = 0')
+        self.params = params
+        self.k0 = float(k0)
+        self.k1 = float(k1)
+        self.feedforward = bool(feedforward)
+
+    def torque(self, q, q_dot, reference):
+        """Wheel torques (tau_r, tau_l) in N m; arguments as for :meth:`PaperLaw.torque`."""
+        p = self.params
+        d = p.com_offset
+        q_r = reference.pose
+        q_dot_r = world_velocity(q_r, reference.twist)
+        a = [self.k0 * (q_r[i] - q[i]) + self.k1 * (q_dot_r[i] - q_dot[i]) for i in range(2)]
+        if self.feedforward:
+            a = [a[i] + reference.acceleration[i] for i in range(2)]
+        c, s = math.cos(q[2]), math.sin(q[2])
+        w = q_dot[2]
+        v = q_dot[0] * c + q_dot[1] * s  # forward speed of the axle
+        # Remove J_dot nu = w (-v s - d w c, v c - d w s), then invert J.
+        a_x = a[0] + v * w * s + d * w * w * c
+        a_y = a[1] - v * w * c + d * w * w * s
+        v_dot = c * a_x + s * a_y
+        w_dot = (-s * a_x + c * a_y) / d
+        # tau = B^-1 D nu_dot.
+        force, moment = p.mass * v_dot, p.reduced_inertia * w_dot
+        half = 0.5 * p.wheel_radius
+        return (half * (force + moment / p.half_track), half * (force - moment / p.half_track))
+
+
+LAWS = {law.name: law for law in (PaperLaw, IoLinearizationLaw)}

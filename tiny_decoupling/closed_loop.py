@@ -74,5 +74,5 @@ def divergence(state, reference_pose, max_position_error):
         return 'the state is not finite'
     error = math.hypot(state[0] - reference_pose[0], state[1] - reference_pose[1])
     if max_position_error and error > max_position_error:
-        return f'position error {error:.3g} m exceeds max_position_error {max_position_error:g} m'
+        return f'position error {error:.4g} m exceeds max_position_error {max_position_error:g} m'
     return ''

@@ -13,7 +13,7 @@ import math
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from .control import LAWS, world_velocity
+from .control import LAWS, saturate, world_velocity
 from .messages import CONTROL_QOS, planar_from_odometry
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Parameter, run, StartGate,
@@ -25,6 +25,8 @@ PARAMETERS = [
     Parameter('k0', 1000.0, 'Position gain k0 of the outer loop (1/s^2)', 0.0, 1e9),
     Parameter('k1', 100.0, 'Velocity gain k1 of the outer loop (1/s)', 0.0, 1e6),
     Parameter('feedforward', False, 'Add the reference acceleration to the outer loop'),
+    Parameter('max_torque', 0.0, 'Saturation of each wheel torque command (N m); 0: none',
+              0.0, 1e9),
 ] + CART_PARAMETERS + [WAIT_FOR_RECORDER]
 
 
@@ -33,13 +35,15 @@ class ControllerConfiguration:
     """The law the controller runs, built from its parameters."""
 
     law: object
+    max_torque: float
 
     @staticmethod
     def build(values):
         """Build and validate from parameter values."""
         law_class = LAWS[values['law']]
         return ControllerConfiguration(
-            law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']))
+            law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']),
+            values['max_torque'])
 
 
 def reference_acceleration(pose, twist, previous, dt):
@@ -63,6 +67,7 @@ class ControllerNode(ConfiguredNode):
 
     def __init__(self, **kwargs):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
+        self.on_configuration(self.configuration)
         self._odometry = None    # (stamp_ns, pose, twist)
         self._reference = None   # (stamp_ns, ReferenceSample)
         self._answered_ns = None
@@ -70,6 +75,10 @@ class ControllerNode(ConfiguredNode):
         self._publisher = self.create_publisher(Float64MultiArray, 'wheel_torques', CONTROL_QOS)
         recorder = 1 if self.get_parameter('wait_for_recorder').value else 0
         StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe)
+
+    def on_configuration(self, configuration):
+        """Warn once if the model the law assumes is not a physical cart."""
+        self.warn_once_if_not_physical(configuration.law.params)
 
     def _subscribe(self):
         self.create_subscription(Odometry, 'odom', self._on_odometry, CONTROL_QOS)
@@ -103,8 +112,9 @@ class ControllerNode(ConfiguredNode):
         if stamp != self._reference[0] or stamp == self._answered_ns:
             return
         self._answered_ns = stamp
-        torque = self.configuration.law.torque(pose, world_velocity(pose, twist),
-                                               self._reference[1])
+        configuration = self.configuration
+        torque = saturate(configuration.law.torque(pose, world_velocity(pose, twist),
+                                                   self._reference[1]), configuration.max_torque)
         if not all(map(math.isfinite, torque)):
             self.get_logger().error('the law gave a non-finite torque; sending zero',
                                     throttle_duration_sec=1.0)

@@ -16,9 +16,10 @@ from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
@@ -111,7 +112,9 @@ class ConfiguredNode(Node):
         self._build = build
         try:
             for spec in parameters:
-                self.declare_parameter(spec.name, spec.default, spec.descriptor())
+                # An empty list says nothing of its type: declare those as string arrays.
+                default = spec.default if spec.default != [] else RclpyParameter.Type.STRING_ARRAY
+                self.declare_parameter(spec.name, default, spec.descriptor())
         except ParameterException as error:
             raise ConfigurationError(str(error)) from None
         try:
@@ -122,8 +125,15 @@ class ConfiguredNode(Node):
         self.add_post_set_parameters_callback(self._apply_change)
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
 
+    def parameter_value(self, name):
+        """The value of a declared parameter (its default if it is an empty list left unset)."""
+        try:
+            return self.get_parameter(name).value
+        except ParameterUninitializedException:
+            return self._parameter_table[name].default
+
     def _current_values(self):
-        return {name: self.get_parameter(name).value for name in self._parameter_table}
+        return {name: self.parameter_value(name) for name in self._parameter_table}
 
     def _build_from(self, values):
         values = {name: self._parameter_table[name].coerce(value)
@@ -150,6 +160,15 @@ class ConfiguredNode(Node):
 
     def on_configuration(self, configuration):
         """Apply a configuration changed at run time (default: nothing more to do)."""
+
+    def warn_once_if_not_physical(self, cart):
+        """Say once, as a warning, that a cart with I < m d^2 has an indefinite mass matrix."""
+        if cart.is_physical or getattr(self, '_warned_not_physical', False):
+            return
+        self._warned_not_physical = True
+        self.get_logger().warning(
+            f'inertia < mass*com_offset^2 ({cart.inertia:g} < {cart.mass * cart.com_offset**2:g}):'
+            ' the mass matrix is indefinite, this is not a physical cart')
 
     def create_wall_timer(self, period, callback):
         """A timer on the steady clock, whatever ``use_sim_time`` says."""

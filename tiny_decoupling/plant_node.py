@@ -17,8 +17,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from .closed_loop import divergence
+from .control import saturate
 from .messages import (
-    CONTROL_QOS, fill_odometry, make_odometry, time_from_ns, torque_from_message)
+    CONTROL_QOS, fill_odometry, make_odometry, ns_from_time, time_from_ns, torque_from_message)
 from .model import CartIntegrator, CartParameters
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Parameter, run, StartGate,
@@ -36,6 +38,20 @@ PARAMETERS = CART_PARAMETERS + [
               'realtime: step on wall time', choices=('lockstep', 'realtime'), read_only=True),
     Parameter('duration', 0.0, 'Stop after this much sim time (s); 0 runs until stopped',
               0.0, 1e9, read_only=True),
+    Parameter('linear_friction', 0.0, 'Viscous friction b_v on the forward speed (N s/m)',
+              0.0, 1e6),
+    Parameter('angular_friction', 0.0, 'Viscous friction b_w on the yaw rate (N m s)', 0.0, 1e6),
+    Parameter('max_torque', 0.0, 'Torque limit of each wheel (N m); 0: none', 0.0, 1e9),
+    Parameter('max_position_error', 5.0,
+              'Stop as diverged when point c is farther than this from the reference (m); '
+              '0: no bound', 0.0, 1e9),
+    Parameter('publish_clock', True, 'Own sim time and publish /clock (lockstep); false: '
+              'follow another plant\'s /clock, for several carts in one lockstep run',
+              read_only=True),
+    Parameter('follower_topics', [], 'Odometry topics of plants that follow this one\'s '
+              '/clock; each step waits for all of them', read_only=True),
+    Parameter('odom_subscribers', 1, 'Subscribers of odom to wait for before the first step',
+              0, 1000, read_only=True),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'base_link', 'Frame of the published twist', read_only=True),
     Parameter('joints', ['right_wheel_joint', 'left_wheel_joint'],
@@ -54,6 +70,9 @@ class PlantConfiguration:
     substeps: int
     mode: str
     steps: int  # 0: unbounded
+    friction: tuple
+    max_torque: float
+    max_position_error: float
 
     @staticmethod
     def build(values):
@@ -66,62 +85,97 @@ class PlantConfiguration:
             raise ValueError('initial_velocity must be 2 finite numbers [v, w]')
         if len(values['joints']) != 2:
             raise ValueError('joints must name 2 joints [right, left]')
+        if values['follower_topics'] and not values['publish_clock']:
+            raise ValueError('follower_topics needs publish_clock: only the clock owner waits')
         period = values['control_period']
         return PlantConfiguration(
             cart=cart, initial_state=tuple(pose + velocity), control_period=period,
             substeps=values['substeps'], mode=values['mode'],
-            steps=int(round(values['duration'] / period)))
+            steps=int(round(values['duration'] / period)),
+            friction=(values['linear_friction'], values['angular_friction']),
+            max_torque=values['max_torque'], max_position_error=values['max_position_error'])
 
 
 class PlantNode(ConfiguredNode):
-    """The cart, simulated: wheel_torques in; /clock, odom and joint_states out."""
+    """
+    The cart, simulated: wheel_torques in; /clock, odom and joint_states out.
+
+    Lockstep, step k: publish /clock (if this plant owns time), odom and joint_states of t_k;
+    on the torque of step k integrate one period and go on with k + 1. A plant with
+    ``publish_clock: false`` publishes step k when /clock reaches t_k instead, and the clock
+    owner publishes t_k + 1 only once every plant in ``follower_topics`` has published t_k,
+    so several carts run in one deterministic lockstep.
+    """
 
     def __init__(self, **kwargs):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
         config = self.configuration
-        if not config.cart.is_physical:
-            self.get_logger().warning(
-                f'inertia < mass*com_offset^2 ({config.cart.inertia} < '
-                f'{config.cart.mass * config.cart.com_offset ** 2}): the mass matrix is '
-                'indefinite, this is not a physical cart')
-        self._integrator = CartIntegrator(config.cart, config.substeps)
+        self.warn_once_if_not_physical(config.cart)
+        self._integrator = CartIntegrator(config.cart, config.substeps, config.friction)
         self.state = config.initial_state
         self.step_index = 0
+        self._period_ns = int(round(config.control_period * 1e9))
         self._wheel_angles = [0.0, 0.0]
         self._torque = (0.0, 0.0)
         self._awaiting_torque = False
+        self._pending_tick = None      # follower: a /clock tick that came while stepping
+        self._reference_position = None
         self.done = Future()
+        self.exit_code = 0
 
         get = self.get_parameter
+        self._owns_clock = get('publish_clock').value
+        self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
         self._odometry = make_odometry(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointState(name=list(get('joints').value))
         self._clock_message = Clock()
-        self._clock_publisher = self.create_publisher(Clock, '/clock', CONTROL_QOS)
         self._odometry_publisher = self.create_publisher(Odometry, 'odom', CONTROL_QOS)
         self._joint_publisher = self.create_publisher(JointState, 'joint_states', CONTROL_QOS)
         self.create_subscription(Float64MultiArray, 'wheel_torques', self._on_torque, CONTROL_QOS)
+        for topic in self._followers:
+            self.create_subscription(
+                Odometry, topic, lambda msg, topic=topic: self._on_follower(topic, msg),
+                CONTROL_QOS)
 
         recorder = 1 if get('wait_for_recorder').value else 0
-        if config.mode == 'lockstep':
-            needs = [(self._clock_publisher, 1 + recorder), (self._odometry_publisher, 1 + recorder),
-                     (self._joint_publisher, recorder)]
-            self._gate = StartGate(self, needs, self._start_lockstep)
+        odom_subscribers = get('odom_subscribers').value
+        needs = [(self._joint_publisher, recorder)]
+        if config.mode == 'realtime':
+            needs.append((self._odometry_publisher, recorder))
+            start = self._start_realtime
+        elif self._owns_clock:
+            self._clock_publisher = self.create_publisher(Clock, '/clock', CONTROL_QOS)
+            # The reference and every follower listen to /clock.
+            needs += [(self._clock_publisher, 1 + len(self._followers) + recorder),
+                      (self._odometry_publisher, odom_subscribers + recorder)]
+            start = self._start_lockstep
         else:
-            needs = [(self._odometry_publisher, recorder), (self._joint_publisher, recorder)]
-            self._gate = StartGate(self, needs, self._start_realtime)
+            # The clock owner listens to this plant's odom too.
+            needs.append((self._odometry_publisher, odom_subscribers + 1 + recorder))
+            start = self._follow_clock
+        self._gate = StartGate(self, needs, lambda: self._start(start))
+
+    def _start(self, start):
+        if self.configuration.max_position_error > 0.0:
+            # Only now: a reader of reference must not be what opens the reference's start
+            # gate, which waits for the controller.
+            self.create_subscription(Odometry, 'reference', self._on_reference, CONTROL_QOS)
+        start()
 
     def on_configuration(self, configuration):
         """Model parameters changed at run time: integrate with the new cart from now on."""
-        self._integrator = CartIntegrator(configuration.cart, configuration.substeps)
+        self.warn_once_if_not_physical(configuration.cart)
+        self._integrator = CartIntegrator(configuration.cart, configuration.substeps,
+                                          configuration.friction)
 
     @property
     def sim_time_ns(self):
         """Time of the current step in nanoseconds."""
-        return self.step_index * int(round(self.configuration.control_period * 1e9))
+        return self.step_index * self._period_ns
 
     def _on_torque(self, msg):
         try:
-            torque = torque_from_message(msg)
+            torque = saturate(torque_from_message(msg), self.configuration.max_torque)
         except ValueError as error:
             self.get_logger().warning(f'dropped wheel torque: {error}; applying zero',
                                       throttle_duration_sec=1.0)
@@ -136,11 +190,34 @@ class PlantNode(ConfiguredNode):
         self._awaiting_torque = False
         self._torque = torque
         self._advance()
-        if not self.done.done():
+        if self.done.done():
+            return
+        if self._owns_clock:
+            self._publish_step_when_followers_ready()
+        elif self._pending_tick == self.step_index:
+            self._pending_tick = None
             self._publish_step()
 
+    def _on_reference(self, msg):
+        position = msg.pose.pose.position
+        self._reference_position = (position.x, position.y)
+
+    def _on_follower(self, topic, msg):
+        self._followers[topic] = ns_from_time(msg.header.stamp)
+        if not self._awaiting_torque and not self.done.done() and self._gate.is_open:
+            self._publish_step_when_followers_ready()
+
+    def _on_clock(self, msg):
+        if self.done.done():
+            return
+        tick = ns_from_time(msg.clock) // self._period_ns
+        if self._awaiting_torque or tick != self.step_index:
+            self._pending_tick = tick
+            return
+        self._publish_step()
+
     def _advance(self):
-        """Integrate one control period with the held torque."""
+        """Integrate one control period with the held torque; stop if the run is over."""
         period = self.configuration.control_period
         before = self.state
         self.state = self._integrator.step(self.state, self._torque, period)
@@ -151,8 +228,12 @@ class PlantNode(ConfiguredNode):
         self._wheel_angles[1] += period * (v_mean - half_track * w_mean) / rho
         self.step_index += 1
         steps = self.configuration.steps
-        if not all(map(math.isfinite, self.state)):
-            self.get_logger().error(f'the state is no longer finite at step {self.step_index}')
+        reason = divergence(self.state, self._reference_position or self.state[:2],
+                            self.configuration.max_position_error)
+        if reason:
+            self.get_logger().error(
+                f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped')
+            self.exit_code = 3
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:
             x, y, theta, v, w = self.state
@@ -167,14 +248,23 @@ class PlantNode(ConfiguredNode):
         self._started_at = time.monotonic()
         self._publish_step()
 
+    def _follow_clock(self):
+        self._started_at = time.monotonic()
+        self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
+
+    def _publish_step_when_followers_ready(self):
+        previous = self.sim_time_ns - self._period_ns
+        if all(stamp >= previous for stamp in self._followers.values()):
+            self._publish_step()
+
     def _publish_step(self):
         """Publish the current step (lockstep) and wait for its torque."""
         stamp = time_from_ns(self.sim_time_ns)
-        self._clock_message.clock = stamp
         self._awaiting_torque = True
-        self._clock_publisher.publish(self._clock_message)
+        if self._owns_clock:
+            self._clock_message.clock = stamp
+            self._clock_publisher.publish(self._clock_message)
         self._publish_state(stamp)
-
     def _publish_state(self, stamp):
         x, y, theta, v, w = self.state
         cart = self.configuration.cart
@@ -195,6 +285,8 @@ class PlantNode(ConfiguredNode):
         self._publish_state(self.get_clock().now().to_msg())
 
     def _realtime_tick(self):
+        if self.done.done():
+            return
         self._advance()
         self._publish_state(self.get_clock().now().to_msg())
 

@@ -35,6 +35,8 @@ TOPICS = {
     '/reference_path': 'nav_msgs/msg/Path',
     '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
 }
+# Exit code of a plant that stopped a run because it diverged.
+PLANT_DIVERGED = 3
 # Topics with one message per control step.
 STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
 
@@ -71,6 +73,7 @@ class Experiment:
         self.processes = {}
         self.finished = Future()
         self._plant_done_at = None
+        self.divergence = None  # the plant's reason, if it stopped the run as diverged
         self._interactive = sys.stderr.isatty()
 
     def start(self):
@@ -91,20 +94,23 @@ class Experiment:
     def _poll(self):
         """Show progress; finish when the plant is done and every step is recorded."""
         counts = self.recorder.message_counts
-        recorded = min(counts.get(topic, 0) for topic in STEP_TOPICS)
         self._show_progress(counts.get('/clock', 0))
         for name, (process, _) in self.processes.items():
             code = process.poll()
-            if code is not None and (name != 'plant' or code != 0):
+            if code is not None and not (name == 'plant' and code in (0, PLANT_DIVERGED)):
                 self._fail(f'{name} exited with code {code}: {self._last_log_line(name)}')
                 return
-        if self.processes['plant'][0].poll() != 0:
+        code = self.processes['plant'][0].poll()
+        if code is None:
             return
+        if code == PLANT_DIVERGED and self.divergence is None:
+            self.divergence = self._last_log_line('plant')
         if self._plant_done_at is None:
             self._plant_done_at = time.monotonic()
-        # The plant has run its steps; wait for the last messages to reach the bag. What is
-        # still missing after a grace period is reported by the summary.
-        if recorded >= self.steps or time.monotonic() - self._plant_done_at > 5.0:
+        # The plant has stopped; wait for its last messages to reach the bag. What is still
+        # missing after a grace period is reported by the summary.
+        recorded = min(counts.get(topic, 0) for topic in STEP_TOPICS)
+        if recorded >= self.steps or time.monotonic() - self._plant_done_at > 2.0:
             self._settle('finished')
 
     def _show_progress(self, clock_messages):
@@ -119,9 +125,10 @@ class Experiment:
             print(line, file=sys.stderr, flush=True)
 
     def _last_log_line(self, name):
+        """The node's last log line, without rclpy's severity, time and name prefix."""
         path = self.out_dir / 'logs' / f'{name}.log'
         lines = [line for line in path.read_text(errors='replace').splitlines() if line.strip()]
-        return lines[-1] if lines else 'no output'
+        return lines[-1].split(']: ', 1)[-1] if lines else 'no output'
 
     def _fail(self, reason):
         if not self.finished.done():
@@ -178,8 +185,10 @@ def run_experiment(params_file, duration, out_dir):
     run = load_run(out_dir / 'bag')
     summary = summarize(run)
     summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period))
-    summary['diverged'] = bool(summary['steps'] < experiment.steps or not all(
-        math.isfinite(value) for value in (summary['final_position_error_m'],)))
+    summary['diverged'] = experiment.divergence is not None
+    summary['divergence_reason'] = experiment.divergence
+    if not summary['diverged'] and summary['steps'] < experiment.steps:
+        raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     figures = make_figures(run, out_dir)
     return summary, figures
@@ -231,7 +240,7 @@ def main(args=None):
     for path in figures:
         print(f'wrote {path}')
     if summary['diverged']:
-        print('sim: the run diverged', file=sys.stderr)
+        print(f'sim: run stopped: {summary["divergence_reason"]}', file=sys.stderr)
         return 1
     return 0
 

@@ -30,7 +30,6 @@ from tiny_decoupling.analysis import settling_time
 from tiny_decoupling.closed_loop import run_closed_loop
 from tiny_decoupling.control import LAWS
 from tiny_decoupling.model import CartParameters
-
 from tiny_decoupling.trajectory import make_reference
 
 
@@ -61,9 +60,11 @@ REFERENCES = {
 # Error threshold of the time-to-1-cm metric, m.
 SETTLE_THRESHOLD = 0.01
 
-# Duration of ``compare --quick``, s: long enough for every outcome of the 20 s table to show
-# (the paper's law on the cart with I = 50 crosses the 5 m bound after 3.1 s).
-QUICK_DURATION = 4.0
+# Duration of ``compare --quick``, s: long enough for the outcomes of the 20 s table to show
+# (the paper's law on the paper's cart gets below 1 cm for good after 4.0 s along the figure
+# eight; on the cart with I = 15 it crosses the 5 m bound after 5.0 s), except one: the
+# paper's law on the cart with I = 50 along the figure eight crosses it only after 14.1 s.
+QUICK_DURATION = 6.0
 
 # At most this many samples of each error series are kept for the plot.
 PLOT_SAMPLES = 4000
@@ -175,7 +176,7 @@ class Outcome:
 
 def default_configurations(references=tuple(REFERENCES)):
     """
-    The runs that answer the project's question.
+    List the runs that answer the project's question.
 
     Parameters
     ----------
@@ -207,7 +208,7 @@ def default_configurations(references=tuple(REFERENCES)):
 
 def build_reference(name, com_offset):
     """
-    The reference cart of a comparison.
+    Build the reference cart of a comparison.
 
     Parameters
     ----------
@@ -226,7 +227,7 @@ def build_reference(name, com_offset):
 
 def start_state(reference, offset):
     """
-    The cart's initial state (x, y, theta, v, w): at rest, at ``offset`` from the reference's start.
+    Place the cart at rest at ``offset`` from the reference's start: its (x, y, theta, v, w).
 
     Parameters
     ----------
@@ -248,7 +249,7 @@ def start_state(reference, offset):
 
 def controller_model(plant, model_error):
     """
-    The controller's model of a cart whose mass and inertia are off by ``model_error``.
+    Make the controller's model of a cart, its mass and inertia off by ``model_error``.
 
     Parameters
     ----------
@@ -361,10 +362,17 @@ def run_configuration(configuration, settings=Settings()):
         max_torque=configuration.max_torque, max_position_error=settings.max_position_error)
     wall_time = time.perf_counter() - started
     error = result.position_error
-    keep = np.unique(np.append(np.arange(0, error.size, max(1, -(-error.size // PLOT_SAMPLES))),
-                               error.size - 1)) if error.size else np.arange(0)
+    keep = _thinned(error.size, PLOT_SAMPLES)
     return Outcome(configuration, measure(result, settings.period, configuration.max_torque),
                    result.time[keep], error[keep], wall_time)
+
+
+def _thinned(size, samples):
+    """Indices of at most about ``samples`` evenly spaced samples of ``size``, the last kept."""
+    if size == 0:
+        return np.arange(0)
+    stride = max(1, math.ceil(size / samples))
+    return np.unique(np.append(np.arange(0, size, stride), size - 1))
 
 
 def _run(arguments):
@@ -372,7 +380,7 @@ def _run(arguments):
 
 
 def default_jobs():
-    """Number of processes to run in: the CPUs this process may use."""
+    """Count the CPUs this process may use: the default number of processes."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -411,7 +419,7 @@ def _number(value, unit_width=3):
 
 def describe_settings(settings):
     """
-    One line saying what every run of the comparison shares.
+    Say in one line what every run of the comparison shares.
 
     Parameters
     ----------
@@ -454,7 +462,7 @@ def _conditions_text(outcome):
 
 def markdown_table(outcomes, settings):
     """
-    The comparison as Markdown: a title, the settings line and one table row per run.
+    Format the comparison as Markdown: a title, the settings and one table row per run.
 
     Parameters
     ----------
@@ -505,7 +513,7 @@ def markdown_table(outcomes, settings):
 
 def comparison_json(outcomes, settings, wall_time=None, jobs=None):
     """
-    The comparison as a JSON-serialisable dict.
+    Collect the comparison into a JSON-serialisable dict.
 
     Parameters
     ----------
@@ -545,7 +553,7 @@ def comparison_json(outcomes, settings, wall_time=None, jobs=None):
 
 def figure_errors(outcomes, settings):
     """
-    Position error against time, log scale, one line per run.
+    Plot the position error against time, log scale, one line per run.
 
     One panel per law and reference for the main matrix, one for the other rows. Colour
     says the cart, a solid line feed-forward on, a dashed one off; lines are drawn widest
@@ -593,15 +601,16 @@ def figure_errors(outcomes, settings):
                        markeredgewidth=2.2, color=colors[configuration.cart],
                        linestyle='none', clip_on=False, zorder=5)
             feedforward = 'on' if configuration.feedforward else 'off'
-            diverged_notes.append(f'{configuration.cart}, feed-forward {feedforward}: '
-                                  f'{outcome.metrics["stopped_at_s"]:.3g} s')
+            diverged_notes.append(Line2D(
+                [], [], color=colors[configuration.cart], marker='x', markeredgewidth=2,
+                linestyle='none', label=f'{configuration.cart}, feed-forward {feedforward}: '
+                f'{outcome.metrics["stopped_at_s"]:.3g} s'))
 
     def note(panel, diverged_notes):
-        # Bottom left: below the start transient of every run, above none of the others.
+        # A legend of the diverged runs, where it hides the fewest lines.
         if diverged_notes:
-            panel.text(0.02, 0.03, 'diverged (stopped at):\n' + '\n'.join(diverged_notes),
-                       transform=panel.transAxes, ha='left', va='bottom', fontsize=8,
-                       bbox={'facecolor': 'white', 'edgecolor': 'grey', 'alpha': 0.9})
+            panel.legend(handles=diverged_notes, loc='best', fontsize=8, title_fontsize=8,
+                         title='diverged, stopped at', framealpha=0.9)
 
     for row, law in enumerate(laws):
         for column in range(columns):
@@ -661,6 +670,8 @@ def figure_errors(outcomes, settings):
                label='diverged: the run stopped here'),
         Line2D([], [], color='grey', linestyle=':',
                label=f'1 cm; {settings.max_position_error:g} m divergence bound'),
+        Line2D([], [], linestyle='none',
+               label='carts drawn widest (red) to narrowest (orange): coinciding runs overlap'),
     ]
     figure.legend(handles=handles, loc='outside lower center', ncol=3, fontsize=9,
                   frameon=False)

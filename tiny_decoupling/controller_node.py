@@ -65,11 +65,15 @@ def reference_acceleration(pose, twist, previous, dt):
 class ControllerNode(ConfiguredNode):
     """The two-loop tracking controller as a node."""
 
+    KEPT_REFERENCES = 64
+
     def __init__(self, **kwargs):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
         self.on_configuration(self.configuration)
         self._odometry = None    # (stamp_ns, pose, twist)
-        self._reference = None   # (stamp_ns, ReferenceSample)
+        # References by stamp, newest last: a reference may run a step ahead of the odometry.
+        self._references = {}
+        self._latest_reference = None  # (stamp_ns, ReferenceSample)
         self._answered_ns = None
         self._command = Float64MultiArray(data=[0.0, 0.0])
         self._publisher = self.create_publisher(Float64MultiArray, 'wheel_torques', CONTROL_QOS)
@@ -98,23 +102,31 @@ class ControllerNode(ConfiguredNode):
         except ValueError as error:
             self.get_logger().warning(f'dropped reference: {error}', throttle_duration_sec=1.0)
             return
-        previous_stamp, previous = self._reference or (stamp, None)
+        previous_stamp, previous = self._latest_reference or (stamp, None)
         acceleration = reference_acceleration(
             pose, twist, previous and previous.twist, (stamp - previous_stamp) * 1e-9)
-        self._reference = (stamp, ReferenceSample(pose, twist, acceleration))
+        sample = ReferenceSample(pose, twist, acceleration)
+        self._latest_reference = (stamp, sample)
+        self._references[stamp] = sample
+        if len(self._references) > self.KEPT_REFERENCES:
+            del self._references[next(iter(self._references))]
         self._answer()
 
     def _answer(self):
-        """Publish the torque for the newest pair of odometry and reference of one stamp."""
-        if self._odometry is None or self._reference is None:
+        """Publish the torque for the odometry once the reference of its stamp is there."""
+        if self._odometry is None:
             return
         stamp, pose, twist = self._odometry
-        if stamp != self._reference[0] or stamp == self._answered_ns:
+        reference = self._references.get(stamp)
+        if reference is None or stamp == self._answered_ns:
             return
         self._answered_ns = stamp
+        # What is older than the answered stamp will not be asked for again.
+        for old in [key for key in self._references if key < stamp]:
+            del self._references[old]
         configuration = self.configuration
-        torque = saturate(configuration.law.torque(pose, world_velocity(pose, twist),
-                                                   self._reference[1]), configuration.max_torque)
+        torque = saturate(configuration.law.torque(pose, world_velocity(pose, twist), reference),
+                          configuration.max_torque)
         if not all(map(math.isfinite, torque)):
             self.get_logger().error('the law gave a non-finite torque; sending zero',
                                     throttle_duration_sec=1.0)

@@ -101,9 +101,9 @@ class AxleCurve:
     - heading theta = atan2(a_dot) (of -a_dot when :attr:`reversing`), speed
       v = |a_dot| (negative when reversing), yaw rate w = (a_dot x a_ddot) / |a_dot|^2 and
       theta_ddot = ((a_dot x a_dddot) - 2 w (a_dot . a_ddot)) / |a_dot|^2;
-    - point c = a + d (cos theta, sin theta), twist (v, d w, w) in the cart's frame and
-      acceleration c_ddot = a_ddot + d (-w^2 (cos theta, sin theta) + theta_ddot
-      (-sin theta, cos theta)), theta_ddot in the world frame.
+    - point c = a + d (cos theta, sin theta), twist (v, d w, w) in the cart's frame, and
+      world-frame acceleration (c_ddot, theta_ddot) with c_ddot = a_ddot +
+      d (-w^2 (cos theta, sin theta) + theta_ddot (-sin theta, cos theta)).
 
     Placement: ``initial_pose`` = (x0, y0, theta0) rotates the local frame by theta0 and
     shifts it so that point c is at (x0, y0) at t = 0. The heading at t = 0 is theta0 plus
@@ -123,9 +123,9 @@ class AxleCurve:
     a periodic velocity (:attr:`velocity_period` None) are tracked from t = 0 on every
     call, which costs time proportional to t.
 
-    The curve must be regular: a_dot = 0 at some t leaves the heading undefined (the cart
-    would have to turn on the spot with its point c off the axle), so such curves are not
-    allowed; :meth:`sample` raises ValueError where it meets one.
+    The curve must be regular: curves with a_dot = 0 somewhere are not allowed, since the
+    heading and w are undefined where the axle stops (a cart cannot pivot there and keep to
+    the curve). :meth:`sample` raises ValueError where it meets such a point.
     """
 
     #: Drive the curve backwards: the heading is that of -a_dot and v < 0.

@@ -1,0 +1,70 @@
+"""One cart chases another through topics: two plants, two controllers, one reference."""
+
+import math
+from pathlib import Path
+import subprocess
+import sys
+
+from conftest import spin_until
+from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message
+
+from tiny_decoupling.bag import read_messages
+from tiny_decoupling.messages import planar_from_odometry
+from tiny_decoupling.node_runtime import make_executor
+from tiny_decoupling.recorder import Recorder
+
+REPO = Path(__file__).resolve().parents[1]
+PARAMS = str(REPO / 'config' / 'chase.yaml')
+DURATION = 6.0
+STEPS = 6000
+TOPICS = {
+    '/clock': 'rosgraph_msgs/msg/Clock',
+    '/cart1/odom': 'nav_msgs/msg/Odometry',
+    '/cart2/odom': 'nav_msgs/msg/Odometry',
+    '/cart1/joint_states': 'sensor_msgs/msg/JointState',
+    '/cart2/joint_states': 'sensor_msgs/msg/JointState',
+    '/cart1/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+    '/cart2/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+    '/cart2/reference': 'nav_msgs/msg/Odometry',
+}
+NODES = [
+    ('reference_node', '/cart2', []),
+    ('controller_node', '/cart2', []),
+    ('controller_node', '/cart1', ['-r', 'reference:=/cart2/odom']),
+    ('plant_node', '/cart1', ['-p', f'duration:={DURATION}']),
+    ('plant_node', '/cart2', ['-p', f'duration:={DURATION}']),
+]
+
+
+def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path):
+    recorder = Recorder(tmp_path / 'bag', dict(TOPICS), context=ros_context)
+    executor = make_executor(ros_context)
+    executor.add_node(recorder)
+    processes = [subprocess.Popen(
+        [sys.executable, '-m', f'tiny_decoupling.{executable}', '--ros-args', '-r',
+         f'__ns:={namespace}', '--params-file', PARAMS, '-p', 'wait_for_recorder:=true', *extra],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        for executable, namespace, extra in NODES]
+    plants = processes[3:]
+    try:
+        spin_until(executor, lambda: all(p.poll() is not None for p in plants)
+                   and recorder.message_counts['/cart1/wheel_torques'] >= STEPS, timeout=120)
+        assert [p.returncode for p in plants] == [0, 0]
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.send_signal(2)
+        for process in processes:
+            process.communicate(timeout=20)
+        recorder.destroy_node()
+    counts = recorder.message_counts
+    assert all(counts[topic] == STEPS for topic in TOPICS), counts
+    poses = {'/cart1/odom': {}, '/cart2/odom': {}}
+    for topic, _, _, data in read_messages(tmp_path / 'bag', topics=list(poses)):
+        stamp, pose, _ = planar_from_odometry(deserialize_message(data, Odometry))
+        poses[topic][stamp] = pose
+    errors = {stamp: math.dist(pose[:2], poses['/cart2/odom'][stamp][:2])
+              for stamp, pose in poses['/cart1/odom'].items()}
+    assert errors[0] > 1.0  # the chaser starts elsewhere
+    assert max(error for stamp, error in errors.items() if stamp >= 5_000_000_000) <= 0.01

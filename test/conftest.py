@@ -37,6 +37,25 @@ def second_context():
     yield from _fresh_context()
 
 
+_EXECUTORS = []
+
+
+def make_test_executor(context):
+    """The package's executor on ``context``, shut down when the test ends."""
+    from tiny_decoupling.node_runtime import make_executor
+    executor = make_executor(context)
+    _EXECUTORS.append(executor)
+    return executor
+
+
+@pytest.fixture(autouse=True)
+def _shut_executors_down():
+    """An executor left running after its context is gone would spin on and starve the rest."""
+    yield
+    while _EXECUTORS:
+        _EXECUTORS.pop().shutdown()
+
+
 def spin_until(executor, condition, timeout=20.0):
     """Spin ``executor`` until ``condition()`` holds; fail the test after ``timeout`` s."""
     deadline = time.monotonic() + timeout

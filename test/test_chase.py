@@ -5,13 +5,12 @@ from pathlib import Path
 import subprocess
 import sys
 
-from conftest import spin_until
+from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 
 from tiny_decoupling.bag import read_messages
 from tiny_decoupling.messages import planar_from_odometry
-from tiny_decoupling.node_runtime import make_executor
 from tiny_decoupling.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,7 +38,7 @@ NODES = [
 
 def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path):
     recorder = Recorder(tmp_path / 'bag', dict(TOPICS), context=ros_context)
-    executor = make_executor(ros_context)
+    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     processes = [subprocess.Popen(
         [sys.executable, '-m', f'tiny_decoupling.{executable}', '--ros-args', '-r',

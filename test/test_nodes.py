@@ -1,8 +1,9 @@
 """The three nodes over real DDS topics, each on its own context, and the lockstep loop."""
 
 import math
+import re
 
-from conftest import spin_until
+from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
@@ -12,15 +13,15 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import PaperLaw, world_velocity
+from tiny_decoupling.control import PaperLaw, world_velocity, wrap_angle
 from tiny_decoupling.controller_node import ControllerNode
 from tiny_decoupling.messages import (
     CONTROL_QOS, fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
 from tiny_decoupling.model import CartParameters
-from tiny_decoupling.node_runtime import ConfigurationError, make_executor
+from tiny_decoupling.node_runtime import ConfigurationError
 from tiny_decoupling.plant_node import PlantNode
 from tiny_decoupling.reference_node import ReferenceNode
-from tiny_decoupling.trajectory import Circle, ReferenceSample
+from tiny_decoupling.trajectory import Circle, make_reference, ReferenceSample
 
 
 class Harness:
@@ -39,7 +40,7 @@ class Harness:
 
 
 def spin_pair(node, node_context, harness, harness_context):
-    executors = [make_executor(node_context), make_executor(harness_context)]
+    executors = [make_test_executor(node_context), make_test_executor(harness_context)]
     executors[0].add_node(node)
     executors[1].add_node(harness.node)
     return executors
@@ -146,7 +147,7 @@ def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(ros_context, f
     reference = ReferenceNode(context=ros_context)
     controller = ControllerNode(context=ros_context, parameter_overrides=[
         Parameter('feedforward', value=feedforward)])
-    executor = make_executor(ros_context)
+    executor = make_test_executor(ros_context)
     for node in (plant, reference, controller):
         executor.add_node(node)
     try:
@@ -190,3 +191,168 @@ def test_bad_parameter_change_is_refused_and_the_old_value_stays(ros_context):
         assert controller.configuration.law.k1 == 50.0
     finally:
         controller.destroy_node()
+
+
+CART_RULES = [
+    ('mass', 0.0, 'mass must be in'),
+    ('mass', math.nan, 'mass out of range'),
+    ('inertia', -1.0, 'inertia out of range'),
+    ('wheel_radius', 0.0, 'wheel_radius out of range'),
+    ('half_track', math.inf, 'half_track out of range'),
+    ('com_offset', -0.5, 'com_offset out of range'),
+    ('inertia', 10.0, 'inertia must differ from mass\\*com_offset\\^2 = 10.0 .* singular'),
+]
+
+
+@pytest.mark.parametrize('node_class', [PlantNode, ControllerNode])
+@pytest.mark.parametrize('name, value, words', CART_RULES)
+def test_cart_model_rules_refuse_at_start(ros_context, node_class, name, value, words):
+    if isinstance(value, float) and value == 0.0 and name == 'mass':
+        value = 0  # an integer: checked by the package, not by rclpy's range
+    with pytest.raises(ConfigurationError, match=words):
+        node_class(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
+
+
+@pytest.mark.parametrize('node_class', [PlantNode, ControllerNode])
+@pytest.mark.parametrize('name, value, words', CART_RULES)
+def test_cart_model_rules_refuse_at_run_time(ros_context, node_class, name, value, words):
+    node = node_class(context=ros_context)
+    try:
+        before = node.get_parameter(name).value
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful
+        assert re.search(words.replace('must be in', 'must be in|out of range'), result.reason)
+        assert node.get_parameter(name).value == before
+    finally:
+        node.destroy_node()
+
+
+def test_indefinite_mass_matrix_is_said_once(ros_context, capfd):
+    plant = PlantNode(context=ros_context)
+    try:
+        assert plant.set_parameters([Parameter('inertia', value=4.0)])[0].successful
+        assert plant.set_parameters([Parameter('inertia', value=15.0)])[0].successful
+        assert plant.set_parameters([Parameter('inertia', value=3.0)])[0].successful
+    finally:
+        plant.destroy_node()
+    assert capfd.readouterr().err.count('the mass matrix is indefinite') == 1
+
+
+def test_io_linearization_needs_point_c_ahead_of_the_axle(ros_context):
+    with pytest.raises(ConfigurationError, match='com_offset must be > 0 for law io_linear'):
+        ControllerNode(context=ros_context, parameter_overrides=[
+            Parameter('law', value='io_linearization'), Parameter('com_offset', value=0.0),
+            Parameter('inertia', value=1.0)])
+
+
+@pytest.mark.parametrize('shape, values', [
+    ('circle', {}),
+    ('line', {'linear_velocity': -1.5}),
+    ('figure_eight', {'size': 3.0, 'period': 12.0}),
+    ('sinusoid', {'linear_velocity': 1.0, 'amplitude': 0.4, 'period': 4.0}),
+])
+def test_reference_shapes_answer_the_clock(ros_context, second_context, shape, values):
+    overrides = [Parameter('shape', value=shape), Parameter('initial_pose', value=[1.0, 2.0, 0.5])]
+    overrides += [Parameter(name, value=value) for name, value in values.items()]
+    reference = ReferenceNode(context=ros_context, parameter_overrides=overrides)
+    harness = Harness(second_context, {'reference': Odometry})
+    clock = harness.publisher(Clock, '/clock')
+    executors = spin_pair(reference, ros_context, harness, second_context)
+    try:
+        spin_both(executors, lambda: clock.get_subscription_count() == 1)
+        clock.publish(Clock(clock=time_from_ns(2_250_000_000)))
+        spin_both(executors, lambda: len(harness.received['reference']) == 1)
+        _, pose, twist = planar_from_odometry(harness.received['reference'][0])
+        expected = make_reference(shape, initial_pose=(1.0, 2.0, 0.5), **values).sample(2.25)
+        np.testing.assert_allclose(pose[:2], expected.pose[:2], atol=1e-12)
+        assert wrap_angle(pose[2] - expected.pose[2]) == pytest.approx(0.0, abs=1e-9)
+        np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
+    finally:
+        reference.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_chase_reference_passes_the_target_on(ros_context, second_context):
+    reference = ReferenceNode(context=ros_context, parameter_overrides=[
+        Parameter('shape', value='chase'), Parameter('target_topic', value='/leader/odom')])
+    harness = Harness(second_context, {'reference': Odometry})
+    target = harness.publisher(Odometry, '/leader/odom')
+    executors = spin_pair(reference, ros_context, harness, second_context)
+    leader = make_odometry('odom', 'leader/base_link')
+    try:
+        spin_both(executors, lambda: target.get_subscription_count() == 1)
+        target.publish(fill_odometry(leader, time_from_ns(7), (1.0, 2.0, 0.3), (1.0, 0.1, 0.1)))
+        leader.pose.pose.orientation.w = 5.0  # not a unit quaternion: dropped
+        target.publish(leader)
+        target.publish(fill_odometry(leader, time_from_ns(8), (1.1, 2.0, 0.3), (1.0, 0.1, 0.1)))
+        spin_both(executors, lambda: len(harness.received['reference']) == 2)
+        stamps = [planar_from_odometry(m)[0] for m in harness.received['reference']]
+        assert stamps == [7, 8]
+        assert harness.received['reference'][0].child_frame_id == 'reference'
+    finally:
+        reference.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_controller_saturates_its_command(ros_context, second_context):
+    controller = ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('max_torque', value=20.0)])
+    harness = Harness(second_context, {'wheel_torques': Float64MultiArray})
+    odometry = harness.publisher(Odometry, 'odom')
+    reference = harness.publisher(Odometry, 'reference')
+    executors = spin_pair(controller, ros_context, harness, second_context)
+    try:
+        spin_both(executors, lambda: odometry.get_subscription_count() == 1
+                  and reference.get_subscription_count() == 1)
+        sample = Circle().sample(0.0)
+        reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
+                                        sample.pose, sample.twist))
+        odometry.publish(fill_odometry(make_odometry('odom', 'base_link'), time_from_ns(0),
+                                       (0.1, 1.0, 0.0), (0.0, 0.0, 0.0)))
+        spin_both(executors, lambda: len(harness.received['wheel_torques']) == 1)
+        # Unsaturated this is (512.5, -387.5) N m (see wheel_torques.png of the paper run).
+        assert list(harness.received['wheel_torques'][0].data) == [20.0, -20.0]
+    finally:
+        controller.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_plant_stops_as_diverged_beyond_the_error_bound(ros_context, second_context):
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('max_position_error', value=0.5)])
+    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
+    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
+    reference = harness.publisher(Odometry, 'reference')
+    executors = spin_pair(plant, ros_context, harness, second_context)
+    try:
+        spin_both(executors, lambda: len(harness.received['odom']) == 1
+                  and reference.get_subscription_count() == 1)
+        reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
+                                        (3.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        spin_both(executors, lambda: plant._reference_position is not None)
+        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
+        spin_both(executors, plant.done.done)
+        assert plant.done.result() == 'diverged' and plant.exit_code == 3
+        assert len(harness.received['odom']) == 1  # nothing published after the stop
+    finally:
+        plant.destroy_node()
+        harness.node.destroy_node()
+
+
+def test_plant_limits_the_torque_it_applies(ros_context, second_context):
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('max_torque', value=1.0), Parameter('linear_friction', value=10.0),
+        Parameter('initial_velocity', value=[1.0, 0.0])])
+    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
+    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
+    executors = spin_pair(plant, ros_context, harness, second_context)
+    try:
+        spin_both(executors, lambda: len(harness.received['odom']) == 1)
+        torques.publish(Float64MultiArray(data=[100.0, 100.0]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 2)
+        _, _, twist = planar_from_odometry(harness.received['odom'][1])
+        # m v_dot = 2 * 1 N m / rho - b_v v = 40 - 10 N at v = 1 m/s.
+        assert twist[0] == pytest.approx(1.0 + 1e-3 * 30.0 / 10.0, rel=1e-3)
+    finally:
+        plant.destroy_node()
+        harness.node.destroy_node()

@@ -7,6 +7,10 @@ import sys
 
 from mcap.reader import make_reader
 import pytest
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+import yaml
 
 from tiny_decoupling.bag import read_messages
 
@@ -105,3 +109,28 @@ def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path):
     assert result.returncode == 1
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith('sim: run failed: plant exited with code 2') and 'singular' in last
+
+
+def test_physical_cart_with_model_mismatch_friction_and_torque_limits(tmp_path):
+    """io_linearization on a real-looking cart: 10 % model error, friction, 100 N m limits."""
+    params = yaml.safe_load((REPO / 'config' / 'physical.yaml').read_text())
+    params['plant']['ros__parameters'].update(
+        linear_friction=2.0, angular_friction=1.0, max_torque=100.0)
+    params['controller']['ros__parameters'].update(mass=11.0, inertia=13.5, max_torque=100.0)
+    path = tmp_path / 'mismatch.yaml'
+    path.write_text(yaml.safe_dump(params))
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(path),
+         '--duration', '4', '--out', str(tmp_path / 'out')],
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / 'out' / 'summary.json').read_text())
+    assert not summary['diverged']
+    assert summary['final_position_error_m'] < 1e-3
+    torques = [deserialize_message(data, Float64MultiArray).data
+               for _, _, _, data in read_messages(tmp_path / 'out' / 'bag', ['/wheel_torques'])]
+    efforts = [deserialize_message(data, JointState).effort
+               for _, _, _, data in read_messages(tmp_path / 'out' / 'bag', ['/joint_states'])]
+    assert len(torques) == len(efforts) == 4000
+    assert max(abs(value) for sample in torques + efforts for value in sample) <= 100.0
+    assert max(abs(value) for sample in torques for value in sample) == 100.0  # it bit

@@ -4,7 +4,8 @@ The reference cart: publishes the target's pose and twist for every tick of /clo
 In lockstep the plant publishes /clock once a step; the reference answers each tick with the
 target at that time, stamped with it, so the controller can pair it with the odometry of the
 same step. The whole path is published once, latched, on ``reference_path`` for RViz and
-Foxglove.
+Foxglove. With ``shape: chase`` the reference is another cart: each message on
+``target_topic`` is passed on as the reference, stamp and all.
 """
 
 from dataclasses import dataclass
@@ -15,22 +16,29 @@ from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
 from .messages import (
-    CONTROL_QOS, fill_odometry, LATCHED_QOS, make_odometry, ns_from_time, time_from_ns)
+    CONTROL_QOS, fill_odometry, LATCHED_QOS, make_odometry, ns_from_time, planar_from_odometry,
+    time_from_ns)
 from .node_runtime import ConfiguredNode, Parameter, run, StartGate, WAIT_FOR_RECORDER
-from .trajectory import Circle
+from .trajectory import make_reference, SHAPES
 
 PARAMETERS = [
-    Parameter('shape', 'circle', 'Reference motion', choices=('circle',)),
-    Parameter('linear_velocity', 2.5, 'Forward speed v_r of the reference cart (m/s)',
-              -100.0, 100.0),
-    Parameter('angular_velocity', 1.0, 'Yaw rate w_r of the reference cart (rad/s)',
-              -100.0, 100.0),
+    Parameter('shape', 'circle', 'Reference motion; chase follows target_topic',
+              choices=SHAPES + ('chase',), read_only=True),
+    Parameter('linear_velocity', 2.5,
+              'Forward speed v_r of the circle, line or sinusoid (m/s)', -100.0, 100.0),
+    Parameter('angular_velocity', 1.0, 'Yaw rate w_r of the circle (rad/s)', -100.0, 100.0),
+    Parameter('size', 2.0, 'Half-width of the figure eight (m)', 0.0, 1e4),
+    Parameter('period', 20.0, 'Period of the figure eight or sinusoid (s)', 0.0, 1e6),
+    Parameter('amplitude', 0.5, 'Amplitude of the sinusoid (m)', 0.0, 1e4),
     Parameter('initial_pose', [0.0, 0.0, 0.0],
-              'Start pose of the reference cart\'s point c [x (m), y (m), theta (rad)]'),
+              'Start of the reference cart\'s point c and the shape\'s heading '
+              '[x (m), y (m), theta (rad)]'),
     Parameter('com_offset', 1.0, 'Distance d of the reference\'s point c ahead of its axle (m)',
               0.0, 1e3),
+    Parameter('target_topic', 'target/odom', 'Odometry of the cart to chase (shape chase)',
+              read_only=True),
     Parameter('path_duration', 0.0,
-              'Time span drawn on reference_path (s); 0 draws one lap (or 10 s if straight)',
+              'Time span drawn on reference_path (s); 0 draws one period (10 s if none)',
               0.0, 1e5),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'reference', 'Frame of the reference cart', read_only=True),
@@ -40,23 +48,25 @@ PARAMETERS = [
 
 @dataclass(frozen=True)
 class ReferenceConfiguration:
-    """The reference motion and how much of it to draw."""
+    """The reference motion (None when chasing) and how much of it to draw."""
 
-    trajectory: Circle
+    trajectory: object
     path_duration: float
 
     @staticmethod
     def build(values):
         """Build and validate from parameter values."""
-        pose = list(values['initial_pose'])
-        if len(pose) != 3 or not all(map(math.isfinite, pose)):
-            raise ValueError('initial_pose must be 3 finite numbers [x, y, theta]')
-        trajectory = Circle(values['linear_velocity'], values['angular_velocity'], tuple(pose),
-                            values['com_offset'])
+        shape = values['shape']
+        if shape == 'chase':
+            return ReferenceConfiguration(None, 0.0)
+        values = dict(values, initial_pose=tuple(values['initial_pose']))
+        trajectory = make_reference(shape, **values)
         span = values['path_duration']
         if span == 0.0:
             w = abs(values['angular_velocity'])
-            span = 2.0 * math.pi / w if w > 1e-9 else 10.0
+            span = {'circle': 2.0 * math.pi / w if w > 1e-9 else 10.0,
+                    'figure_eight': values['period'], 'sinusoid': values['period']}.get(
+                        shape, 10.0)
         return ReferenceConfiguration(trajectory, span)
 
 
@@ -73,14 +83,29 @@ class ReferenceNode(ConfiguredNode):
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self._publish_path()
         recorder = 1 if get('wait_for_recorder').value else 0
-        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe_clock)
+        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe)
 
     def on_configuration(self, configuration):
         """The motion changed at run time: redraw the path."""
         self._publish_path()
 
-    def _subscribe_clock(self):
-        self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
+    def _subscribe(self):
+        if self.configuration.trajectory is None:
+            self.create_subscription(Odometry, self.get_parameter('target_topic').value,
+                                     self._on_target, CONTROL_QOS)
+        else:
+            self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
+
+    def _on_target(self, msg):
+        try:
+            planar_from_odometry(msg)
+        except ValueError as error:
+            self.get_logger().warning(f'dropped target odometry: {error}',
+                                      throttle_duration_sec=1.0)
+            return
+        msg.header.frame_id = self._message.header.frame_id
+        msg.child_frame_id = self._message.child_frame_id
+        self._publisher.publish(msg)
 
     def _on_clock(self, msg):
         sample = self.configuration.trajectory.sample(ns_from_time(msg.clock) * 1e-9)
@@ -88,6 +113,8 @@ class ReferenceNode(ConfiguredNode):
 
     def _publish_path(self):
         config = self.configuration
+        if config.trajectory is None:
+            return
         frame = self._message.header.frame_id
         path = Path()
         path.header.frame_id = frame

@@ -15,6 +15,8 @@ EXECUTABLES = {
     'sim': 'sim',
     'plot': 'plot',
     'compare': 'compare',
+    'replay': 'replay',
+    'recorder_bench': 'recorder_bench',
 }
 
 

@@ -40,10 +40,13 @@ def second_context():
 _EXECUTORS = []
 
 
-def make_test_executor(context):
-    """The package's executor on ``context``, shut down when the test ends."""
+def make_test_executor(context, kind=None):
+    """The package's executor (or ``kind``: 'single') on ``context``, shut down at the end."""
+    from rclpy.executors import SingleThreadedExecutor
+
     from tiny_decoupling.node_runtime import make_executor
-    executor = make_executor(context)
+    executor = SingleThreadedExecutor(context=context) if kind == 'single' else make_executor(
+        context)
     _EXECUTORS.append(executor)
     return executor
 

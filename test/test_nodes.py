@@ -40,7 +40,8 @@ class Harness:
 
 
 def spin_pair(node, node_context, harness, harness_context):
-    executors = [make_test_executor(node_context), make_test_executor(harness_context)]
+    # The node under test on the package's executor, the test's own node on the plain one.
+    executors = [make_test_executor(node_context), make_test_executor(harness_context, 'single')]
     executors[0].add_node(node)
     executors[1].add_node(harness.node)
     return executors

@@ -1,10 +1,16 @@
 """
 The tracking controller: odometry and reference in, wheel torques out.
 
-In lockstep it answers each (odom, reference) pair with the same stamp exactly once. The
-controller has its own model of the cart (mass, inertia, ...), which may differ from the
-plant's. The reference acceleration for feed-forward is derived from successive reference
-twists, so any Odometry source can be the reference (exact for constant twists).
+``lockstep``: it answers each odometry message with the torque for the reference of the same
+stamp, exactly once. ``realtime``: it runs on its own timer at ``control_period`` with the
+newest odometry and reference (the reference extrapolated to the odometry's stamp), and a
+watchdog: when either input is older than ``input_timeout`` it sends zero torque once and
+holds until fresh input comes. Late, out-of-order, far-future and jumping inputs are
+refused; commands are saturated and rate limited; the command array is ordered by
+``joints``, as ros2_control's effort forward-command controller expects. The controller has
+its own model of the cart, which may differ from the plant's. The reference acceleration for
+feed-forward is derived from successive reference twists, so any Odometry source can be the
+reference (exact for constant twists).
 """
 
 from dataclasses import dataclass
@@ -13,37 +19,64 @@ import math
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from .control import LAWS, saturate, world_velocity
-from .messages import CONTROL_QOS, planar_from_odometry
+from .control import LAWS, world_velocity
+from .guards import extrapolate, InputGuard, TorqueShaper
+from .messages import planar_from_odometry
 from .node_runtime import (
-    CART_PARAMETERS, cart_parameters, ConfiguredNode, Parameter, run, StartGate,
-    WAIT_FOR_RECORDER)
+    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
+    run, StartGate, WAIT_FOR_RECORDER)
 from .trajectory import ReferenceSample
+
+WHEELS = ['right_wheel_joint', 'left_wheel_joint']
 
 PARAMETERS = [
     Parameter('law', 'paper', 'Tracking law', choices=tuple(LAWS)),
     Parameter('k0', 1000.0, 'Position gain k0 of the outer loop (1/s^2)', 0.0, 1e9),
     Parameter('k1', 100.0, 'Velocity gain k1 of the outer loop (1/s)', 0.0, 1e6),
     Parameter('feedforward', False, 'Add the reference acceleration to the outer loop'),
+    Parameter('mode', 'lockstep', 'lockstep: answer each odometry stamp; realtime: run on a '
+              'timer at control_period', choices=('lockstep', 'realtime'), read_only=True),
+    Parameter('control_period', 0.001, 'Timer period in realtime mode (s)', 1e-5, 1.0,
+              read_only=True),
+    Parameter('input_timeout', 0.1, 'Realtime: hold with zero torque when odom or reference '
+              'is older than this (s)', 1e-4, 60.0),
+    Parameter('max_reference_jump', 1.0, 'Realtime: refuse a reference this far (m) from '
+              'where the previous one was heading; 0: no check', 0.0, 1e6),
     Parameter('max_torque', 0.0, 'Saturation of each wheel torque command (N m); 0: none',
               0.0, 1e9),
-] + CART_PARAMETERS + [WAIT_FOR_RECORDER]
+    Parameter('max_torque_rate', 0.0, 'Rate limit of each wheel torque command (N m/s); '
+              '0: none', 0.0, 1e12),
+    Parameter('wheel_joints', WHEELS, 'Names of the [right, left] wheel joints',
+              read_only=True),
+    Parameter('joints', WHEELS, 'Joint order of the command array (as the effort controller '
+              'lists them)', read_only=True),
+] + CART_PARAMETERS + QOS_PARAMETERS + [WAIT_FOR_RECORDER]
 
 
 @dataclass(frozen=True)
 class ControllerConfiguration:
-    """The law the controller runs, built from its parameters."""
+    """The law the controller runs and the limits of its commands."""
 
     law: object
     max_torque: float
+    max_torque_rate: float
+    input_timeout: float
+    max_reference_jump: float
+    order: tuple  # command index -> 0 (right) or 1 (left)
 
     @staticmethod
     def build(values):
         """Build and validate from parameter values."""
         law_class = LAWS[values['law']]
+        wheels, joints = list(values['wheel_joints']), list(values['joints'])
+        if len(wheels) != 2 or wheels[0] == wheels[1]:
+            raise ValueError('wheel_joints must name 2 different joints [right, left]')
+        if sorted(joints) != sorted(wheels):
+            raise ValueError(f'joints must be an ordering of wheel_joints {wheels}, got {joints}')
         return ControllerConfiguration(
             law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']),
-            values['max_torque'])
+            values['max_torque'], values['max_torque_rate'], values['input_timeout'],
+            values['max_reference_jump'], tuple(wheels.index(name) for name in joints))
 
 
 def reference_acceleration(pose, twist, previous, dt):
@@ -69,70 +102,139 @@ class ControllerNode(ConfiguredNode):
 
     def __init__(self, **kwargs):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
-        self.on_configuration(self.configuration)
+        self._realtime = self.get_parameter('mode').value == 'realtime'
+        config = self.configuration
+        self._odometry_guard = InputGuard('odom')
+        self._reference_guard = InputGuard('reference')
+        self._shaper = TorqueShaper()
+        self.on_configuration(config)
         self._odometry = None    # (stamp_ns, pose, twist)
         # References by stamp, newest last: a reference may run a step ahead of the odometry.
         self._references = {}
         self._latest_reference = None  # (stamp_ns, ReferenceSample)
         self._answered_ns = None
+        self._holding = False
         self._command = Float64MultiArray(data=[0.0, 0.0])
-        self._publisher = self.create_publisher(Float64MultiArray, 'wheel_torques', CONTROL_QOS)
+        self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
+        self.diagnostics = Diagnostics(self)
         recorder = 1 if self.get_parameter('wait_for_recorder').value else 0
         StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe)
 
     def on_configuration(self, configuration):
-        """Warn once if the model the law assumes is not a physical cart."""
+        """Apply changed limits; warn once if the model is not a physical cart."""
         self.warn_once_if_not_physical(configuration.law.params)
+        self._shaper.max_torque = configuration.max_torque
+        self._shaper.max_torque_rate = configuration.max_torque_rate
+        if self._realtime:
+            self._reference_guard.max_jump = configuration.max_reference_jump
 
     def _subscribe(self):
-        self.create_subscription(Odometry, 'odom', self._on_odometry, CONTROL_QOS)
-        self.create_subscription(Odometry, 'reference', self._on_reference, CONTROL_QOS)
+        self.create_control_subscription(Odometry, 'odom', self._on_odometry)
+        self.create_control_subscription(Odometry, 'reference', self._on_reference)
+        if self._realtime:
+            self.create_wall_timer(self.get_parameter('control_period').value, self._on_timer)
+        self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
-    def _on_odometry(self, msg):
-        try:
-            self._odometry = planar_from_odometry(msg)
-        except ValueError as error:
-            self.get_logger().warning(f'dropped odom: {error}', throttle_duration_sec=1.0)
-            return
-        self._answer()
+    def _refuse(self, what, reason):
+        self.get_logger().warning(f'dropped {what}: {reason}', throttle_duration_sec=1.0)
 
-    def _on_reference(self, msg):
+    def _parse(self, msg, guard):
         try:
             stamp, pose, twist = planar_from_odometry(msg)
         except ValueError as error:
-            self.get_logger().warning(f'dropped reference: {error}', throttle_duration_sec=1.0)
+            self._refuse(guard.name, str(error))
+            return None
+        if self._realtime:
+            reason = guard.check(stamp, pose, twist, self.get_clock().now().nanoseconds)
+            if reason:
+                self._refuse(guard.name, reason)
+                return None
+        return stamp, pose, twist
+
+    def _on_odometry(self, msg):
+        parsed = self._parse(msg, self._odometry_guard)
+        if parsed is not None:
+            self._odometry = parsed
+            if not self._realtime:
+                self._answer_lockstep()
+
+    def _on_reference(self, msg):
+        parsed = self._parse(msg, self._reference_guard)
+        if parsed is None:
             return
+        stamp, pose, twist = parsed
         previous_stamp, previous = self._latest_reference or (stamp, None)
         acceleration = reference_acceleration(
             pose, twist, previous and previous.twist, (stamp - previous_stamp) * 1e-9)
         sample = ReferenceSample(pose, twist, acceleration)
         self._latest_reference = (stamp, sample)
+        if self._realtime:
+            return
         self._references[stamp] = sample
         if len(self._references) > self.KEPT_REFERENCES:
             del self._references[next(iter(self._references))]
-        self._answer()
+        self._answer_lockstep()
 
-    def _answer(self):
+    def _answer_lockstep(self):
         """Publish the torque for the odometry once the reference of its stamp is there."""
         if self._odometry is None:
             return
-        stamp, pose, twist = self._odometry
+        stamp = self._odometry[0]
         reference = self._references.get(stamp)
         if reference is None or stamp == self._answered_ns:
             return
+        dt = 0.0 if self._answered_ns is None else (stamp - self._answered_ns) * 1e-9
         self._answered_ns = stamp
         # What is older than the answered stamp will not be asked for again.
         for old in [key for key in self._references if key < stamp]:
             del self._references[old]
-        configuration = self.configuration
-        torque = saturate(configuration.law.torque(pose, world_velocity(pose, twist), reference),
-                          configuration.max_torque)
+        self._send(self._law_torque(reference), dt)
+
+    def _on_timer(self):
+        """Realtime: one control period with the newest inputs, or hold if they are stale."""
+        now = self.get_clock().now().nanoseconds
+        timeout = self.configuration.input_timeout
+        ages = {'odom': self._odometry_guard.age(now),
+                'reference': self._reference_guard.age(now)}
+        stale = [f'{name} {age:.3f} s old' for name, age in ages.items() if age > timeout]
+        if stale:
+            if not self._holding and self._odometry is not None:
+                self._holding = True
+                self._publish(self._shaper.stop())
+                self.get_logger().warning(
+                    f'holding with zero torque: {", ".join(stale)} (input_timeout {timeout} s)')
+            self.diagnostics.report(Diagnostics.WARN, 'holding: ' + ', '.join(stale),
+                                    **{f'{name}_age_s': f'{age:.3f}' for name, age in ages.items()})
+            return
+        if self._holding:
+            self._holding = False
+            self.get_logger().info('fresh input: tracking again')
+        odometry_stamp = self._odometry[0]
+        reference_stamp, sample = self._latest_reference
+        self._send(self._law_torque(extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)),
+                   self.get_parameter('control_period').value)
+        self.diagnostics.report(Diagnostics.OK, 'tracking', law=self.configuration.law.name)
+
+    def _law_torque(self, reference):
+        _, pose, twist = self._odometry
+        torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
         if not all(map(math.isfinite, torque)):
             self.get_logger().error('the law gave a non-finite torque; sending zero',
                                     throttle_duration_sec=1.0)
-            torque = (0.0, 0.0)
-        self._command.data = [torque[0], torque[1]]
+            self.diagnostics.report(Diagnostics.ERROR, 'the law gave a non-finite torque')
+            return (0.0, 0.0)
+        return torque
+
+    def _send(self, torque, dt):
+        self._publish(self._shaper.shape(torque, dt))
+
+    def _publish(self, torque):
+        self._command.data = [torque[index] for index in self.configuration.order]
         self._publisher.publish(self._command)
+
+    def on_exit(self):
+        """The last word on the wheels is zero torque."""
+        self._publish(self._shaper.stop())
 
 
 def main(args=None):

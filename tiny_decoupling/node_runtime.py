@@ -12,14 +12,18 @@ import os
 import signal
 import sys
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
@@ -77,6 +81,14 @@ WAIT_FOR_RECORDER = Parameter(
     'wait_for_recorder', False,
     'Start only once a recorder also subscribes to each of this node\'s topics', read_only=True)
 
+
+# The QoS of the control topics (odom, reference, wheel_torques).
+QOS_PARAMETERS = [
+    Parameter('qos_reliability', 'reliable', 'Reliability of odom, reference and wheel_torques',
+              choices=('reliable', 'best_effort'), read_only=True),
+    Parameter('qos_depth', 10, 'History depth of odom, reference and wheel_torques', 1, 100000,
+              read_only=True),
+]
 
 # The cart's model, as the plant simulates it and as the controller assumes it.
 CART_PARAMETERS = [
@@ -170,9 +182,72 @@ class ConfiguredNode(Node):
             f'inertia < mass*com_offset^2 ({cart.inertia:g} < {cart.mass * cart.com_offset**2:g}):'
             ' the mass matrix is indefinite, this is not a physical cart')
 
+    def control_qos(self):
+        """The QoS of the control topics, from qos_reliability and qos_depth."""
+        reliability = {'reliable': ReliabilityPolicy.RELIABLE,
+                       'best_effort': ReliabilityPolicy.BEST_EFFORT}[
+                           self.get_parameter('qos_reliability').value]
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                          depth=self.get_parameter('qos_depth').value, reliability=reliability,
+                          durability=DurabilityPolicy.VOLATILE)
+
+    def create_control_publisher(self, msg_type, topic):
+        """A publisher of a control topic that logs subscribers asking for incompatible QoS."""
+        return self.create_publisher(
+            msg_type, topic, self.control_qos(), event_callbacks=PublisherEventCallbacks(
+                incompatible_qos=lambda event: self._incompatible(topic, 'subscriber', event)))
+
+    def create_control_subscription(self, msg_type, topic, callback):
+        """A subscription of a control topic that logs publishers offering incompatible QoS."""
+        return self.create_subscription(
+            msg_type, topic, callback, self.control_qos(),
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=lambda event: self._incompatible(topic, 'publisher', event)))
+
+    def _incompatible(self, topic, peer, event):
+        policy = QoSPolicyKind(event.last_policy_kind).name
+        self.get_logger().warning(
+            f'a {peer} of {topic} has an incompatible QoS ({policy}); no messages pass between '
+            f'them ({event.total_count} such so far). Check qos_reliability on both sides.')
+
     def create_wall_timer(self, period, callback):
         """A timer on the steady clock, whatever ``use_sim_time`` says."""
         return self.create_timer(period, callback, clock=self._steady_clock)
+
+
+class Diagnostics:
+    """
+    The node's state on /diagnostics (diagnostic_msgs/DiagnosticArray), as rqt and Foxglove
+    show it: published at once when the level or message changes, and once a second.
+    """
+
+    OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+    def __init__(self, node):
+        self._node = node
+        self._publisher = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._status = DiagnosticStatus(
+            name=f'{node.get_fully_qualified_name()}', hardware_id=node.get_name(),
+            level=self.OK, message='starting')
+        node.create_wall_timer(1.0, self._publish)
+
+    @property
+    def level(self):
+        """The level last reported."""
+        return self._status.level
+
+    def report(self, level, message, **values):
+        """Set the node's state; publishes at once if level or message changed."""
+        changed = (level, message) != (self._status.level, self._status.message)
+        self._status.level, self._status.message = level, message
+        self._status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        if changed:
+            self._publish()
+
+    def _publish(self):
+        array = DiagnosticArray(status=[self._status])
+        array.header.stamp = self._node.get_clock().now().to_msg()
+        self._publisher.publish(array)
 
 
 class StartGate:
@@ -199,6 +274,8 @@ class StartGate:
         return self._timer is None
 
     def _poll(self):
+        if self._timer is None:  # a tick queued before the timer was destroyed
+            return
         missing = [(pub.topic_name, pub.get_subscription_count(), count)
                    for pub, count in self._requirements if pub.get_subscription_count() < count]
         if missing:

@@ -23,8 +23,8 @@ from .messages import (
     CONTROL_QOS, fill_odometry, make_odometry, ns_from_time, time_from_ns, torque_from_message)
 from .model import CartIntegrator, CartParameters
 from .node_runtime import (
-    CART_PARAMETERS, cart_parameters, ConfiguredNode, Parameter, run, StartGate,
-    WAIT_FOR_RECORDER)
+    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
+    run, StartGate, WAIT_FOR_RECORDER)
 
 PARAMETERS = CART_PARAMETERS + [
     Parameter('initial_pose', [0.1, 1.0, 0.0], 'Start pose [x (m), y (m), theta (rad)]',
@@ -45,6 +45,10 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('max_position_error', 5.0,
               'Stop as diverged when point c is farther than this from the reference (m); '
               '0: no bound', 0.0, 1e9),
+    Parameter('publish_rate', 1000.0, 'Realtime: odometry and joint_states rate (Hz)', 1e-3,
+              1e6, read_only=True),
+    Parameter('torque_timeout', 0.1, 'Realtime: apply zero torque when no torque came for '
+              'this long (s)', 1e-4, 60.0),
     Parameter('publish_clock', True, 'Own sim time and publish /clock (lockstep); false: '
               'follow another plant\'s /clock, for several carts in one lockstep run',
               read_only=True),
@@ -56,6 +60,7 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('child_frame_id', 'base_link', 'Frame of the published twist', read_only=True),
     Parameter('joints', ['right_wheel_joint', 'left_wheel_joint'],
               'Names of the [right, left] wheel joints in joint_states', read_only=True),
+] + QOS_PARAMETERS + [
     WAIT_FOR_RECORDER,
 ]
 
@@ -129,9 +134,10 @@ class PlantNode(ConfiguredNode):
         self._odometry = make_odometry(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointState(name=list(get('joints').value))
         self._clock_message = Clock()
-        self._odometry_publisher = self.create_publisher(Odometry, 'odom', CONTROL_QOS)
+        self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_publisher(JointState, 'joint_states', CONTROL_QOS)
-        self.create_subscription(Float64MultiArray, 'wheel_torques', self._on_torque, CONTROL_QOS)
+        self.create_control_subscription(Float64MultiArray, 'wheel_torques', self._on_torque)
+        self.diagnostics = Diagnostics(self)
         for topic in self._followers:
             self.create_subscription(
                 Odometry, topic, lambda msg, topic=topic: self._on_follower(topic, msg),
@@ -159,7 +165,7 @@ class PlantNode(ConfiguredNode):
         if self.configuration.max_position_error > 0.0:
             # Only now: a reader of reference must not be what opens the reference's start
             # gate, which waits for the controller.
-            self.create_subscription(Odometry, 'reference', self._on_reference, CONTROL_QOS)
+            self.create_control_subscription(Odometry, 'reference', self._on_reference)
         start()
 
     def on_configuration(self, configuration):
@@ -182,6 +188,7 @@ class PlantNode(ConfiguredNode):
             torque = (0.0, 0.0)
         if self.configuration.mode == 'realtime':
             self._torque = torque
+            self._torque_received_at = time.monotonic()
             return
         if not self._awaiting_torque:
             self.get_logger().warning('wheel torque arrived between steps; ignored',
@@ -280,15 +287,36 @@ class PlantNode(ConfiguredNode):
 
     def _start_realtime(self):
         self._started_at = time.monotonic()
-        self._realtime_timer = self.create_wall_timer(
-            self.configuration.control_period, self._realtime_tick)
+        self._torque_received_at = None
+        self._timed_out = False
+        period = self.configuration.control_period
+        rate = self.get_parameter('publish_rate').value
+        self._publish_every = max(1, int(round(1.0 / (rate * period))))
+        self._realtime_timer = self.create_wall_timer(period, self._realtime_tick)
         self._publish_state(self.get_clock().now().to_msg())
 
     def _realtime_tick(self):
+        """One control period on wall time; zero torque once the torques stop coming."""
         if self.done.done():
             return
+        timeout = self.get_parameter('torque_timeout').value
+        waited = (math.inf if self._torque_received_at is None
+                  else time.monotonic() - self._torque_received_at)
+        if waited > timeout:
+            self._torque = (0.0, 0.0)
+            if not self._timed_out and self._torque_received_at is not None:
+                self.get_logger().warning(
+                    f'no wheel torque for {waited:.3f} s (torque_timeout {timeout} s): '
+                    'applying zero torque')
+            self._timed_out = True
+            self.diagnostics.report(Diagnostics.WARN, 'no wheel torques: zero torque applied')
+        elif self._timed_out:
+            self._timed_out = False
+            self.get_logger().info('wheel torques again')
+            self.diagnostics.report(Diagnostics.OK, 'running')
         self._advance()
-        self._publish_state(self.get_clock().now().to_msg())
+        if self.step_index % self._publish_every == 0 and not self.done.done():
+            self._publish_state(self.get_clock().now().to_msg())
 
 
 def main(args=None):

@@ -18,7 +18,8 @@ from rosgraph_msgs.msg import Clock
 from .messages import (
     CONTROL_QOS, fill_odometry, LATCHED_QOS, make_odometry, ns_from_time, planar_from_odometry,
     time_from_ns)
-from .node_runtime import ConfiguredNode, Parameter, run, StartGate, WAIT_FOR_RECORDER
+from .node_runtime import (
+    ConfiguredNode, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
 from .trajectory import make_reference, SHAPES
 
 PARAMETERS = [
@@ -40,10 +41,13 @@ PARAMETERS = [
     Parameter('path_duration', 0.0,
               'Time span drawn on reference_path (s); 0 draws one period (10 s if none)',
               0.0, 1e5),
+    Parameter('mode', 'lockstep', 'lockstep: answer each /clock tick; realtime: publish on '
+              'wall time at publish_rate', choices=('lockstep', 'realtime'), read_only=True),
+    Parameter('publish_rate', 100.0, 'Realtime: rate of the reference (Hz)', 1e-3, 1e6,
+              read_only=True),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'reference', 'Frame of the reference cart', read_only=True),
-    WAIT_FOR_RECORDER,
-]
+] + QOS_PARAMETERS + [WAIT_FOR_RECORDER]
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,7 @@ class ReferenceNode(ConfiguredNode):
         super().__init__('reference', PARAMETERS, ReferenceConfiguration.build, **kwargs)
         get = self.get_parameter
         self._message = make_odometry(get('frame_id').value, get('child_frame_id').value)
-        self._publisher = self.create_publisher(Odometry, 'reference', CONTROL_QOS)
+        self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self._publish_path()
         recorder = 1 if get('wait_for_recorder').value else 0
@@ -91,8 +95,11 @@ class ReferenceNode(ConfiguredNode):
 
     def _subscribe(self):
         if self.configuration.trajectory is None:
-            self.create_subscription(Odometry, self.get_parameter('target_topic').value,
-                                     self._on_target, CONTROL_QOS)
+            self.create_control_subscription(
+                Odometry, self.get_parameter('target_topic').value, self._on_target)
+        elif self.get_parameter('mode').value == 'realtime':
+            self._started_ns = self.get_clock().now().nanoseconds
+            self.create_wall_timer(1.0 / self.get_parameter('publish_rate').value, self._on_timer)
         else:
             self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
 
@@ -106,6 +113,13 @@ class ReferenceNode(ConfiguredNode):
         msg.header.frame_id = self._message.header.frame_id
         msg.child_frame_id = self._message.child_frame_id
         self._publisher.publish(msg)
+
+    def _on_timer(self):
+        """Realtime: the reference at the time since this node started, stamped now."""
+        now = self.get_clock().now()
+        sample = self.configuration.trajectory.sample((now.nanoseconds - self._started_ns) * 1e-9)
+        self._publisher.publish(
+            fill_odometry(self._message, now.to_msg(), sample.pose, sample.twist))
 
     def _on_clock(self, msg):
         sample = self.configuration.trajectory.sample(ns_from_time(msg.clock) * 1e-9)

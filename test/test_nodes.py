@@ -62,7 +62,8 @@ def test_plant_answers_torques_with_odometry(ros_context, second_context):
     try:
         # The plant starts once /clock and odom are matched, with step 0: the cart at rest.
         spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and len(harness.received['/clock']) == 1)
+                  and len(harness.received['/clock']) == 1
+                  and torques.get_subscription_count() == 1)
         stamp, pose, twist = planar_from_odometry(harness.received['odom'][0])
         assert stamp == 0 and pose == pytest.approx((0.1, 1.0, 0.0)) and twist == (0, 0, 0)
         assert harness.received['/clock'][0].clock.sec == 0
@@ -327,7 +328,8 @@ def test_plant_stops_as_diverged_beyond_the_error_bound(ros_context, second_cont
     executors = spin_pair(plant, ros_context, harness, second_context)
     try:
         spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and reference.get_subscription_count() == 1)
+                  and reference.get_subscription_count() == 1
+                  and torques.get_subscription_count() == 1)
         reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
                                         (3.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
         spin_both(executors, lambda: plant._reference_position is not None)
@@ -348,7 +350,8 @@ def test_plant_limits_the_torque_it_applies(ros_context, second_context):
     torques = harness.publisher(Float64MultiArray, 'wheel_torques')
     executors = spin_pair(plant, ros_context, harness, second_context)
     try:
-        spin_both(executors, lambda: len(harness.received['odom']) == 1)
+        spin_both(executors, lambda: len(harness.received['odom']) == 1
+                  and torques.get_subscription_count() == 1)
         torques.publish(Float64MultiArray(data=[100.0, 100.0]))
         spin_both(executors, lambda: len(harness.received['odom']) == 2)
         _, _, twist = planar_from_odometry(harness.received['odom'][1])

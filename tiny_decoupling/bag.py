@@ -16,6 +16,15 @@ directory's own name), laid out as rosbag2 on Jazzy writes them:
 - ``metadata.yaml`` in the version 9 layout: QoS profiles as a YAML sequence with policy
   names (``keep_last``, ``reliable``, ...), ``type_description_hash`` per topic, ``files``,
   ``custom_data`` and ``ros_distro``.
+- Splitting as rosbag2_cpp's ``SequentialWriter``: before a message is written, the current
+  file is closed and ``<name>_<n+1>.mcap`` opened if the file has reached ``max_bagfile_size``
+  bytes or the message is more than ``max_bagfile_duration`` after the file's first message.
+  Every file registers every topic; ``metadata.yaml`` lists each file with its start,
+  duration and message count.
+
+A writer killed before :meth:`BagWriter.close` leaves its last file without a summary and the
+bag without ``metadata.yaml``. :func:`read_messages` and :func:`read_metadata` read such a bag
+up to its last complete chunk; :func:`reindex` repairs it for every other reader.
 
 This module imports no ROS package, so plotting and analysis tools can use it on a machine
 without ROS. The message definitions and type hashes come from the ``.msg`` and ``.json``
@@ -44,6 +53,7 @@ __all__ = [
     'message_definition',
     'read_messages',
     'read_metadata',
+    'reindex',
     'type_hash',
 ]
 
@@ -58,6 +68,13 @@ METADATA_RECORD_NAME = 'rosbag2'
 SERIALIZED_METADATA_KEY = 'serialized_metadata'
 DEFAULT_CHUNK_SIZE = 256 * 1024
 DEFAULT_ROS_DISTRO = 'jazzy'
+# rosbag2's MCAP storage refuses smaller split sizes (get_minimum_split_file_size).
+MINIMUM_SPLIT_SIZE = 1024
+# Bytes of an MCAP Message record besides its data: opcode, length, channel id, sequence and
+# the two times.
+MESSAGE_RECORD_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
+# Suffix of a file being rewritten by reindex(); not matched by the '*.mcap' of a bag.
+RECOVERING_SUFFIX = '.partial'
 
 _DELIMITER = '=' * 80 + '\n'
 # Field types in .msg text ('foo_msgs/Bar' in 'foo_msgs/Bar[] bar'), as rosbag2 parses them.
@@ -364,14 +381,16 @@ class _FlushingStream:
 
     def __init__(self, path: Path):
         self._file = open(path, 'xb')
+        self._position = 0
 
     def write(self, data) -> int:
         written = self._file.write(data)
         self._file.flush()
+        self._position += written
         return written
 
     def tell(self) -> int:
-        return self._file.tell()
+        return self._position
 
     def flush(self) -> None:
         self._file.flush()
@@ -397,6 +416,15 @@ class _BagFile:
         self.message_count = 0
         self.first_time: Optional[int] = None
         self.last_time: Optional[int] = None
+        # Bytes of the messages in the chunk in progress (uncompressed), not on disk yet.
+        self._pending = 0
+
+    @property
+    def size(self) -> int:
+        """
+        Bytes of the file: those written, plus the chunk in progress at its uncompressed size.
+        """
+        return self.stream.tell() + self._pending
 
     def add_topic(self, topic: _Topic) -> None:
         schema_id = self.schema_ids.get(topic.type_name)
@@ -417,9 +445,14 @@ class _BagFile:
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int,
               sequence: int) -> None:
+        written = self.stream.tell()
         self.writer.add_message(
             channel_id=self.channel_ids[topic], log_time=log_time, data=data,
             publish_time=publish_time, sequence=sequence)
+        if self.stream.tell() != written:
+            self._pending = 0  # the chunk, with this message, went to disk
+        else:
+            self._pending += len(data) + MESSAGE_RECORD_OVERHEAD
         self.message_counts[topic] += 1
         self.message_count += 1
         if self.first_time is None or log_time < self.first_time:
@@ -441,6 +474,10 @@ class _BagFile:
         self.writer.add_metadata(METADATA_RECORD_NAME, {
             SERIALIZED_METADATA_KEY: _dump_yaml(metadata),
         })
+
+    def flush(self) -> None:
+        self.writer.flush()
+        self._pending = 0
 
     def close(self) -> None:
         self.writer.finish()

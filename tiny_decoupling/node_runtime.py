@@ -252,7 +252,8 @@ class Diagnostics:
 
 class StartGate:
     """
-    Call ``start`` once every listed publisher has enough matched subscriptions.
+    Call ``start`` once every listed publisher has enough matched subscriptions (and every
+    listed subscription enough matched publishers).
 
     Matching is seen from the publisher's side, which is the side that decides whether a
     reliable, volatile message reaches a subscriber; a node that starts talking only after
@@ -276,13 +277,16 @@ class StartGate:
     def _poll(self):
         if self._timer is None:  # a tick queued before the timer was destroyed
             return
-        missing = [(pub.topic_name, pub.get_subscription_count(), count)
-                   for pub, count in self._requirements if pub.get_subscription_count() < count]
+        missing = []
+        for entity, count in self._requirements:
+            have = (entity.get_subscription_count() if hasattr(entity, 'get_subscription_count')
+                    else entity.get_publisher_count())
+            if have < count:
+                missing.append(f'{entity.topic_name} {have}/{count}')
         if missing:
             self._waited += 1
             if self._waited % int(5.0 / self.POLL_PERIOD) == 0:
-                self._node.get_logger().info('waiting for subscribers: ' + ', '.join(
-                    f'{topic} {have}/{need}' for topic, have, need in missing))
+                self._node.get_logger().info('waiting for peers: ' + ', '.join(missing))
             return
         self._node.destroy_timer(self._timer)
         self._timer = None

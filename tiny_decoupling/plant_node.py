@@ -112,6 +112,8 @@ class PlantNode(ConfiguredNode):
     so several carts run in one deterministic lockstep.
     """
 
+    MAX_CATCH_UP = 100  # realtime: control periods integrated at most in one late tick
+
     def __init__(self, **kwargs):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
         config = self.configuration
@@ -136,7 +138,8 @@ class PlantNode(ConfiguredNode):
         self._clock_message = Clock()
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_publisher(JointState, 'joint_states', CONTROL_QOS)
-        self.create_control_subscription(Float64MultiArray, 'wheel_torques', self._on_torque)
+        torques = self.create_control_subscription(
+            Float64MultiArray, 'wheel_torques', self._on_torque)
         self.diagnostics = Diagnostics(self)
         for topic in self._followers:
             self.create_subscription(
@@ -147,7 +150,8 @@ class PlantNode(ConfiguredNode):
         odom_subscribers = get('odom_subscribers').value
         needs = [(self._joint_publisher, recorder)]
         if config.mode == 'realtime':
-            needs.append((self._odometry_publisher, recorder))
+            # A simulated cart in real time starts moving once a controller is connected.
+            needs += [(self._odometry_publisher, odom_subscribers + recorder), (torques, 1)]
             start = self._start_realtime
         elif self._owns_clock:
             self._clock_publisher = self.create_publisher(Clock, '/clock', CONTROL_QOS)
@@ -293,6 +297,7 @@ class PlantNode(ConfiguredNode):
         rate = self.get_parameter('publish_rate').value
         self._publish_every = max(1, int(round(1.0 / (rate * period))))
         self._realtime_timer = self.create_wall_timer(period, self._realtime_tick)
+        self._last_tick = time.monotonic()
         self._publish_state(self.get_clock().now().to_msg())
 
     def _realtime_tick(self):
@@ -314,8 +319,20 @@ class PlantNode(ConfiguredNode):
             self._timed_out = False
             self.get_logger().info('wheel torques again')
             self.diagnostics.report(Diagnostics.OK, 'running')
-        self._advance()
-        if self.step_index % self._publish_every == 0 and not self.done.done():
+        # Integrate the wall time that has passed, in control periods: a late tick catches up.
+        now = time.monotonic()
+        periods = min(self.MAX_CATCH_UP, max(1, round((now - self._last_tick)
+                                                       / self.configuration.control_period)))
+        self._last_tick += periods * self.configuration.control_period
+        if now - self._last_tick > self.configuration.control_period:
+            self._last_tick = now  # too far behind: let that time go
+        published = False
+        for _ in range(periods):
+            self._advance()
+            if self.done.done():
+                return
+            published |= self.step_index % self._publish_every == 0
+        if published:
             self._publish_state(self.get_clock().now().to_msg())
 
 

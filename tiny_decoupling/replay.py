@@ -153,16 +153,16 @@ def _known(value, enum):
     return enum.SYSTEM_DEFAULT if value == enum.UNKNOWN else value
 
 
-def playback_qos(offered) -> Tuple[QoSProfile, Optional[str]]:
+def playback_qos(offered, depth: int = PLAYBACK_DEPTH) -> Tuple[QoSProfile, Optional[str]]:
     """
     Choose the QoS to replay a topic with from its recorded offers, as rosbag2 play does.
 
-    Returns the profile and, when the offers disagree, why the default was used instead.
-    A policy recorded as unknown is offered as the system default.
+    Returns the profile (keep-last ``depth``) and, when the offers disagree, why the default
+    was used instead. A policy recorded as unknown is offered as the system default.
     """
     profiles = parse_qos_profiles(offered)
     default = QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=PLAYBACK_DEPTH,
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
     if not profiles:
         return default, None
@@ -171,7 +171,7 @@ def playback_qos(offered) -> Tuple[QoSProfile, Optional[str]]:
                          'with the rosbag2 default (reliable, volatile, keep-last 10)')
     first = profiles[0]
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=PLAYBACK_DEPTH,
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=_known(first['reliability'], ReliabilityPolicy),
         durability=_known(first['durability'], DurabilityPolicy),
         deadline=first['deadline'], lifespan=first['lifespan'],
@@ -430,6 +430,9 @@ class Replayer(Node):
         Replay this many seconds of bag time (messages at the very end included).
     wait_for_subscribers : int
         Start only once every publisher is matched with this many subscriptions.
+    qos_depth : int
+        History depth of every replayed topic (rosbag2 play's is 10). A reliable keep-last
+        publisher drops what its subscribers have not acknowledged beyond this depth.
     buffer_messages, buffer_bytes : int
         Bounds of the read-ahead buffer.
     **kwargs
@@ -441,9 +444,11 @@ class Replayer(Node):
                  clock_frequency: Optional[float] = None, clock_topics: Iterable[str] = (),
                  topics: Optional[Iterable[str]] = None, remap: Iterable[str] = (),
                  start_offset: float = 0.0, duration: Optional[float] = None,
-                 wait_for_subscribers: int = 0, buffer_messages: int = BUFFER_MESSAGES,
+                 wait_for_subscribers: int = 0, qos_depth: int = PLAYBACK_DEPTH,
+                 buffer_messages: int = BUFFER_MESSAGES,
                  buffer_bytes: int = BUFFER_BYTES, **kwargs):
-        _check_options(rate, clock_frequency, start_offset, duration, wait_for_subscribers)
+        _check_options(rate, clock_frequency, start_offset, duration, wait_for_subscribers,
+                       qos_depth)
         rules = [parse_remap(rule) for rule in remap]
         cli_args = list(kwargs.pop('cli_args', None) or [])
         if rules:
@@ -457,7 +462,7 @@ class Replayer(Node):
         try:
             metadata = read_metadata(bag)
             self._replayed = self._create_publishers(
-                metadata, topics, publishes_clock, self._clock_topics)
+                metadata, topics, publishes_clock, self._clock_topics, int(qos_depth))
             start = int(metadata.get('starting_time', {}).get('nanoseconds_since_epoch', 0))
             self._origin = start + int(round(start_offset * _NANOSECONDS_PER_SECOND))
             last = (None if duration is None
@@ -493,7 +498,7 @@ class Replayer(Node):
 
     # -- set-up -----------------------------------------------------------------------------
 
-    def _create_publishers(self, metadata, topics, publishes_clock, clock_topics):
+    def _create_publishers(self, metadata, topics, publishes_clock, clock_topics, depth):
         entries = {}
         for entry in metadata.get('topics_with_message_count') or []:
             info = entry.get('topic_metadata') or {}
@@ -524,7 +529,7 @@ class Replayer(Node):
             except LookupError as error:
                 logger.warning(f'not replaying {name}: {error}')
                 continue
-            qos, warning = playback_qos(info.get('offered_qos_profiles'))
+            qos, warning = playback_qos(info.get('offered_qos_profiles'), depth)
             if warning:
                 logger.warning(f'{name}: {warning}')
             publishers[name] = (self.create_publisher(msg_type, name, qos), qos)
@@ -695,7 +700,8 @@ class Replayer(Node):
         super().destroy_node()
 
 
-def _check_options(rate, clock_frequency, start_offset, duration, wait_for_subscribers):
+def _check_options(rate, clock_frequency, start_offset, duration, wait_for_subscribers,
+                   qos_depth):
     """
     Refuse option values a replay cannot run with, naming the option.
     """
@@ -710,6 +716,8 @@ def _check_options(rate, clock_frequency, start_offset, duration, wait_for_subsc
         raise ValueError(f'duration must be >= 0 s, got {duration!r}')
     if int(wait_for_subscribers) < 0:
         raise ValueError(f'wait for subscribers must be >= 0, got {wait_for_subscribers!r}')
+    if int(qos_depth) < 1:
+        raise ValueError(f'qos depth must be >= 1, got {qos_depth!r}')
 
 
 def parse_arguments(argv) -> argparse.Namespace:
@@ -741,6 +749,10 @@ def parse_arguments(argv) -> argparse.Namespace:
     parser.add_argument(
         '--wait-for-subscribers', type=int, default=0, metavar='N',
         help='start once every replayed topic has N matched subscriptions (default 0: at once)')
+    parser.add_argument(
+        '--qos-depth', type=int, default=PLAYBACK_DEPTH, metavar='N',
+        help=f'history depth of the replayed topics (default {PLAYBACK_DEPTH}, as ros2 bag '
+             'play); deeper lets slow subscribers catch up without losing messages')
     return parser.parse_args(argv)
 
 
@@ -760,7 +772,7 @@ def main(args=None) -> int:
                 options.bag, rate=options.rate, loop=options.loop, clock_frequency=options.clock,
                 clock_topics=options.clock_topics, topics=options.topics, remap=options.remap,
                 start_offset=options.start_offset, duration=options.duration,
-                wait_for_subscribers=options.wait_for_subscribers)
+                wait_for_subscribers=options.wait_for_subscribers, qos_depth=options.qos_depth)
         except (ValueError, LookupError, OSError) as error:
             raise ConfigurationError(str(error)) from None
 

@@ -60,7 +60,7 @@ class Experiment:
 
     PROGRESS_PERIOD = 0.5  # s
 
-    def __init__(self, params_file, duration, out_dir, context):
+    def __init__(self, params_file, duration, out_dir, context, realtime=False):
         from .recorder import Recorder  # imports rclpy message types, keep it lazy
         self.params_file = str(params_file)
         self.duration = duration
@@ -69,6 +69,7 @@ class Experiment:
         self.period = float(plant.get('control_period', 0.001))
         self.steps = int(round(duration / self.period))
         self.context = context
+        self.realtime = realtime
         self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
         self.processes = {}
         self.finished = Future()
@@ -81,6 +82,9 @@ class Experiment:
         logs = self.out_dir / 'logs'
         logs.mkdir(parents=True, exist_ok=True)
         extra = {'plant': ['-p', f'duration:={self.duration!r}']}
+        if self.realtime:
+            for name in NODES:
+                extra.setdefault(name, []).extend(['-p', 'mode:=realtime'])
         for name in NODES:
             command = [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
                        '--params-file', self.params_file, '-p', 'wait_for_recorder:=true',
@@ -155,7 +159,7 @@ class Experiment:
             print(file=sys.stderr)
 
 
-def run_experiment(params_file, duration, out_dir):
+def run_experiment(params_file, duration, out_dir, realtime=False):
     """Run, record, summarise and plot one experiment; returns the summary dict."""
     from .analysis import load_run, summarize
     from .plot import make_figures
@@ -167,7 +171,7 @@ def run_experiment(params_file, duration, out_dir):
     rclpy.init(context=context)
     experiment = None
     try:
-        experiment = Experiment(params_file, duration, out_dir, context)
+        experiment = Experiment(params_file, duration, out_dir, context, realtime)
         executor = make_executor(context)
         executor.add_node(experiment.recorder)
         experiment.start()
@@ -185,9 +189,11 @@ def run_experiment(params_file, duration, out_dir):
     run = load_run(out_dir / 'bag')
     summary = summarize(run)
     summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period))
+    if realtime:
+        summary.update(_command_spacing(out_dir / 'bag', experiment.period))
     summary['diverged'] = experiment.divergence is not None
     summary['divergence_reason'] = experiment.divergence
-    if not summary['diverged'] and summary['steps'] < experiment.steps:
+    if not (summary['diverged'] or realtime) and summary['steps'] < experiment.steps:
         raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     figures = make_figures(run, out_dir)
@@ -198,8 +204,10 @@ def _timing(bag_dir, steps, period):
     """Wall time of the stepping, from the first /clock to the last torque received."""
     from .bag import read_messages
     first = last = None
-    for topic, _, log_time, _ in read_messages(bag_dir, topics=['/clock', '/wheel_torques']):
-        if topic == '/clock' and first is None:
+    # The first step: the first /clock in lockstep, the first odometry in realtime.
+    for topic, _, log_time, _ in read_messages(
+            bag_dir, topics=['/clock', '/odom', '/wheel_torques']):
+        if topic in ('/clock', '/odom') and first is None:
             first = log_time
         if topic == '/wheel_torques':
             last = log_time
@@ -213,6 +221,25 @@ def _timing(bag_dir, steps, period):
     }
 
 
+def _command_spacing(bag_dir, period):
+    """How regularly the controller's timer sent its commands: spacing of their receipt."""
+    import numpy as np
+
+    from .bag import read_messages
+    times = np.array([log_time for _, _, log_time, _ in read_messages(
+        bag_dir, topics=['/wheel_torques'])], dtype=float) * 1e-9
+    spacing = np.diff(times)
+    if spacing.size == 0:
+        return {}
+    jitter = np.abs(spacing - period)
+    return {
+        'command_spacing_median_ms': float(np.median(spacing) * 1e3),
+        'command_jitter_median_ms': float(np.median(jitter) * 1e3),
+        'command_jitter_p99_ms': float(np.percentile(jitter, 99) * 1e3),
+        'command_jitter_max_ms': float(jitter.max() * 1e3),
+    }
+
+
 def main(args=None):
     """Command line of ``sim``."""
     parser = argparse.ArgumentParser(
@@ -221,6 +248,8 @@ def main(args=None):
     parser.add_argument('--params-file', required=True, help='ROS 2 params file (config/*.yaml)')
     parser.add_argument('--duration', type=float, default=20.0, help='sim time to run (s)')
     parser.add_argument('--out', required=True, help='output directory (its bag/ is replaced)')
+    parser.add_argument('--realtime', action='store_true',
+                        help='run every node in mode realtime, on wall time, instead of lockstep')
     options = parser.parse_args(args)
     if not os.path.isfile(options.params_file):
         print(f'sim: no such params file: {options.params_file}', file=sys.stderr)
@@ -229,7 +258,8 @@ def main(args=None):
         print('sim: --duration must be a positive number of seconds', file=sys.stderr)
         return 2
     try:
-        summary, figures = run_experiment(options.params_file, options.duration, options.out)
+        summary, figures = run_experiment(options.params_file, options.duration, options.out,
+                                          options.realtime)
     except RunFailed as error:
         print(f'sim: run failed: {error}', file=sys.stderr)
         return 1

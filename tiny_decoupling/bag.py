@@ -43,7 +43,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk, StreamReader
 from mcap.writer import CompressionType, MCAP0_MAGIC as MCAP_MAGIC, Writer
 import yaml
@@ -349,7 +349,9 @@ def serialize_qos_profiles(profiles: Iterable[Any]) -> str:
 # Writing
 
 class _Topic:
-    """A topic registered in a bag, with its rosbag2 topic metadata."""
+    """
+    A topic registered in a bag, with its rosbag2 topic metadata.
+    """
 
     def __init__(self, name: str, type_name: str, profiles: List[Dict[str, Any]], hash_: str):
         self.name = name
@@ -400,7 +402,9 @@ class _FlushingStream:
 
 
 class _BagFile:
-    """One ``.mcap`` file of a bag and what rosbag2 records about it."""
+    """
+    One ``.mcap`` file of a bag and what rosbag2 records about it.
+    """
 
     def __init__(self, path: Path, compression: Optional[str], chunk_size: int):
         self.path = path
@@ -513,9 +517,16 @@ class BagWriter:
         MCAP chunk compression (what rosbag2's ``zstd_fast``/``zstd_small`` storage presets
         do; ``compression_mode`` in ``metadata.yaml`` stays empty, as rosbag2 writes it then).
     chunk_size : int
-        Bytes of messages per MCAP chunk. Small chunks bound what a killed writer loses.
+        Bytes of messages per MCAP chunk. Small chunks bound what a killed writer loses;
+        :meth:`flush` ends a chunk early.
     custom_data : dict of str to str, optional
         Free-form ``custom_data`` for ``metadata.yaml``.
+    max_bagfile_size : int
+        Split when the current file holds this many bytes (0: never), counting the chunk in
+        progress at its uncompressed size. As rosbag2 with MCAP, at least 1024.
+    max_bagfile_duration : float
+        Split before a message logged more than this many seconds after the first message
+        of the current file (0: never).
 
     """
 
@@ -526,11 +537,21 @@ class BagWriter:
         compression: Optional[str] = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         custom_data: Optional[Mapping[str, str]] = None,
+        max_bagfile_size: int = 0,
+        max_bagfile_duration: float = 0.0,
     ):
         if compression not in (None, 'zstd'):
             raise ValueError(f"compression must be None or 'zstd', not {compression!r}")
         if int(chunk_size) <= 0:
             raise ValueError(f'chunk_size must be positive, not {chunk_size!r}')
+        if max_bagfile_size != 0 and not int(max_bagfile_size) >= MINIMUM_SPLIT_SIZE:
+            raise ValueError(
+                f'max_bagfile_size must be 0 (no splitting) or at least {MINIMUM_SPLIT_SIZE} '
+                f'bytes, not {max_bagfile_size!r}')
+        if not float(max_bagfile_duration) >= 0.0:
+            raise ValueError(
+                f'max_bagfile_duration must be 0 (no splitting) or a positive number of '
+                f'seconds, not {max_bagfile_duration!r}')
         self.directory = Path(directory)
         if self.directory.exists():
             if not self.directory.is_dir():
@@ -542,14 +563,15 @@ class BagWriter:
         self.compression = compression
         self.chunk_size = int(chunk_size)
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
+        self.max_bagfile_size = int(max_bagfile_size)
+        self._max_duration_ns = int(round(float(max_bagfile_duration) * _NANOSECONDS_PER_SECOND))
         self.ros_distro = os.environ.get('ROS_DISTRO') or DEFAULT_ROS_DISTRO
         self._topics: Dict[str, _Topic] = {}
         self._files: List[_BagFile] = []
         self._closed = False
         self._open_file()
 
-    # Splitting (issue 4) will close the current file and call _open_file again: the topics
-    # live in the bag, each file registers all of them and counts its own messages.
+    # The topics live in the bag: each file registers all of them and counts its own messages.
     def _open_file(self) -> None:
         index = len(self._files)
         path = self.directory / f'{self.directory.name}_{index}.mcap'
@@ -565,17 +587,23 @@ class BagWriter:
 
     @property
     def topics(self) -> Dict[str, str]:
-        """Map each registered topic to its type."""
+        """
+        Map each registered topic to its type.
+        """
         return {name: topic.type_name for name, topic in self._topics.items()}
 
     @property
     def message_counts(self) -> Dict[str, int]:
-        """Count the messages written on each topic."""
+        """
+        Count the messages written on each topic.
+        """
         return {name: topic.message_count for name, topic in self._topics.items()}
 
     @property
     def paths(self) -> List[Path]:
-        """List the bag's ``.mcap`` files."""
+        """
+        List the bag's ``.mcap`` files.
+        """
         return [f.path for f in self._files]
 
     def add_topic(
@@ -629,15 +657,41 @@ class BagWriter:
             raise KeyError(f'topic {topic} was not added to the bag')
         log_time = int(log_time_ns)
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
+        if self._should_split(log_time):
+            self.split()
         self._files[-1].write(topic, bytes(data), log_time, publish_time, int(sequence))
         entry.message_count += 1
+
+    def _should_split(self, log_time: int) -> bool:
+        """
+        Tell whether the next message goes to a new file (rosbag2's should_split_bagfile).
+        """
+        current = self._files[-1]
+        if current.message_count == 0:
+            return False
+        if self.max_bagfile_size and current.size >= self.max_bagfile_size:
+            return True
+        return bool(self._max_duration_ns) and (
+            log_time - current.first_time > self._max_duration_ns)
+
+    def split(self) -> None:
+        """
+        Close the current file (its summary written) and go on in ``<name>_<n+1>.mcap``.
+        """
+        self._check_open()
+        current = self._files[-1]
+        try:
+            current.add_metadata_record(self._metadata())
+        finally:
+            current.close()
+        self._open_file()
 
     def flush(self) -> None:
         """
         End the chunk in progress and hand it to the OS, so a killed writer keeps it.
         """
         self._check_open()
-        self._files[-1].writer.flush()
+        self._files[-1].flush()
 
     def close(self) -> None:
         """
@@ -710,14 +764,20 @@ def _mcap_files(bag) -> List[Path]:
         present = [f for f in files if f.is_file()]
         if present:
             return present
+    return _found_mcap_files(path)
 
+
+def _found_mcap_files(directory: Path) -> List[Path]:
+    """
+    List the ``*.mcap`` files in a directory in split order (``_0``, ``_1``, ... ``_10``).
+    """
     def split_index(candidate: Path) -> Tuple[int, str]:
         match = re.search(r'_(\d+)$', candidate.stem)
         return (int(match.group(1)) if match else -1, candidate.name)
 
-    found = sorted(path.glob('*.mcap'), key=split_index)
+    found = sorted((f for f in directory.glob('*.mcap') if f.is_file()), key=split_index)
     if not found:
-        raise FileNotFoundError(f'no .mcap file in {path}')
+        raise FileNotFoundError(f'no .mcap file in {directory}')
     return found
 
 
@@ -867,7 +927,7 @@ def _scan_file(path: Path) -> Dict[str, Any]:
     times: List[int] = []
     serialized = None
     with open(path, 'rb') as stream:
-        _, summary = _summary(stream)
+        reader, summary = _summary(stream)
         if summary is not None and summary.statistics is not None:
             channels.update(summary.channels)
             schemas.update(summary.schemas)
@@ -876,6 +936,12 @@ def _scan_file(path: Path) -> Dict[str, Any]:
                 times = [
                     summary.statistics.message_start_time,
                     summary.statistics.message_end_time]
+            try:
+                for record in reader.iter_metadata():
+                    if record.name == METADATA_RECORD_NAME:
+                        serialized = record.metadata.get(SERIALIZED_METADATA_KEY, serialized)
+            except _TRUNCATION_ERRORS:
+                pass
         else:
             first = last = None
             for record in _records(stream):
@@ -911,14 +977,19 @@ def _reconstruct_metadata(bag, files: List[Path]) -> Dict[str, Any]:
     directory = Path(bag) if Path(bag).is_dir() else Path(bag).parent
     topics: Dict[str, Dict[str, Any]] = {}
     file_entries = []
+    # What only the bag's own record knows (rosbag2#1699: ros2 bag reindex loses these).
     ros_distro = ''
+    custom_data = None
     for path in files:
         scan = _scan_file(path)
         if scan['serialized']:
             try:
-                ros_distro = (yaml.safe_load(scan['serialized']) or {}).get('ros_distro', '')
+                recorded = yaml.safe_load(scan['serialized']) or {}
             except yaml.YAMLError:
-                pass
+                recorded = {}
+            if isinstance(recorded, Mapping):
+                ros_distro = recorded.get('ros_distro') or ros_distro
+                custom_data = recorded.get('custom_data') or custom_data
         for channel_id, channel in scan['channels'].items():
             schema = scan['schemas'].get(channel.schema_id)
             entry = topics.get(channel.topic)
@@ -961,7 +1032,7 @@ def _reconstruct_metadata(bag, files: List[Path]) -> Dict[str, Any]:
         'compression_mode': '',
         'relative_file_paths': [f['path'] for f in file_entries],
         'files': file_entries,
-        'custom_data': None,
+        'custom_data': custom_data,
         'ros_distro': ros_distro,
     }
 
@@ -977,3 +1048,129 @@ def read_metadata(bag_dir) -> Dict[str, Any]:
     if path.is_dir() and (path / METADATA_FILE).is_file():
         return _load_metadata_yaml(path / METADATA_FILE)
     return _reconstruct_metadata(path, _mcap_files(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# Recovery
+
+def _is_complete(path: Path) -> bool:
+    """
+    Tell whether an MCAP file ends with its summary and footer (its writer closed it).
+    """
+    with open(path, 'rb') as stream:
+        _, summary = _summary(stream)
+    return summary is not None
+
+
+def _recover_file(path: Path, metadata: Dict[str, Any]) -> None:
+    """
+    Rewrite an MCAP file cut short into a complete one holding everything readable in it.
+
+    What is kept: the header, every schema and channel, every message of every complete chunk
+    (data, log and publish time, sequence, in file order), metadata records and attachments;
+    the chunk the writer was killed in is dropped. Chunks are compressed as the first one was.
+    A final ``rosbag2`` metadata record with ``metadata`` is added, as a closing writer adds
+    one. The new file replaces the old one only once it is complete and on disk.
+    """
+    partial = path.with_name(path.name + RECOVERING_SUFFIX)
+    header = None
+    before_first_chunk: List[Any] = []
+    writer: Optional[Writer] = None
+    schema_ids: Dict[int, int] = {}
+    channel_ids: Dict[int, int] = {}
+
+    def start(compression: str) -> Writer:
+        started = Writer(
+            target, chunk_size=DEFAULT_CHUNK_SIZE,
+            compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE)
+        started.start(
+            profile=header.profile if header is not None else PROFILE,
+            library=header.library if header is not None else _library())
+        for record in before_first_chunk:
+            copy(started, record)
+        return started
+
+    def copy(target_writer: Writer, record: Any) -> None:
+        if isinstance(record, Schema):
+            if record.id not in schema_ids:
+                schema_ids[record.id] = target_writer.register_schema(
+                    name=record.name, encoding=record.encoding, data=bytes(record.data))
+        elif isinstance(record, Channel):
+            if record.id not in channel_ids:
+                channel_ids[record.id] = target_writer.register_channel(
+                    topic=record.topic, message_encoding=record.message_encoding,
+                    schema_id=schema_ids.get(record.schema_id, 0),
+                    metadata=dict(record.metadata))
+        elif isinstance(record, Message):
+            channel_id = channel_ids.get(record.channel_id)
+            if channel_id is not None:
+                target_writer.add_message(
+                    channel_id=channel_id, log_time=record.log_time, data=bytes(record.data),
+                    publish_time=record.publish_time, sequence=record.sequence)
+        elif isinstance(record, Metadata):
+            target_writer.add_metadata(record.name, dict(record.metadata))
+        elif isinstance(record, Attachment):
+            target_writer.add_attachment(
+                create_time=record.create_time, log_time=record.log_time, name=record.name,
+                media_type=record.media_type, data=bytes(record.data))
+
+    with open(path, 'rb') as source, open(partial, 'wb') as target:
+        for record in _records(source):
+            if isinstance(record, Header):
+                header = record
+                continue
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record)
+                except _TRUNCATION_ERRORS:
+                    break
+                if writer is None:
+                    writer = start(record.compression)
+                for item in inner:
+                    copy(writer, item)
+            elif isinstance(record, (Schema, Channel, Message, Metadata, Attachment)):
+                if writer is None:
+                    before_first_chunk.append(record)
+                else:
+                    copy(writer, record)
+        if writer is None:
+            writer = start('')
+        writer.add_metadata(METADATA_RECORD_NAME, {SERIALIZED_METADATA_KEY: _dump_yaml(metadata)})
+        writer.finish()
+        target.flush()
+        os.fsync(target.fileno())
+    partial.replace(path)
+
+
+def reindex(bag_dir) -> Dict[str, Any]:
+    """
+    Repair a bag whose writer was killed: complete its cut-short files, write metadata.yaml.
+
+    This is what ``ros2 bag reindex`` and ``mcap recover`` do together. Every ``.mcap`` file
+    of the directory without its summary is rewritten with what it holds up to its last
+    complete chunk (see :func:`read_messages`), so that readers which need the summary (the
+    ``rosbags`` library, Foxglove's indexed reading) open it; then ``metadata.yaml`` is
+    written from the files, replacing any there was. Run it only on a bag no writer is
+    writing any more.
+
+    Returns
+    -------
+    dict
+        The new metadata, as :func:`read_metadata` returns it.
+
+    """
+    directory = Path(bag_dir)
+    if not directory.is_dir():
+        raise FileNotFoundError(f'no bag directory at {directory}')
+    for stale in directory.glob(f'*.mcap{RECOVERING_SUFFIX}'):
+        stale.unlink()
+    files = _found_mcap_files(directory)
+    metadata = _reconstruct_metadata(directory, files)
+    for path in files:
+        if not _is_complete(path):
+            _recover_file(path, metadata)
+    text = _dump_yaml({'rosbag2_bagfile_information': metadata})
+    partial = directory / f'.{METADATA_FILE}.partial'
+    partial.write_text(text, encoding='utf-8')
+    partial.replace(directory / METADATA_FILE)
+    return metadata

@@ -125,6 +125,7 @@ class PlantNode(ConfiguredNode):
         self._wheel_angles = [0.0, 0.0]
         self._torque = (0.0, 0.0)
         self._awaiting_torque = False
+        self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._pending_tick = None      # follower: a /clock tick that came while stepping
         self._reference_position = None
         self.done = Future()
@@ -291,7 +292,6 @@ class PlantNode(ConfiguredNode):
 
     def _start_realtime(self):
         self._started_at = time.monotonic()
-        self._torque_received_at = None
         self._timed_out = False
         period = self.configuration.control_period
         rate = self.get_parameter('publish_rate').value

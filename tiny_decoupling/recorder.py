@@ -8,8 +8,20 @@ The recorder behaves like ``ros2 bag record`` on Jazzy, as far as this package n
   publisher is best-effort, transient-local if every publisher is, and a deep queue so a
   burst is not dropped.
 - Messages are taken raw and written as received (CDR); the log time is the node clock at
-  receipt, so ``use_sim_time`` gives sim-time stamps like ``--use-sim-time``.
+  receipt, so ``use_sim_time`` gives sim-time stamps like ``--use-sim-time``, the publish
+  time the publisher's source timestamp, as rosbag2 Jazzy writes them.
 - The publishers' offered QoS profiles and type hash go into the bag for ``ros2 bag play``.
+- The bag is split into ``<name>_0.mcap``, ``<name>_1.mcap``, ... by size or duration, as
+  ``--max-bag-size`` and ``--max-bag-duration`` of ``ros2 bag record`` do.
+- The chunk in progress goes to the OS when it is full and at least every ``flush_period``
+  seconds, so a recorder killed with SIGKILL loses at most that much; ``recorder --reindex``
+  then repairs the bag (see docs/recording.md).
+
+A subscription whose queue overflows drops messages silently: rclpy reports nothing, and
+the DDS "message lost" event stays silent for it (measured with Fast DDS). The recorder
+counts these drops from the gaps in the publication sequence numbers of the message info,
+per topic while it has a single publisher, writes the numbers into the MCAP ``sequence``
+field of each message, and logs the counts per topic when it closes the bag.
 
 rosbag2 loses what is published before its subscriptions match (ros2/rosbag2#1430):
 start publishing only once :meth:`Recorder.matched_publishers` shows every topic matched.
@@ -17,8 +29,9 @@ start publishing only once :meth:`Recorder.matched_publishers` shows every topic
 
 import argparse
 import importlib
+import inspect
 import sys
-from typing import Dict, Iterable, Mapping, Optional, Union
+from typing import Dict, Iterable, List, Mapping, Optional, Union
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
@@ -26,7 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
-from tiny_decoupling.bag import BagWriter
+from tiny_decoupling.bag import BagWriter, DEFAULT_CHUNK_SIZE, reindex
 from tiny_decoupling.node_runtime import ConfigurationError, run
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
@@ -39,7 +52,97 @@ DISCOVERY_PERIOD = 0.1
 # time (parameter flush_period).
 FLUSH_PERIOD = 1.0
 
+# The MCAP sequence field holds 32 bits of the 64-bit publication sequence number.
+SEQUENCE_MASK = 0xFFFFFFFF
+
 TopicSpec = Union[Mapping[str, Optional[str]], Iterable[str], None]
+
+
+class SequenceGaps:
+    """
+    Count the messages missing between those received from one publisher.
+
+    A DDS writer numbers its samples 1, 2, 3, ...; a sample the subscription never delivered
+    (its queue overflowed, or the writer dropped it from its own history before it was
+    acknowledged) leaves a gap. What was sent before the first sample received is not
+    counted: the subscription may not have been matched yet. A number going backwards is a
+    new publisher, counted from there on.
+    """
+
+    def __init__(self):
+        self.first: Optional[int] = None
+        self.last: Optional[int] = None
+        self.missing = 0
+        self.numbered = True
+
+    def add(self, sequence) -> None:
+        """
+        Take the publication sequence number of the next message (None or 0: not known).
+        """
+        if not sequence:
+            self.numbered = False  # the middleware does not number its samples
+            return
+        if self.first is None:
+            self.first = sequence
+        elif sequence > self.last + 1:
+            self.missing += sequence - self.last - 1
+        self.last = sequence
+
+
+class _TopicStatistics:
+    """
+    What the recorder knows of one recorded topic: counts and detectable drops.
+    """
+
+    def __init__(self):
+        self.recorded = 0
+        self.gaps = SequenceGaps()
+        self.several_publishers = False
+
+    @property
+    def dropped(self) -> Optional[int]:
+        """
+        Messages lost in transport, or None when the sequence numbers cannot tell.
+        """
+        if self.several_publishers or not self.gaps.numbered:
+            return None
+        return self.gaps.missing
+
+    def report(self, topic: str) -> str:
+        dropped = self.dropped
+        if dropped is not None:
+            lost = f'{dropped} dropped'
+        elif self.several_publishers:
+            lost = 'drops not known (several publishers)'
+        else:
+            lost = 'drops not known (no publication sequence numbers)'
+        return f'{topic}: {self.recorded} recorded, {lost}'
+
+
+class _MessageCallback:
+    """
+    A raw subscription callback that also gets the message info, under every executor.
+
+    rclpy calls a two-parameter callback with ``(message, message_info)``; the Jazzy
+    EventsExecutor instead passes the pair as one argument, so a plain two-argument function
+    fails there with ``SystemError: null argument to internal routine``. This callable
+    declares two parameters, which makes rclpy take the message info, and accepts both forms.
+    """
+
+    __signature__ = inspect.Signature([
+        inspect.Parameter('message', inspect.Parameter.POSITIONAL_ONLY),
+        inspect.Parameter('message_info', inspect.Parameter.POSITIONAL_ONLY),
+    ])
+
+    def __init__(self, receive, topic: str):
+        self._receive = receive
+        self._topic = topic
+
+    def __call__(self, *arguments) -> None:
+        if len(arguments) == 1:
+            arguments = arguments[0]
+        data, info = arguments
+        self._receive(self._topic, data, info)
 
 
 def message_class(type_name: str):
@@ -103,13 +206,21 @@ class Recorder(Node):
         topics. Names are resolved against the node's namespace and remappings.
     compression : {None, 'zstd'}
         MCAP chunk compression.
+    max_bagfile_size : int
+        Split the bag into a new file when the current one reaches this many bytes (0: never).
+    max_bagfile_duration : float
+        Split the bag when a message comes more than this many seconds after the first one of
+        the current file (0: never).
+    chunk_size : int
+        Bytes of messages per MCAP chunk; a chunk is also ended every ``flush_period``.
     **kwargs
         Passed to ``rclpy.node.Node`` (``context=``, ``parameter_overrides=``, ...).
 
     """
 
     def __init__(self, out_dir, topics: TopicSpec = None, *, compression: Optional[str] = None,
-                 **kwargs):
+                 max_bagfile_size: int = 0, max_bagfile_duration: float = 0.0,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, **kwargs):
         super().__init__('recorder', **kwargs)
         self._record_all = topics is None
         self._requested: Dict[str, Optional[str]] = {}
@@ -118,12 +229,15 @@ class Recorder(Node):
             for name, type_name in items:
                 self._requested[self.resolve_topic_name(name)] = type_name
         try:
-            self._bag = BagWriter(out_dir, compression=compression)
+            self._bag = BagWriter(
+                out_dir, compression=compression, chunk_size=chunk_size,
+                max_bagfile_size=max_bagfile_size, max_bagfile_duration=max_bagfile_duration)
         except (OSError, ValueError):
             super().destroy_node()
             raise
         self._subscriptions_by_topic = {}
-        self._counts: Dict[str, int] = {name: 0 for name in self._requested}
+        self._statistics: Dict[str, _TopicStatistics] = {
+            name: _TopicStatistics() for name in self._requested}
         self._skipped = set()
         self._closed = False
         flush_period = self.declare_parameter(
@@ -141,13 +255,41 @@ class Recorder(Node):
 
     @property
     def bag_directory(self):
-        """The bag directory written to."""
+        """
+        The bag directory written to.
+        """
         return self._bag.directory
 
     @property
     def message_counts(self) -> Dict[str, int]:
-        """Count the messages recorded per topic (requested topics start at 0)."""
-        return dict(self._counts)
+        """
+        Count the messages recorded per topic (requested topics start at 0).
+        """
+        return {name: entry.recorded for name, entry in self._statistics.items()}
+
+    @property
+    def drop_counts(self) -> Dict[str, Optional[int]]:
+        """
+        Count the messages each topic's subscription is known to have lost.
+
+        From the gaps in the publishers' sequence numbers: None for a topic that had several
+        publishers at once (the numbers cannot be told apart) or a middleware that does not
+        number its samples. What was sent before the first message received is not counted.
+        """
+        return {name: entry.dropped for name, entry in self._statistics.items()}
+
+    @property
+    def first_sequence_numbers(self) -> Dict[str, Optional[int]]:
+        """
+        The publication sequence number of the first message recorded on each topic.
+        """
+        return {name: entry.gaps.first for name, entry in self._statistics.items()}
+
+    def report(self) -> List[str]:
+        """
+        One line per topic: messages recorded and dropped, as logged at close.
+        """
+        return [entry.report(name) for name, entry in self._statistics.items()]
 
     def matched_publishers(self) -> Dict[str, int]:
         """
@@ -170,14 +312,16 @@ class Recorder(Node):
         for timer in (self._discovery_timer, self._flush_timer):
             timer.cancel()
         self._bag.close()
-        report = (
-            f'closed bag {self._bag.directory} '
-            f'({sum(self._counts.values())} messages on {len(self._counts)} topics)')
-        if self.context.ok():
-            self.get_logger().info(report)
-        else:
-            # After shutdown the logger would fail to publish to /rosout.
-            print(f'[recorder] {report}', file=sys.stderr)
+        counts = self.message_counts
+        lines = [
+            f'closed bag {self._bag.directory} ({sum(counts.values())} messages on '
+            f'{len(counts)} topics in {len(self._bag.paths)} files)', *self.report()]
+        for line in lines:
+            if self.context.ok():
+                self.get_logger().info(line)
+            else:
+                # After shutdown the logger would fail to publish to /rosout.
+                print(f'[recorder] {line}', file=sys.stderr)
 
     def on_exit(self) -> None:
         """
@@ -200,6 +344,9 @@ class Recorder(Node):
         """
         if self._closed:
             return
+        for name, subscription in self._subscriptions_by_topic.items():
+            if subscription.get_publisher_count() > 1:
+                self._statistics[name].several_publishers = True
         for name, types in self.get_topic_names_and_types():
             if name in self._subscriptions_by_topic or name in self._skipped:
                 continue
@@ -233,17 +380,23 @@ class Recorder(Node):
         self._bag.add_topic(
             name, type_name, [info.qos_profile for info in publishers],
             type_description_hash=hashes.pop() if len(hashes) == 1 else None)
-        self._counts.setdefault(name, 0)
+        statistics = self._statistics.setdefault(name, _TopicStatistics())
+        statistics.several_publishers = len(publishers) > 1
         self._subscriptions_by_topic[name] = self.create_subscription(
-            msg_type, name, lambda data, topic=name: self._on_message(topic, data),
+            msg_type, name, _MessageCallback(self._on_message, name),
             adapted_qos(publishers), raw=True)
         self.get_logger().info(f'recording {name} ({type_name})')
 
-    def _on_message(self, topic: str, data: bytes) -> None:
+    def _on_message(self, topic: str, data: bytes, info: Mapping) -> None:
         if self._closed:
             return
-        self._bag.write(topic, data, self.get_clock().now().nanoseconds)
-        self._counts[topic] += 1
+        sequence = info.get('publication_sequence_number')
+        statistics = self._statistics[topic]
+        statistics.gaps.add(sequence)
+        self._bag.write(
+            topic, data, self.get_clock().now().nanoseconds,
+            info.get('source_timestamp') or None, sequence=(sequence or 0) & SEQUENCE_MASK)
+        statistics.recorded += 1
 
     def _flush(self) -> None:
         if not self._closed:
@@ -253,7 +406,8 @@ class Recorder(Node):
 def parse_arguments(argv) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog='recorder',
-        description='Record ROS 2 topics to a rosbag2-compatible MCAP bag directory.')
+        description='Record ROS 2 topics to a rosbag2-compatible MCAP bag directory, or '
+                    'repair a bag whose recorder was killed.')
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument(
         '--topics', nargs='+', metavar='TOPIC',
@@ -261,23 +415,58 @@ def parse_arguments(argv) -> argparse.Namespace:
     which.add_argument(
         '--all', action='store_true',
         help='record every topic that appears, except /rosout and /parameter_events')
-    parser.add_argument('--out', required=True, help='bag directory to create')
+    which.add_argument(
+        '--reindex', metavar='BAG',
+        help='repair the bag directory BAG of a killed recorder: complete its cut-short '
+             '.mcap files and write metadata.yaml (what ros2 bag reindex does), then exit')
+    parser.add_argument('--out', help='bag directory to create (required to record)')
     parser.add_argument(
-        '--compression', choices=['zstd'], default=None, help='MCAP chunk compression')
-    return parser.parse_args(argv)
+        '--max-duration', type=float, default=0.0, metavar='S',
+        help='split the bag into a new file after S seconds of messages (0: never)')
+    parser.add_argument(
+        '--max-size', type=int, default=0, metavar='BYTES',
+        help='split the bag into a new file when the current one reaches BYTES (0: never, '
+             'else at least 1024)')
+    parser.add_argument(
+        '--compression', choices=['none', 'zstd'], default='none',
+        help='MCAP chunk compression (default: none)')
+    options = parser.parse_args(argv)
+    if options.reindex is None and options.out is None:
+        parser.error('--out is required to record')
+    return options
+
+
+def reindex_main(bag_dir) -> int:
+    """
+    Repair a killed recorder's bag and say what it holds; return the exit code.
+    """
+    try:
+        info = reindex(bag_dir)
+    except (FileNotFoundError, NotADirectoryError) as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
+    print(f'reindexed {bag_dir}: {info["message_count"]} messages in '
+          f'{len(info["relative_file_paths"])} files, metadata.yaml written')
+    for entry in info['topics_with_message_count']:
+        print(f'  {entry["topic_metadata"]["name"]}: {entry["message_count"]}')
+    return 0
 
 
 def main(args=None) -> int:
     """
-    Run the recorder until SIGINT or SIGTERM, then close the bag.
+    Run the recorder until SIGINT or SIGTERM, then close the bag (or reindex a bag).
     """
     argv = sys.argv if args is None else args
     options = parse_arguments(remove_ros_args(args=argv)[1:])
+    if options.reindex is not None:
+        return reindex_main(options.reindex)
 
     def make_recorder():
         try:
-            return Recorder(options.out, None if options.all else options.topics,
-                            compression=options.compression)
+            return Recorder(
+                options.out, None if options.all else options.topics,
+                compression=None if options.compression == 'none' else options.compression,
+                max_bagfile_size=options.max_size, max_bagfile_duration=options.max_duration)
         except (FileExistsError, ValueError) as error:
             raise ConfigurationError(str(error)) from None
 

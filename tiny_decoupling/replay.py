@@ -3,9 +3,11 @@ Replay a rosbag2 MCAP bag: republish its recorded messages as ``ros2 bag play`` 
 
 - The serialized (CDR) bytes are published as recorded, with their recorded spacing: message
   i is due at ``t0 + (log_time_i - window_start) / rate`` on the steady clock. Every deadline
-  is computed from the same start ``t0``, so lateness never accumulates. A steady-clock timer
-  is re-armed for each deadline, fires ``WAKE_EARLY`` before it, and the last stretch is a
-  busy wait: that takes the executor's wake-up jitter (~0.1-0.5 ms) out of the spacing.
+  is computed from the same start ``t0``, so lateness never accumulates. A one-shot
+  steady-clock timer, made for each wait, fires ``WAKE_EARLY`` before the deadline and the
+  last stretch is a busy wait: that takes the executor's wake-up jitter (~0.1-0.5 ms) out of
+  the spacing. (Re-arming one timer with a new period and ``reset()`` instead makes
+  EventsExecutor in these wheels call it every ~10 us once other nodes keep it busy.)
 - Each topic is published with the QoS it was recorded with, adapted as rosbag2 play does
   (``Rosbag2QoS::adapt_offer_to_recorded_offers``): if all offered profiles agree on
   reliability, durability, deadline and liveliness, that profile with history keep-last 10;
@@ -62,7 +64,7 @@ UNDERRUN_RETRY = 1_000_000
 BUFFER_MESSAGES = 200_000
 BUFFER_BYTES = 256 * 1024 * 1024
 # Time given to reliable subscribers to acknowledge the last messages at the end (s).
-ACK_TIMEOUT = 2.0
+ACK_TIMEOUT = 0.5
 # A loop over messages that all have the same time repeats at this period (ns).
 MINIMUM_LAP = 1_000_000
 
@@ -143,7 +145,7 @@ def parse_qos_profiles(offered) -> List[Dict[str, Any]]:
 
 def _compatibility(profile: Mapping[str, Any]) -> Tuple:
     """
-    The policies that decide whether two endpoints match (not history, depth, lifespan).
+    Return the policies that decide whether endpoints match (not history, depth, lifespan).
     """
     return (profile['reliability'], profile['durability'], profile['deadline'].nanoseconds,
             profile['liveliness'], profile['liveliness_lease_duration'].nanoseconds)
@@ -517,7 +519,7 @@ class Replayer(Node):
         for name in wanted:
             info = entries[name]
             if publishes_clock and name == CLOCK_TOPIC:
-                logger.warning(f'not replaying the bag\'s {CLOCK_TOPIC}: the replay publishes '
+                logger.warning(f'not replaying {CLOCK_TOPIC} of the bag: the replay publishes '
                                'its own')
                 continue
             serialization = info.get('serialization_format', 'cdr') or 'cdr'
@@ -590,7 +592,6 @@ class Replayer(Node):
             self._publish_clock(self._origin)
             self._clock_timer = self.create_timer(
                 1.0 / self._clock_frequency, self._on_clock_timer, clock=self._steady)
-        self._timer = self.create_timer(1e-3, self._on_timer, clock=self._steady)
         self._on_timer()
 
     def _lap(self) -> int:
@@ -610,10 +611,20 @@ class Replayer(Node):
         return self._origin + elapsed
 
     def _arm(self, delay: int) -> None:
-        self._timer.timer_period_ns = max(delay, 1_000)
-        self._timer.reset()
+        """
+        Call :meth:`_on_timer` once, ``delay`` ns from now, from a new one-shot timer.
+        """
+        self._disarm()
+        self._timer = self.create_timer(
+            max(delay, 1_000) * 1e-9, self._on_timer, clock=self._steady)
+
+    def _disarm(self) -> None:
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
 
     def _on_timer(self) -> None:
+        self._disarm()
         if self.done.done():
             return
         source = self._source
@@ -653,9 +664,9 @@ class Replayer(Node):
         self._clock_count += 1
 
     def _finish(self) -> None:
-        for timer in (self._timer, self._clock_timer):
-            if timer is not None:
-                timer.cancel()
+        self._disarm()
+        if self._clock_timer is not None:
+            self._clock_timer.cancel()
         if self._source.error is not None:
             self.get_logger().error(f'stopped reading the bag: {self._source.error}')
         self._report()
@@ -684,10 +695,14 @@ class Replayer(Node):
 
     def on_exit(self) -> None:
         """
-        Give reliable subscribers a moment to acknowledge the last messages (run() calls it).
+        At the end of the bag, let reliable subscribers acknowledge the last messages.
+
+        run() calls this. Fast DDS acknowledges across processes on its writer heartbeat, so
+        the wait often lasts the whole ACK_TIMEOUT; after SIGINT or SIGTERM there is none.
         """
         if not self.done.done():
             self._report()
+            return
         deadline = time.monotonic() + ACK_TIMEOUT
         for publisher, _ in self._replayed.values():
             remaining = max(0.0, deadline - time.monotonic())
@@ -734,7 +749,7 @@ def parse_arguments(argv) -> argparse.Namespace:
     parser.add_argument('--loop', action='store_true', help='start again at the end')
     parser.add_argument(
         '--clock', type=float, nargs='?', const=CLOCK_FREQUENCY, default=None, metavar='HZ',
-        help=f'publish /clock with the bag\'s time at HZ (default {CLOCK_FREQUENCY:g})')
+        help=f'publish /clock with the time of the bag at HZ (default {CLOCK_FREQUENCY:g})')
     parser.add_argument(
         '--clock-topics', nargs='+', default=[], metavar='TOPIC',
         help='also publish /clock right before each message of these topics')
@@ -743,7 +758,7 @@ def parse_arguments(argv) -> argparse.Namespace:
     parser.add_argument('--remap', nargs='+', default=[], metavar='FROM:=TO',
                         help='rename topics, ROS remapping syntax')
     parser.add_argument('--start-offset', type=float, default=0.0, metavar='S',
-                        help='start S seconds of bag time after the bag\'s start')
+                        help='start S seconds of bag time after the start of the bag')
     parser.add_argument('--duration', type=float, default=None, metavar='S',
                         help='replay S seconds of bag time')
     parser.add_argument(

@@ -1,0 +1,194 @@
+"""Real-time mode: the controller's timer, its watchdog, bad input, and the plant's timeout."""
+
+import math
+import time
+
+from conftest import make_test_executor
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling.controller_node import ControllerNode
+from tiny_decoupling.messages import CONTROL_QOS, fill_odometry, make_odometry
+from tiny_decoupling.plant_node import PlantNode
+from tiny_decoupling.trajectory import Circle
+
+REALTIME = [Parameter('mode', value='realtime'), Parameter('input_timeout', value=0.2)]
+
+
+class Bench:
+    """The node under test on the package's executor, the test's own node on the plain one."""
+
+    def __init__(self, node, node_context, harness_context, subscriptions):
+        self.node = node
+        self.harness = rclpy.create_node('harness', context=harness_context)
+        self.received = {topic: [] for topic in subscriptions}
+        for topic, msg_type in subscriptions.items():
+            self.harness.create_subscription(
+                msg_type, topic, lambda msg, topic=topic: self.received[topic].append(msg),
+                CONTROL_QOS)
+        self.executors = [make_test_executor(node_context),
+                          make_test_executor(harness_context, 'single')]
+        self.executors[0].add_node(node)
+        self.executors[1].add_node(self.harness)
+
+    def now(self):
+        return self.harness.get_clock().now()
+
+    def spin(self, condition, timeout=20.0):
+        """Spin both sides in short turns, so that neither's timers wait on the other."""
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                pytest.fail(f'condition not met within {timeout} s')
+            self.executors[0].spin_once(timeout_sec=0.001)
+            self.executors[1].spin_once(timeout_sec=0.001)
+
+    def close(self):
+        self.node.destroy_node()
+        self.harness.destroy_node()
+
+
+@pytest.fixture
+def controller_bench(ros_context, second_context):
+    controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME + [
+        Parameter('law', value='io_linearization'), Parameter('inertia', value=15.0)])
+    bench = Bench(controller, ros_context, second_context,
+                  {'wheel_torques': Float64MultiArray, '/diagnostics': DiagnosticArray})
+    bench.odom = bench.harness.create_publisher(Odometry, 'odom', CONTROL_QOS)
+    bench.reference = bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
+    bench.spin(lambda: bench.odom.get_subscription_count() == 1
+               and bench.reference.get_subscription_count() == 1)
+    yield bench
+    bench.close()
+
+
+def publish_inputs(bench, stamp=None, cart_pose=(0.1, 1.0, 0.0), reference_offset=(0.0, 0.0)):
+    stamp = stamp or bench.now().to_msg()
+    sample = Circle().sample(0.0)
+    pose = (sample.pose[0] + reference_offset[0], sample.pose[1] + reference_offset[1],
+            sample.pose[2])
+    bench.reference.publish(fill_odometry(make_odometry('odom', 'reference'), stamp, pose,
+                                          sample.twist))
+    bench.odom.publish(fill_odometry(make_odometry('odom', 'base_link'), stamp, cart_pose,
+                                     (0.0, 0.0, 0.0)))
+
+
+def torques(bench):
+    return [tuple(msg.data) for msg in bench.received['wheel_torques']]
+
+
+def test_controller_runs_on_its_timer_holds_when_inputs_go_stale_and_resumes(controller_bench):
+    bench = controller_bench
+    publish_inputs(bench)
+    bench.spin(lambda: len(torques(bench)) >= 20)
+    tracking = torques(bench)[0]
+    assert tracking != (0.0, 0.0) and all(map(math.isfinite, tracking))
+    # No more input: after input_timeout one zero torque, then silence.
+    bench.spin(lambda: torques(bench)[-1] == (0.0, 0.0))
+    count = len(torques(bench))
+    bench.spin(lambda: any(status.level == DiagnosticStatus.WARN
+                           for array in bench.received['/diagnostics']
+                           for status in array.status))
+    assert len(torques(bench)) == count
+    # Fresh input: tracking again, by itself.
+    publish_inputs(bench)
+    bench.spin(lambda: len(torques(bench)) > count + 5)
+    assert torques(bench)[-1] != (0.0, 0.0)
+
+
+@pytest.mark.parametrize('case', [
+    'odometry with NaN', 'non-unit quaternion', 'stamp in the past', 'stamp in the future',
+    'reference jump'])
+def test_bad_input_never_reaches_the_wheels(controller_bench, case):
+    bench = controller_bench
+    stamp = bench.now()
+    publish_inputs(bench, stamp.to_msg())
+    bench.spin(lambda: len(torques(bench)) >= 5)
+    good = torques(bench)[-1]
+    later = (stamp + rclpy.duration.Duration(seconds=0.01)).to_msg()
+    if case == 'odometry with NaN':
+        bench.odom.publish(fill_odometry(make_odometry('odom', 'base_link'), later,
+                                         (math.nan, 1.0, 0.0), (0.0, 0.0, 0.0)))
+    elif case == 'non-unit quaternion':
+        msg = fill_odometry(make_odometry('odom', 'base_link'), later, (5.0, 5.0, 0.0),
+                            (0.0, 0.0, 0.0))
+        msg.pose.pose.orientation.w = 3.0
+        bench.odom.publish(msg)
+    elif case == 'stamp in the past':
+        earlier = (stamp - rclpy.duration.Duration(seconds=0.05)).to_msg()
+        publish_inputs(bench, earlier, cart_pose=(5.0, 5.0, 0.0))
+    elif case == 'stamp in the future':
+        future = (stamp + rclpy.duration.Duration(seconds=30.0)).to_msg()
+        publish_inputs(bench, future, cart_pose=(5.0, 5.0, 0.0))
+    else:
+        bench.reference.publish(fill_odometry(make_odometry('odom', 'reference'), later,
+                                              (4.0, 0.0, 0.0), (2.5, 1.0, 1.0)))
+    count = len(torques(bench))
+    bench.spin(lambda: len(torques(bench)) >= count + 20)
+    # The bad message changed nothing: the same command until the watchdog stops it.
+    after = [torque for torque in torques(bench)[count:] if torque != (0.0, 0.0)]
+    assert after and all(torque == good for torque in after)
+
+
+def test_commands_are_saturated_rate_limited_and_in_joint_order(ros_context, second_context):
+    controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME + [
+        Parameter('max_torque', value=50.0), Parameter('max_torque_rate', value=10000.0),
+        Parameter('joints', value=['left_wheel_joint', 'right_wheel_joint'])])
+    bench = Bench(controller, ros_context, second_context,
+                  {'wheel_torques': Float64MultiArray})
+    bench.odom = bench.harness.create_publisher(Odometry, 'odom', CONTROL_QOS)
+    bench.reference = bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
+    try:
+        bench.spin(lambda: bench.odom.get_subscription_count() == 1
+                   and bench.reference.get_subscription_count() == 1)
+        publish_inputs(bench)
+        bench.spin(lambda: len(torques(bench)) >= 10)
+        sent = torques(bench)[:10]
+        # Unlimited the paper law asks for (512.5, -387.5): [left, right] order, ramped at
+        # 10 N m per 1 ms period, then held at the 50 N m limit.
+        assert sent[0] == pytest.approx((-10.0, 10.0))
+        assert sent[1] == pytest.approx((-20.0, 20.0))
+        assert sent[9] == pytest.approx((-50.0, 50.0))
+    finally:
+        bench.close()
+
+
+def test_incompatible_qos_is_reported(ros_context, second_context, capfd):
+    controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME)
+    bench = Bench(controller, ros_context, second_context, {'wheel_torques': Float64MultiArray})
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    bench.harness.create_publisher(Odometry, 'odom', best_effort)
+    bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
+    try:
+        bench.spin(lambda: 'incompatible QoS (RELIABILITY)' in capfd.readouterr().err)
+    finally:
+        bench.close()
+
+
+def test_plant_applies_zero_torque_when_the_torques_stop(ros_context, second_context):
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('mode', value='realtime'), Parameter('torque_timeout', value=0.2),
+        Parameter('publish_rate', value=200.0)])
+    bench = Bench(plant, ros_context, second_context, {'joint_states': JointState})
+    torque = bench.harness.create_publisher(Float64MultiArray, 'wheel_torques', CONTROL_QOS)
+    bench.harness.create_subscription(Odometry, 'odom', lambda msg: None, CONTROL_QOS)
+    try:
+        bench.spin(lambda: torque.get_subscription_count() == 1
+                   and len(bench.received['joint_states']) > 0)
+        torque.publish(Float64MultiArray(data=[1.0, 1.0]))
+        bench.spin(lambda: any(list(msg.effort) == [1.0, 1.0]
+                               for msg in bench.received['joint_states']))
+        bench.spin(lambda: list(bench.received['joint_states'][-1].effort) == [0.0, 0.0])
+        efforts = [tuple(msg.effort) for msg in bench.received['joint_states']]
+        applied = [index for index, effort in enumerate(efforts) if effort == (1.0, 1.0)]
+        # Held for about torque_timeout (0.2 s at 200 Hz: about 40 samples), then zero.
+        assert 10 <= len(applied) <= 80
+        assert all(effort == (0.0, 0.0) for effort in efforts[applied[-1] + 1:])
+    finally:
+        bench.close()

@@ -127,6 +127,7 @@ class ControllerNode(ConfiguredNode):
         self._shaper.max_torque_rate = configuration.max_torque_rate
         if self._realtime:
             self._reference_guard.max_jump = configuration.max_reference_jump
+            self._reference_guard.horizon = configuration.input_timeout
 
     def _subscribe(self):
         self.create_control_subscription(Odometry, 'odom', self._on_odometry)
@@ -203,8 +204,10 @@ class ControllerNode(ConfiguredNode):
                 self._publish(self._shaper.stop())
                 self.get_logger().warning(
                     f'holding with zero torque: {", ".join(stale)} (input_timeout {timeout} s)')
-            self.diagnostics.report(Diagnostics.WARN, 'holding: ' + ', '.join(stale),
-                                    **{f'{name}_age_s': f'{age:.3f}' for name, age in ages.items()})
+            self.diagnostics.report(
+                Diagnostics.WARN, 'holding with zero torque: stale ' + ' and '.join(
+                    name for name, age in ages.items() if age > timeout),
+                **{f'{name}_age_s': f'{age:.3f}' for name, age in ages.items()})
             return
         if self._holding:
             self._holding = False

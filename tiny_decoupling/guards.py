@@ -17,13 +17,16 @@ class InputGuard:
     Refused, with the reason: a stamp not newer than the newest accepted one (late or out of
     order), a stamp more than ``max_future`` s ahead of now, and, when ``max_jump`` is set,
     a position more than ``max_jump`` m from where the newest accepted message said the
-    cart would be by then.
+    cart would be by then. The jump is judged only against a message at most ``horizon`` s
+    older: after a longer silence the stream starts afresh (the watchdog has held by then),
+    so that one refused message cannot lock the stream out for good.
     """
 
-    def __init__(self, name, max_future=0.5, max_jump=0.0):
+    def __init__(self, name, max_future=0.5, max_jump=0.0, horizon=0.1):
         self.name = name
         self.max_future_ns = int(max_future * 1e9)
         self.max_jump = max_jump
+        self.horizon = horizon
         self.latest = None  # (stamp_ns, pose, twist)
 
     def check(self, stamp_ns, pose, twist, now_ns):
@@ -34,8 +37,8 @@ class InputGuard:
             latest_ns, latest_pose, latest_twist = self.latest
             if stamp_ns <= latest_ns:
                 return f'{self.name} is older than the newest one (late or out of order)'
-            if self.max_jump:
-                dt = (stamp_ns - latest_ns) * 1e-9
+            dt = (stamp_ns - latest_ns) * 1e-9
+            if self.max_jump and dt <= self.horizon:
                 velocity = world_velocity(latest_pose, latest_twist)
                 jump = math.hypot(pose[0] - latest_pose[0] - velocity[0] * dt,
                                   pose[1] - latest_pose[1] - velocity[1] * dt)

@@ -1,0 +1,238 @@
+"""
+Faults survived, with real processes: kills, restarts, a silent reference, and signals.
+
+The loop runs in real time (every node ``mode: realtime``) on the physical cart of
+config/physical.yaml with friction, so that a cart left without torque coasts to a stop.
+docs/faults.md tabulates what is tried here and what happens.
+"""
+
+import math
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+from conftest import make_test_executor
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling.bag import read_messages
+from tiny_decoupling.messages import CONTROL_QOS, ns_from_time, planar_from_odometry
+from tiny_decoupling.recorder import Recorder
+
+REPO = Path(__file__).resolve().parents[1]
+PARAMS = str(REPO / 'config' / 'physical.yaml')
+TORQUE_TIMEOUT = 0.1
+NODE_ARGS = {
+    'plant': ['-p', 'mode:=realtime', '-p', 'linear_friction:=20.0',
+              '-p', 'angular_friction:=20.0', '-p', f'torque_timeout:={TORQUE_TIMEOUT}',
+              '-p', 'publish_rate:=100.0', '-p', 'max_position_error:=0.0'],
+    'reference': ['-p', 'mode:=realtime', '-p', 'publish_rate:=50.0'],
+    'controller': ['-p', 'mode:=realtime', '-p', 'input_timeout:=0.1',
+                   '-p', 'control_period:=0.005'],
+}
+
+
+def start(name, log_dir):
+    log = open(log_dir / f'{name}.log', 'a')
+    return subprocess.Popen(
+        [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
+         '--params-file', PARAMS, *NODE_ARGS[name]], stdout=log, stderr=subprocess.STDOUT)
+
+
+class Observer:
+    """The test's eyes on the loop: the newest odometry and reference, efforts, torques."""
+
+    def __init__(self, context):
+        self.node = rclpy.create_node('observer', context=context)
+        self.odometry = self.reference = None
+        self.torques, self.efforts, self.holding = [], [], []
+        self.node.create_subscription(Odometry, 'odom', self._on_odometry, CONTROL_QOS)
+        self.node.create_subscription(Odometry, 'reference', self._on_reference, CONTROL_QOS)
+        self.node.create_subscription(
+            Float64MultiArray, 'wheel_torques',
+            lambda msg: self.torques.append((time.monotonic(), tuple(msg.data))), CONTROL_QOS)
+        self.node.create_subscription(
+            JointState, 'joint_states',
+            lambda msg: self.efforts.append((ns_from_time(msg.header.stamp) * 1e-9,
+                                             tuple(msg.effort))), CONTROL_QOS)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
+
+    def _on_odometry(self, msg):
+        self.odometry = planar_from_odometry(msg)
+
+    def _on_reference(self, msg):
+        self.reference = planar_from_odometry(msg)
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.name.endswith('controller') and status.level == DiagnosticStatus.WARN:
+                self.holding.append(status.message)
+
+    def error(self):
+        if self.odometry is None or self.reference is None:
+            return math.inf
+        return math.dist(self.odometry[1][:2], self.reference[1][:2])
+
+    def speed(self):
+        return math.inf if self.odometry is None else abs(self.odometry[2][0])
+
+
+@pytest.fixture
+def loop(ros_context, tmp_path):
+    observer = Observer(ros_context)
+    recorder = Recorder(tmp_path / 'bag', {
+        '/odom': 'nav_msgs/msg/Odometry', '/reference': 'nav_msgs/msg/Odometry',
+        '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+        '/joint_states': 'sensor_msgs/msg/JointState'}, context=ros_context)
+    # The plain executor: with one EventsExecutor taking some 2,500 messages a second here,
+    # a subscription now and then never saw a message; at these rates the plain one keeps up.
+    executor = make_test_executor(ros_context, 'single')
+    executor.add_node(observer.node)
+    executor.add_node(recorder)
+    observer.start = lambda name: start(name, tmp_path)
+    processes = {name: observer.start(name) for name in ('reference', 'controller', 'plant')}
+
+    def spin_until(condition, timeout=60.0):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, 'condition not met in time'
+            for name, process in processes.items():
+                assert process.poll() is None or process.returncode == -9, (
+                    f'{name} died: {(tmp_path / (name + ".log")).read_text()}')
+            executor.spin_once(timeout_sec=0.01)
+
+    observer.spin_until, observer.processes = spin_until, processes
+    try:
+        yield observer
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in processes.values():
+            process.wait(timeout=20)
+        recorder.destroy_node()
+        observer.node.destroy_node()
+    # Nothing anybody published, through every fault, was ever NaN.
+    for topic, type_name, _, data in read_messages(tmp_path / 'bag'):
+        msg = deserialize_message(data, {'/odom': Odometry, '/reference': Odometry,
+                                         '/wheel_torques': Float64MultiArray,
+                                         '/joint_states': JointState}[topic])
+        values = (list(msg.data) if topic == '/wheel_torques' else
+                  list(msg.effort) + list(msg.velocity) if topic == '/joint_states' else
+                  [msg.pose.pose.position.x, msg.pose.pose.position.y,
+                   msg.twist.twist.linear.x])
+        assert all(math.isfinite(value) for value in values), topic
+
+
+def test_faults_are_survived(loop):
+    loop.spin_until(lambda: loop.error() < 0.01)
+
+    # The controller is killed: the plant applies zero torque within torque_timeout and the
+    # cart coasts to a stop.
+    loop.processes['controller'].kill()
+    loop.processes['controller'].wait()
+    loop.spin_until(lambda: loop.efforts and loop.efforts[-1][1] == (0.0, 0.0))
+    # The plant's effort (the torque it applies) changes with each torque it receives: the
+    # last change before the zero is the last torque, stamped by the plant's clock.
+    stamps, efforts = zip(*loop.efforts)
+    first_zero = len(efforts) - 1
+    while efforts[first_zero - 1] == (0.0, 0.0):
+        first_zero -= 1
+    last_torque = first_zero - 1
+    while efforts[last_torque - 1] == efforts[first_zero - 1]:
+        last_torque -= 1
+    # Counted on the plant's own ticks: torque_timeout, give or take a publish period (5 ms),
+    # plus any stall of the plant's timer in between (a loaded 2-core machine has them).
+    latency = stamps[first_zero] - stamps[last_torque]
+    stall = max(b - a for a, b in zip(stamps[last_torque:first_zero],
+                                      stamps[last_torque + 1:first_zero + 1]))
+    publish_period = 1.0 / 100.0
+    print(f'zero torque {latency:.3f} s after the last command (longest tick gap {stall:.3f} s)')
+    assert TORQUE_TIMEOUT - publish_period <= latency
+    assert latency <= TORQUE_TIMEOUT + publish_period + max(0.0, stall - publish_period)
+    loop.spin_until(lambda: loop.speed() < 0.05)
+
+    # The controller is restarted: tracking resumes by itself.
+    loop.processes['controller'] = loop.start('controller')
+    loop.spin_until(lambda: loop.error() < 0.01)
+
+    # The plant is killed and restarted: the controller holds, then resumes.
+    loop.processes['plant'].kill()
+    loop.processes['plant'].wait()
+    loop.holding.clear()
+    loop.spin_until(lambda: any('odom' in message for message in loop.holding)
+                    and loop.torques and loop.torques[-1][1] == (0.0, 0.0))
+    loop.processes['plant'] = loop.start('plant')
+    loop.odometry = None
+    loop.spin_until(lambda: loop.error() < 0.01)
+
+    # The reference falls silent: the controller holds with zero torque.
+    loop.processes['reference'].kill()
+    loop.processes['reference'].wait()
+    loop.holding.clear()
+    loop.spin_until(lambda: any('reference' in message for message in loop.holding)
+                    and loop.torques and loop.torques[-1][1] == (0.0, 0.0))
+
+
+EXECUTABLES = {
+    'plant_node': ['-p', 'mode:=realtime'],
+    'reference_node': ['-p', 'mode:=realtime'],
+    'controller_node': [],
+    'recorder': None,
+}
+
+
+@pytest.mark.parametrize('stop', [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize('executable', EXECUTABLES)
+def test_signals_end_every_executable_cleanly(ros_context, tmp_path, executable, stop):
+    if executable == 'recorder':
+        command = ['--topics', '/odom', '--out', str(tmp_path / 'bag')]
+    else:
+        command = ['--ros-args', *EXECUTABLES[executable]]
+    process = subprocess.Popen([sys.executable, '-m', f'tiny_decoupling.{executable}',
+                                *command], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    node = rclpy.create_node('witness', context=ros_context)
+    torques = []
+    # Being subscribed to, the controller opens its start gate; the others are up once
+    # their topics are in the graph.
+    node.create_subscription(Float64MultiArray, 'wheel_torques',
+                             lambda msg: torques.append(tuple(msg.data)), CONTROL_QOS)
+    odometry = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    up = {'plant_node': lambda: node.count_publishers('/joint_states') > 0,
+          'reference_node': lambda: node.count_publishers('/reference') > 0,
+          'controller_node': lambda: node.count_subscribers('/reference') > 0,
+          'recorder': lambda: odometry.get_subscription_count() > 0}[executable]
+    try:
+        deadline = time.monotonic() + 30.0
+        while not up():
+            assert time.monotonic() < deadline and process.poll() is None
+            executor.spin_once(timeout_sec=0.05)
+        process.send_signal(stop)
+        output, _ = process.communicate(timeout=20)
+        if executable == 'controller_node':
+            # Its last word is zero torque.
+            deadline = time.monotonic() + 5.0
+            while not torques and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            assert torques[-1] == (0.0, 0.0)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        executor.shutdown()
+        node.destroy_node()
+    assert process.returncode == 0, output
+    assert 'Traceback' not in output
+    if executable == 'recorder':
+        assert (tmp_path / 'bag' / 'metadata.yaml').is_file()

@@ -46,6 +46,8 @@ PARAMETERS = [
               0.0, 1e9),
     Parameter('max_torque_rate', 0.0, 'Rate limit of each wheel torque command (N m/s); '
               '0: none', 0.0, 1e12),
+    Parameter('reference_buffer', 64, 'Lockstep: references kept for odometry that lags behind',
+              1, 1000000, read_only=True),
     Parameter('wheel_joints', WHEELS, 'Names of the [right, left] wheel joints',
               read_only=True),
     Parameter('joints', WHEELS, 'Joint order of the command array (as the effort controller '
@@ -98,8 +100,6 @@ def reference_acceleration(pose, twist, previous, dt):
 class ControllerNode(ConfiguredNode):
     """The two-loop tracking controller as a node."""
 
-    KEPT_REFERENCES = 64
-
     def __init__(self, **kwargs):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
         self._realtime = self.get_parameter('mode').value == 'realtime'
@@ -111,6 +111,7 @@ class ControllerNode(ConfiguredNode):
         self._odometry = None    # (stamp_ns, pose, twist)
         # References by stamp, newest last: a reference may run a step ahead of the odometry.
         self._references = {}
+        self._kept_references = self.get_parameter('reference_buffer').value
         self._latest_reference = None  # (stamp_ns, ReferenceSample)
         self._answered_ns = None
         self._holding = False
@@ -172,7 +173,7 @@ class ControllerNode(ConfiguredNode):
         if self._realtime:
             return
         self._references[stamp] = sample
-        if len(self._references) > self.KEPT_REFERENCES:
+        if len(self._references) > self._kept_references:
             del self._references[next(iter(self._references))]
         self._answer_lockstep()
 

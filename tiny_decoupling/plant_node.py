@@ -126,7 +126,7 @@ class PlantNode(ConfiguredNode):
         self._torque = (0.0, 0.0)
         self._awaiting_torque = False
         self._torque_received_at = None  # realtime: monotonic time of the last torque
-        self._pending_tick = None      # follower: a /clock tick that came while stepping
+        self._clock_step = -1          # follower: the newest step /clock has reached
         self._reference_position = None
         self.done = Future()
         self.exit_code = 0
@@ -206,8 +206,7 @@ class PlantNode(ConfiguredNode):
             return
         if self._owns_clock:
             self._publish_step_when_followers_ready()
-        elif self._pending_tick == self.step_index:
-            self._pending_tick = None
+        elif self._clock_step >= self.step_index:
             self._publish_step()
 
     def _on_reference(self, msg):
@@ -220,13 +219,12 @@ class PlantNode(ConfiguredNode):
             self._publish_step_when_followers_ready()
 
     def _on_clock(self, msg):
+        """Follower: step up to where /clock has got to (ticks may come bunched or skipped)."""
         if self.done.done():
             return
-        tick = ns_from_time(msg.clock) // self._period_ns
-        if self._awaiting_torque or tick != self.step_index:
-            self._pending_tick = tick
-            return
-        self._publish_step()
+        self._clock_step = max(self._clock_step, ns_from_time(msg.clock) // self._period_ns)
+        if not self._awaiting_torque and self._clock_step >= self.step_index:
+            self._publish_step()
 
     def _advance(self):
         """Integrate one control period with the held torque; stop if the run is over."""

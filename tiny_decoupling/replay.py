@@ -57,7 +57,7 @@ CLOCK_QOS = QoSProfile(
 # Default rate of /clock with --clock and no value (Hz).
 CLOCK_FREQUENCY = 100.0
 # The deadline timer fires this early; the rest of the wait is a busy wait (ns).
-WAKE_EARLY = 300_000
+WAKE_EARLY = 500_000
 # Retry period when the read-ahead thread has fallen behind playback (ns).
 UNDERRUN_RETRY = 1_000_000
 # Bounds of the read-ahead buffer: a window within both is held in memory whole.
@@ -221,6 +221,7 @@ def timing_summary(intended: Sequence[int], actual: Sequence[int]) -> Dict[str, 
         'spacing_error_max_s': (max(spacing) if spacing else math.nan) * 1e-9,
         'lateness_median_s': percentile(lateness, 0.5) * 1e-9,
         'lateness_p99_s': percentile(lateness, 0.99) * 1e-9,
+        'lateness_max_s': (max(lateness) if lateness else math.nan) * 1e-9,
     }
 
 
@@ -488,6 +489,7 @@ class Replayer(Node):
         self._actual = array('q')
         self._counts = {topic: 0 for topic in self._replayed}
         self._clock_count = 0
+        self._last_clock = (-1, 0)  # (lap, bag time) of the last /clock published
         self._underruns = 0
         self._closed = False
         self.done = Future()
@@ -589,7 +591,7 @@ class Replayer(Node):
             self._finish()
             return
         if self._clock_publisher is not None and self._clock_frequency is not None:
-            self._publish_clock(self._origin)
+            self._publish_clock(0, self._origin)
             self._clock_timer = self.create_timer(
                 1.0 / self._clock_frequency, self._on_clock_timer, clock=self._steady)
         self._on_timer()
@@ -603,12 +605,19 @@ class Replayer(Node):
             offset += lap * self._lap()
         return self._start_time + int(round(offset / self._rate))
 
-    def _bag_time(self, now: int) -> int:
+    def _bag_time(self, now: int) -> Tuple[int, int]:
+        """
+        Return the lap and the bag time playback has reached at steady time ``now``.
+        """
         elapsed = int(round((now - self._start_time) * self._rate))
+        lap = 0
         if self._source.span is not None:
             # Looping, bag time starts again with each lap; else it stops at the last message.
-            elapsed = elapsed % self._lap() if self._loop else min(elapsed, self._source.span)
-        return self._origin + elapsed
+            if self._loop:
+                lap, elapsed = divmod(elapsed, self._lap())
+            else:
+                elapsed = min(elapsed, self._source.span)
+        return lap, self._origin + elapsed
 
     def _arm(self, delay: int) -> None:
         """
@@ -648,7 +657,7 @@ class Replayer(Node):
             source.pop()
             publisher, _ = self._replayed[topic]
             if topic in self._clock_topics:
-                self._publish_clock(self._origin + offset)
+                self._publish_clock(lap, self._origin + offset)
             self._intended.append(deadline)
             self._actual.append(time.monotonic_ns())
             publisher.publish(data)
@@ -656,9 +665,17 @@ class Replayer(Node):
 
     def _on_clock_timer(self) -> None:
         if not self.done.done():
-            self._publish_clock(self._bag_time(time.monotonic_ns()))
+            self._publish_clock(*self._bag_time(time.monotonic_ns()))
 
-    def _publish_clock(self, bag_time: int) -> None:
+    def _publish_clock(self, lap: int, bag_time: int) -> None:
+        """
+        Publish /clock at ``bag_time``; within a lap it never goes back.
+
+        A message published late carries a time that the periodic clock may have passed.
+        """
+        if (lap, bag_time) < self._last_clock:
+            lap, bag_time = self._last_clock
+        self._last_clock = (lap, bag_time)
         self._clock_message.clock = time_from_ns(bag_time)
         self._clock_publisher.publish(self._clock_message)
         self._clock_count += 1
@@ -763,7 +780,8 @@ def parse_arguments(argv) -> argparse.Namespace:
                         help='replay S seconds of bag time')
     parser.add_argument(
         '--wait-for-subscribers', type=int, default=0, metavar='N',
-        help='start once every replayed topic has N matched subscriptions (default 0: at once)')
+        help='start once every replayed topic (and /clock) has N matched subscriptions '
+             '(default 0: at once)')
     parser.add_argument(
         '--qos-depth', type=int, default=PLAYBACK_DEPTH, metavar='N',
         help=f'history depth of the replayed topics (default {PLAYBACK_DEPTH}, as ros2 bag '
@@ -777,9 +795,6 @@ def main(args=None) -> int:
     """
     argv = sys.argv if args is None else args
     options = parse_arguments(remove_ros_args(args=argv)[1:])
-    # The read-ahead thread of a long bag holds the GIL in bursts; switch more often than the
-    # default 5 ms so that a deadline waits for it at most this long.
-    sys.setswitchinterval(5e-4)
 
     def make_replayer():
         try:
@@ -791,7 +806,14 @@ def main(args=None) -> int:
         except (ValueError, LookupError, OSError) as error:
             raise ConfigurationError(str(error)) from None
 
-    return run(make_replayer, argv)
+    # The read-ahead thread of a long bag holds the GIL in bursts; switch more often than the
+    # default 5 ms so that a deadline waits for it at most this long.
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(5e-4)
+    try:
+        return run(make_replayer, argv)
+    finally:
+        sys.setswitchinterval(previous)
 
 
 if __name__ == '__main__':

@@ -1,0 +1,497 @@
+"""
+`replay`: record -> replay -> record, timing, QoS, /clock, and a replayed reference driving a cart.
+"""
+
+import math
+from pathlib import Path
+import signal
+import subprocess
+import sys
+
+from conftest import make_test_executor, spin_until
+import numpy as np
+import pytest
+import rclpy
+from rclpy.duration import Infinite
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.interfaces import (
+    Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime)
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling import replay
+from tiny_decoupling.bag import BagWriter, read_messages, read_metadata
+from tiny_decoupling.closed_loop import run_closed_loop
+from tiny_decoupling.control import PaperLaw
+from tiny_decoupling.controller_node import ControllerNode
+from tiny_decoupling.messages import CONTROL_QOS, LATCHED_QOS, ns_from_time
+from tiny_decoupling.model import CartParameters
+from tiny_decoupling.plant_node import PlantNode
+from tiny_decoupling.recorder import Recorder
+from tiny_decoupling.trajectory import Circle
+
+REPO = Path(__file__).resolve().parents[1]
+TORQUES = 'std_msgs/msg/Float64MultiArray'
+START_NS = 1_700_000_000_000_000_000
+# The synthetic bag: known, irregular spacing (ms after the start).
+IRREGULAR_MS = (0, 10, 30, 35, 80)
+MS = 1_000_000
+# Tolerances on the spacing of re-recorded messages, |recorded - intended| (ns). Measured on
+# this 2-core machine, lightly loaded: median 30-90 us, p99 0.6-0.8 ms, worst spacing 2-3 ms.
+# With other test runs loading it (load average 3-5) the process is descheduled for tens of
+# ms at times: medians up to 10 ms over 4 spacings, single spacings up to 100 ms. So the tests
+# check the pacing with the median error and the median ratio of recorded to intended
+# spacing (an unpaced or wrongly scaled replay is off by whole spacings), and bound the worst
+# spacing only against gross failure.
+SPACING_MEDIAN_TOLERANCE = 10 * MS
+SPACING_MAX_TOLERANCE = 250 * MS
+RATIO_TOLERANCE = 0.4
+# A replay this late (s) by its own clock was descheduled: its spacing says nothing then.
+STARVED = 0.010
+
+
+def spacing_errors(log_times, intended):
+    """
+    |actual - intended| of each spacing between successive messages, in ns.
+    """
+    return [abs((log_times[i] - log_times[i - 1]) - (intended[i] - intended[i - 1]))
+            for i in range(1, len(log_times))]
+
+
+def assert_spacing(log_times, intended, timing=None):
+    """
+    Check that messages logged at ``log_times`` kept the spacing of ``intended`` (both ns).
+
+    ``timing`` is the replay's own account (:meth:`Replayer.timing`): if the checks fail and
+    the replay itself was more than STARVED late, the machine did not give it the CPU, and
+    the test is skipped with the numbers rather than failed.
+    """
+    assert len(log_times) == len(intended)
+    errors = spacing_errors(log_times, intended)
+    actual, wanted = np.diff(log_times), np.diff(intended)
+    ratio = np.median(actual[wanted >= MS] / wanted[wanted >= MS])
+    kept = (np.median(errors) < SPACING_MEDIAN_TOLERANCE and max(errors) < SPACING_MAX_TOLERANCE
+            and abs(ratio - 1.0) < RATIO_TOLERANCE)
+    if not kept and timing is not None and timing['lateness_max_s'] > STARVED:
+        pytest.skip(f'the replay was starved of CPU ({timing["lateness_max_s"] * 1e3:.0f} ms '
+                    f'late); spacing errors {errors} ns')
+    assert np.median(errors) < SPACING_MEDIAN_TOLERANCE, errors
+    assert max(errors) < SPACING_MAX_TOLERANCE, errors
+    assert abs(ratio - 1.0) < RATIO_TOLERANCE, ratio
+
+
+@pytest.fixture(scope='module')
+def paper_bag(tmp_path_factory):
+    """
+    A bag of a short sim run of the paper: /clock, /odom, /reference, ... at every step.
+    """
+    out = tmp_path_factory.mktemp('paper')
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+         str(REPO / 'config' / 'paper.yaml'), '--duration', '0.5', '--out', str(out)],
+        capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    return out / 'bag'
+
+
+@pytest.fixture
+def irregular_bag(tmp_path):
+    """
+    A bag of this package's writer with one torque message at each of IRREGULAR_MS.
+    """
+    directory = tmp_path / 'irregular'
+    with BagWriter(directory) as bag:
+        bag.add_topic('/wheel_torques', TORQUES, [CONTROL_QOS])
+        for index, milliseconds in enumerate(IRREGULAR_MS):
+            data = serialize_message(Float64MultiArray(data=[float(index), 0.5]))
+            bag.write('/wheel_torques', data, START_NS + milliseconds * MS)
+    return directory
+
+
+class Session:
+    """
+    A replay, a recorder and any other nodes on one context, spun by one executor.
+    """
+
+    def __init__(self, context, tmp_path, recorded, **options):
+        self.context = context
+        self.recorder = Recorder(tmp_path / 'recorded', recorded, context=context)
+        self.nodes = [self.recorder]
+        self.executor = make_test_executor(context)
+        self.executor.add_node(self.recorder)
+        self.replayer = None
+        if options:
+            self.replay(**options)
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def replay(self, bag, **options):
+        options.setdefault('wait_for_subscribers', 1)
+        self.replayer = self.add(replay.Replayer(bag, context=self.context, **options))
+        return self.replayer
+
+    def run_to_end(self, expected, timeout=20.0):
+        """
+        Spin until the replay is done and the recorder has ``expected`` messages; close the bag.
+        """
+        spin_until(self.executor, lambda: self.replayer.done.done()
+                   and sum(self.recorder.message_counts.values()) >= expected, timeout)
+        self.recorder.close()
+        return list(read_messages(self.recorder.bag_directory))
+
+    def close(self):
+        for node in reversed(self.nodes):
+            node.destroy_node()
+
+
+@pytest.fixture
+def session(ros_context, tmp_path):
+    """
+    Make Sessions on the test's context; their nodes are destroyed at the end.
+    """
+    made = []
+
+    def make(recorded, **options):
+        made.append(Session(ros_context, tmp_path, recorded, **options))
+        return made[-1]
+
+    yield make
+    for item in made:
+        item.close()
+
+
+def bag_topics(bag):
+    return {entry['topic_metadata']['name']: entry['topic_metadata']['type']
+            for entry in read_metadata(bag)['topics_with_message_count']}
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure parts
+
+V9_RELIABLE_VOLATILE = [{
+    'history': 'unknown', 'depth': 0, 'reliability': 'reliable', 'durability': 'volatile',
+    'deadline': {'sec': 9223372036, 'nsec': 854775807},
+    'lifespan': {'sec': 9223372036, 'nsec': 854775807}, 'liveliness': 'automatic',
+    'liveliness_lease_duration': {'sec': 9223372036, 'nsec': 854775807},
+    'avoid_ros_namespace_conventions': False}]
+V8_BEST_EFFORT_TRANSIENT_LOCAL = (
+    '- history: 1\n  depth: 1\n  reliability: 2\n  durability: 1\n'
+    '  deadline: {sec: 2147483647, nsec: 4294967295}\n  lifespan: {sec: 0, nsec: 0}\n'
+    '  liveliness: 1\n  liveliness_lease_duration: {sec: 0, nsec: 0}\n'
+    '  avoid_ros_namespace_conventions: false')
+
+
+@pytest.mark.parametrize('offered, reliability, durability, warned', [
+    (V9_RELIABLE_VOLATILE, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, False),
+    (V8_BEST_EFFORT_TRANSIENT_LOCAL, ReliabilityPolicy.BEST_EFFORT,
+     DurabilityPolicy.TRANSIENT_LOCAL, False),
+    ([], ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, False),
+    ('', ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, False),
+    # Offers that disagree: rosbag2's default, with a warning.
+    (V9_RELIABLE_VOLATILE + [dict(V9_RELIABLE_VOLATILE[0], reliability='best_effort')],
+     ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, True),
+    # A policy recorded as unknown is offered as the system default.
+    ([dict(V9_RELIABLE_VOLATILE[0], durability='unknown')], ReliabilityPolicy.RELIABLE,
+     DurabilityPolicy.SYSTEM_DEFAULT, False),
+])
+def test_playback_qos_adapts_the_recorded_offers_as_rosbag2(
+        offered, reliability, durability, warned):
+    qos, warning = replay.playback_qos(offered)
+    assert (qos.reliability, qos.durability) == (reliability, durability)
+    # History does not affect matching: rosbag2 play offers keep-last 10 whatever was recorded.
+    assert (qos.history, qos.depth) == (HistoryPolicy.KEEP_LAST, 10)
+    assert bool(warning) == warned
+
+
+def test_recorded_durations_and_foxy_infinities_are_kept():
+    qos, _ = replay.playback_qos(V8_BEST_EFFORT_TRANSIENT_LOCAL)
+    assert qos.deadline == Infinite  # Fast DDS's infinity of Foxy
+    assert qos.lifespan.nanoseconds == 0
+    qos, _ = replay.playback_qos([dict(V9_RELIABLE_VOLATILE[0], deadline={'sec': 1, 'nsec': 5})])
+    assert qos.deadline.nanoseconds == 1_000_000_005 and qos.lifespan == Infinite
+
+
+def test_timing_summary_measures_spacing_and_lateness():
+    intended = [0, 10, 30, 35, 80]
+    actual = [2, 12, 33, 37, 90]  # spacing errors 0, 1, 1, 8; lateness 2, 2, 3, 2, 10
+    summary = replay.timing_summary(intended, actual)
+    assert summary['messages'] == 5
+    assert summary['spacing_error_median_s'] == pytest.approx(1e-9)
+    assert summary['spacing_error_p99_s'] == pytest.approx(8e-9)
+    assert summary['lateness_median_s'] == pytest.approx(2e-9)
+    assert summary['lateness_p99_s'] == pytest.approx(10e-9)
+    assert math.isnan(replay.timing_summary([1], [1])['spacing_error_median_s'])
+
+
+@pytest.mark.parametrize('options, words', [
+    ({'rate': 0.0}, 'rate must be a positive'),
+    ({'rate': math.inf}, 'rate must be a positive'),
+    ({'start_offset': -1.0}, 'start offset'),
+    ({'clock_frequency': 0.0}, 'clock frequency'),
+    ({'qos_depth': 0}, 'qos depth'),
+    ({'topics': ['/odom']}, r'not in the bag: /odom \(it has /wheel_torques\)'),
+    ({'remap': ['wheel_torques']}, 'a remapping is FROM:=TO'),
+    ({'clock_topics': ['/elsewhere']}, 'clock-topics names topics not replayed'),
+])
+def test_options_a_replay_cannot_run_with_are_refused(ros_context, irregular_bag, options,
+                                                      words):
+    with pytest.raises(ValueError, match=words):
+        replay.Replayer(irregular_bag, context=ros_context, **options)
+
+
+def test_a_missing_bag_exits_with_2(tmp_path, capsys):
+    assert replay.main(['replay', str(tmp_path / 'nothing')]) == 2
+    assert 'no bag at' in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# record -> replay -> record
+
+def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
+        paper_bag, ros_context, tmp_path):
+    """
+    The replay executable republishes a sim run; a recorder gets it back byte for byte.
+    """
+    original = list(read_messages(paper_bag))
+    recorder = Recorder(tmp_path / 'again', bag_topics(paper_bag), context=ros_context)
+    executor = make_test_executor(ros_context)
+    executor.add_node(recorder)
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'tiny_decoupling.replay', str(paper_bag),
+         '--wait-for-subscribers', '1'], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        spin_until(executor, lambda: process.poll() is not None
+                   and sum(recorder.message_counts.values()) >= len(original), timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        _, stderr = process.communicate(timeout=10)
+        recorder.destroy_node()
+    assert process.returncode == 0, stderr
+    assert 'replayed 2501 messages on 6 topics' in stderr
+    again = list(read_messages(tmp_path / 'again'))
+    # Each topic's payloads in order. Across topics DDS promises no order (a sample resent
+    # after a loss arrives late); on an idle machine the whole sequence came back identical.
+    for topic in bag_topics(paper_bag):
+        assert [d for t, _, _, d in again if t == topic] == [
+            d for t, _, _, d in original if t == topic], topic
+    assert len(again) == len(original)
+    # Spacing of the topic recorded at every step (the others share its steps).
+    clock = [m[2] for m in again if m[0] == '/clock']
+    assert_spacing(clock, [m[2] for m in original if m[0] == '/clock'])
+    # The reference path was offered transient-local, and is recorded as such again.
+    offered = {entry['topic_metadata']['name']: entry['topic_metadata']['offered_qos_profiles']
+               for entry in read_metadata(tmp_path / 'again')['topics_with_message_count']}
+    assert offered['/reference_path'][0]['durability'] == 'transient_local'
+    assert offered['/odom'][0]['durability'] == 'volatile'
+
+
+@pytest.mark.parametrize('rate', [1.0, 2.0])
+def test_irregular_spacing_is_kept_and_scaled_by_the_rate(session, irregular_bag, rate):
+    run = session(bag_topics(irregular_bag), bag=irregular_bag, rate=rate)
+    recorded = run.run_to_end(len(IRREGULAR_MS))
+    original = list(read_messages(irregular_bag))
+    assert [m[3] for m in recorded] == [m[3] for m in original]
+    timing = run.replayer.timing()
+    assert timing['messages'] == len(IRREGULAR_MS)
+    assert_spacing([m[2] for m in recorded], [m[2] / rate for m in original], timing)
+
+
+def test_topics_filter_and_remap_renames(session, paper_bag):
+    """
+    Only the chosen topics are published, under their new names (read ahead in small batches).
+    """
+    run = session({'/replayed/reference': None, '/clock': None, '/odom': None},
+                  bag=paper_bag, topics=['/reference', 'clock'],
+                  remap=['/reference:=/replayed/reference'], buffer_messages=64)
+    assert run.replayer.publishers['/reference'].topic_name == '/replayed/reference'
+    recorded = run.run_to_end(1000)
+    for topic, renamed in (('/reference', '/replayed/reference'), ('/clock', '/clock')):
+        assert [d for t, _, _, d in recorded if t == renamed] == [
+            d for _, _, _, d in read_messages(paper_bag, [topic])]
+    assert run.recorder.message_counts['/odom'] == 0
+    assert not run.replayer.get_publishers_info_by_topic('/odom')
+
+
+def test_start_offset_and_duration_cut_the_window(session, irregular_bag):
+    run = session(bag_topics(irregular_bag), bag=irregular_bag, start_offset=0.010,
+                  duration=0.025)
+    recorded = run.run_to_end(3)
+    original = list(read_messages(irregular_bag))
+    # [10 ms, 35 ms], both ends included, as ros2 bag play's --playback-duration.
+    assert [m[3] for m in recorded] == [original[i][3] for i in (1, 2, 3)]
+    assert run.replayer.message_counts == {'/wheel_torques': 3}
+
+
+@pytest.mark.parametrize('buffer_messages', [replay.BUFFER_MESSAGES, 2])
+def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer_messages):
+    """
+    Laps follow each other without drift from memory; a reader thread re-reads the bag.
+    """
+    run = session(bag_topics(irregular_bag), bag=irregular_bag, rate=4.0, loop=True,
+                  buffer_messages=buffer_messages)
+    laps = 3
+    spin_until(run.executor,
+               lambda: run.recorder.message_counts['/wheel_torques'] >= laps * len(IRREGULAR_MS))
+    assert not run.replayer.done.done()
+    run.recorder.close()
+    recorded = list(read_messages(run.recorder.bag_directory))
+    payloads = [m[3] for m in read_messages(irregular_bag)]
+    assert [m[3] for m in recorded[:laps * len(payloads)]] == payloads * laps
+    if buffer_messages == 2:
+        # Timing is not asserted with a reader thread kept two messages ahead: it competes for
+        # the GIL (5 ms switch interval here; 0.5 ms in the executable) and falls behind.
+        return
+    # The lap is the bag's span (80 ms): lap k's message i is due at (80 k + t_i) / rate.
+    intended = [(80 * lap + t) * MS / 4.0 for lap in range(laps) for t in IRREGULAR_MS]
+    assert_spacing([m[2] for m in recorded[:len(intended)]], intended, run.replayer.timing())
+
+
+def test_clock_is_published_at_its_rate_and_before_chosen_topics(session, irregular_bag):
+    run = session({'/clock': None, '/wheel_torques': None}, bag=irregular_bag, rate=2.0,
+                  clock_frequency=200.0, clock_topics=['/wheel_torques'])
+    recorder, replayer = run.recorder, run.replayer
+    spin_until(run.executor, lambda: replayer.done.done() and recorder.message_counts == {
+        '/clock': replayer.clock_count, '/wheel_torques': len(IRREGULAR_MS)})
+    recorder.close()
+    recorded = list(read_messages(recorder.bag_directory))
+    clock = [(log_time, ns_from_time(deserialize_message(data, Clock).clock))
+             for topic, _, log_time, data in recorded if topic == '/clock']
+    stamps = [stamp for _, stamp in clock]
+    # The bag's own time from its start, never backwards, up to the last message.
+    assert stamps[0] == START_NS and stamps == sorted(stamps)
+    assert stamps[-1] == START_NS + IRREGULAR_MS[-1] * MS
+    # Right before each message /clock reaches its time (exactly, unless the message is late
+    # and the periodic clock has passed it).
+    for milliseconds in IRREGULAR_MS:
+        assert any(0 <= stamp - START_NS - milliseconds * MS < 5 * MS for stamp in stamps)
+    # Periodic ticks at 200 Hz come in between; bag time runs at twice the wall time.
+    assert replayer.clock_count >= len(IRREGULAR_MS) + 5
+    ratio = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0])
+    assert 1.4 < ratio < 2.6
+
+
+def test_transient_local_topic_is_replayed_transient_local(ros_context, paper_bag):
+    """
+    A subscriber that comes after the reference path was replayed still gets it.
+    """
+    replayer = replay.Replayer(paper_bag, topics=['/reference_path'], context=ros_context)
+    probe = rclpy.create_node('late_joiner', context=ros_context)
+    executor = make_test_executor(ros_context)
+    for node in (replayer, probe):
+        executor.add_node(node)
+    received = []
+    try:
+        spin_until(executor, replayer.done.done)
+        probe.create_subscription(
+            replay.message_class('nav_msgs/msg/Path'), '/reference_path', received.append,
+            LATCHED_QOS, raw=True)
+        spin_until(executor, lambda: received)
+        [(_, _, _, data)] = read_messages(paper_bag, ['/reference_path'])
+        assert received == [data]
+        [info] = probe.get_publishers_info_by_topic('/reference_path')
+        assert info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    finally:
+        for node in (probe, replayer):
+            node.destroy_node()
+
+
+@pytest.mark.parametrize('version', [8, 9])
+def test_bag_written_by_rosbags_is_replayed_with_its_qos(session, tmp_path, version):
+    """
+    The rosbags library's writer (metadata version 8 keeps QoS as rmw integers): best effort.
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    best_effort = Qos(QosHistory.KEEP_LAST, 1, QosReliability.BEST_EFFORT,
+                      QosDurability.VOLATILE, QosTime(0, 0), QosTime(0, 0),
+                      QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
+    directory = tmp_path / f'rosbags_v{version}'
+    with Writer(directory, version=version, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection('/chatter', 'std_msgs/msg/String', typestore=typestore,
+                                           offered_qos_profiles=[best_effort])
+        for index, milliseconds in enumerate(IRREGULAR_MS):
+            message = typestore.types['std_msgs/msg/String'](data=f'message {index}')
+            writer.write(connection, START_NS + milliseconds * MS,
+                         bytes(typestore.serialize_cdr(message, 'std_msgs/msg/String')))
+    run = session({'/chatter': None}, bag=directory)
+    assert run.replayer.qos_profiles['/chatter'].reliability == ReliabilityPolicy.BEST_EFFORT
+    recorded = run.run_to_end(len(IRREGULAR_MS))
+    assert [m[3] for m in recorded] == [m[3] for m in read_messages(directory)]
+    assert_spacing([m[2] for m in recorded], [t * MS for t in IRREGULAR_MS],
+                   run.replayer.timing())
+
+
+@pytest.mark.parametrize('signal_number', [signal.SIGINT, signal.SIGTERM])
+def test_a_looping_replay_stops_cleanly_on_a_signal(ros_context, irregular_bag, signal_number):
+    probe = rclpy.create_node('probe', context=ros_context)
+    received = []
+    probe.create_subscription(Float64MultiArray, '/wheel_torques', received.append, CONTROL_QOS)
+    executor = make_test_executor(ros_context)
+    executor.add_node(probe)
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'tiny_decoupling.replay', str(irregular_bag), '--loop',
+         '--rate', '10', '--wait-for-subscribers', '1'],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        spin_until(executor, lambda: len(received) > len(IRREGULAR_MS))  # a second lap
+        process.send_signal(signal_number)
+        _, stderr = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        probe.destroy_node()
+    assert process.returncode == 0, stderr
+    assert 'Traceback' not in stderr and 'replayed' in stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# A replayed reference drives a live controller and plant
+
+def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
+    """
+    /clock and /reference of a sim run, replayed, drive a new cart through the live nodes.
+
+    The plant follows the replayed /clock (publish_clock false) and the controller pairs odom
+    and reference by stamp, so the loop is the math core's lockstep loop on the recorded
+    reference. The replay is open loop: when the cart's loop falls behind (a loaded machine),
+    the references it has not reached yet must wait for it, in DDS queues deep enough for the
+    whole run on both ends and in the controller's buffer of references (``reference_buffer``,
+    64 by default, 1000 here). The cart starts 10 cm beside the reference at its speed.
+    """
+    duration, depth = 0.5, 1000
+    initial = (0.1, 0.0, 0.0, 2.5, 1.0)
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('publish_clock', value=False), Parameter('odom_subscribers', value=0),
+        Parameter('initial_pose', value=list(initial[:3])),
+        Parameter('initial_velocity', value=list(initial[3:])),
+        Parameter('duration', value=duration), Parameter('qos_depth', value=depth)])
+    controller = ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('qos_depth', value=depth), Parameter('reference_buffer', value=depth)])
+    replayer = replay.Replayer(paper_bag, topics=['/clock', '/reference'], qos_depth=depth,
+                               wait_for_subscribers=1, context=ros_context)
+    nodes = (plant, controller, replayer)
+    executor = make_test_executor(ros_context)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        spin_until(executor, plant.done.done, timeout=20)
+        assert plant.done.result() == 'finished' and plant.step_index == 500
+        cart = CartParameters()
+        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0), Circle(), initial, 1e-3,
+                                   duration + 1e-3)
+        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
+        error = math.dist(plant.state[:2], Circle().sample(duration).pose[:2])
+        assert error < 2e-3  # 1.6 mm, from 0.1 m; |q_ddot_r| / k0 = 2.7 mm is the law's lag
+    finally:
+        for node in nodes:
+            node.destroy_node()

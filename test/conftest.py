@@ -12,7 +12,7 @@ import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # A domain of this run's own: runs side by side on one machine do not hear each other.
-os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 200))
 
 
 def _fresh_context():

@@ -74,12 +74,16 @@ def test_plant_answers_torques_with_odometry(ros_context, second_context):
         assert stamp == 1_000_000
         assert twist[0] == pytest.approx(4e-3) and twist[2] == 0.0
         assert pose[0] == pytest.approx(0.1 + 0.5 * 4.0 * 1e-6)
-        # A malformed command is dropped and the step runs with zero torque.
+        # Malformed commands are dropped and their steps run with zero torque.
         torques.publish(Float64MultiArray(data=[1.0, math.nan]))
         spin_both(executors, lambda: len(harness.received['odom']) == 3)
-        _, _, twist = planar_from_odometry(harness.received['odom'][2])
-        assert twist[0] == pytest.approx(4e-3)
-        assert plant.step_index == 2
+        torques.publish(Float64MultiArray(data=[1.0, 1.0, 1.0]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 4)
+        torques.publish(Float64MultiArray(data=[math.inf, 0.0]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 5)
+        for msg in harness.received['odom'][2:]:
+            assert planar_from_odometry(msg)[2][0] == pytest.approx(4e-3)
+        assert plant.step_index == 4
     finally:
         plant.destroy_node()
         harness.node.destroy_node()
@@ -171,6 +175,8 @@ def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(ros_context, f
     (PlantNode, 'mass', -1.0, 'mass'),
     (PlantNode, 'inertia', 10.0, 'singular'),
     (PlantNode, 'mode', 'fast', 'mode must be one of lockstep, realtime'),
+    (PlantNode, 'mass', 'heavy', 'mass'),
+    (PlantNode, 'substeps', 2.5, 'substeps'),
     (PlantNode, 'initial_pose', [0.0, 1.0], 'initial_pose must be 3 finite numbers'),
     (ControllerNode, 'law', 'magic', 'law must be one of'),
     (ControllerNode, 'k0', -5.0, 'k0'),

@@ -391,3 +391,185 @@ def test_reads_a_bag_written_by_another_rosbag2_writer(tmp_path):
     info = bag.read_metadata(directory)
     assert info['message_count'] == 20
     assert info['topics_with_message_count'][0]['topic_metadata']['type'] == TORQUES
+
+
+def decode_with_rosbags(directory):
+    """
+    Read a bag with the rosbags library, types from its own schemas: (topic, log time, msg).
+    """
+    typestore = get_typestore(Stores.EMPTY)
+    with Reader(directory) as reader:
+        for connection in reader.connections:
+            assert connection.msgdef.format.name == 'MSG'
+            typestore.register(get_types_from_msg(connection.msgdef.data, connection.msgtype))
+        return reader.message_count, [
+            (connection.topic, log_time, typestore.deserialize_cdr(data, connection.msgtype))
+            for connection, log_time, data in reader.messages()]
+
+
+def file_summary(path):
+    """
+    Return (channel topics, chunk compressions, message log times) of a complete MCAP file.
+    """
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        times = [message.log_time for _, _, message in reader.iter_messages()]
+    return (
+        {c.topic for c in summary.channels.values()},
+        {index.compression for index in summary.chunk_indexes}, times)
+
+
+# Split sizes that make a few files of the test bags (zstd shrinks the chunks about 4 times).
+SPLIT_SIZES = {None: 32 * 1024, 'zstd': 12 * 1024}
+
+
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_split_by_size_like_rosbag2(tmp_path, compression):
+    directory = tmp_path / 'sized'
+    limit = SPLIT_SIZES[compression]
+    messages = write_bag(
+        directory, count=120, chunk_size=2048, compression=compression, max_bagfile_size=limit)
+    info = yaml.safe_load((directory / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    names = info['relative_file_paths']
+    assert len(names) >= 3
+    assert names == [f'sized_{index}.mcap' for index in range(len(names))]
+    assert sorted(p.name for p in directory.glob('*.mcap')) == sorted(names)
+    sizes = [(directory / name).stat().st_size for name in names]
+    # Each file but the last was closed once it held the limit (rosbag2: size >= max).
+    assert all(size >= limit for size in sizes[:-1])
+    first = 0
+    for name, entry in zip(names, info['files']):
+        topics, compressions, times = file_summary(directory / name)
+        # Every file registers every topic, as rosbag2 re-creates them after a split.
+        assert topics == set(TOPICS)
+        assert compressions == {compression or ''}
+        assert list(entry) == ['path', 'starting_time', 'duration', 'message_count']
+        assert entry['path'] == name
+        assert entry['message_count'] == len(times)
+        assert entry['starting_time'] == {'nanoseconds_since_epoch': min(times)}
+        assert entry['duration'] == {'nanoseconds': max(times) - min(times)}
+        assert times == [m[2] for m in messages[first:first + len(times)]]
+        first += len(times)
+    assert first == info['message_count'] == len(messages)
+    assert list(bag.read_messages(directory)) == messages
+
+
+def test_split_by_duration_like_rosbag2(tmp_path):
+    directory = tmp_path / 'timed'
+    limit = 0.0105  # s; messages 1 ms apart on each topic
+    messages = write_bag(directory, count=50, max_bagfile_duration=limit)
+    files = bag.read_metadata(directory)['files']
+    assert len(files) == 5
+    starts = [f['starting_time']['nanoseconds_since_epoch'] for f in files]
+    for index, entry in enumerate(files):
+        assert entry['duration']['nanoseconds'] <= limit * 1e9
+        if index + 1 < len(files):
+            # The message that opened the next file came more than the limit after this start.
+            assert starts[index + 1] - starts[index] > limit * 1e9
+    assert sum(f['message_count'] for f in files) == len(messages)
+    assert list(bag.read_messages(directory)) == messages
+
+
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_rosbags_decodes_split_and_compressed_bags(tmp_path, compression):
+    directory = tmp_path / 'split'
+    messages = write_bag(
+        directory, count=120, chunk_size=2048, compression=compression,
+        max_bagfile_size=SPLIT_SIZES[compression])
+    assert len(list(directory.glob('*.mcap'))) > 2
+    count, decoded = decode_with_rosbags(directory)
+    assert count == len(decoded) == len(messages)
+    assert [(topic, log_time) for topic, log_time, _ in decoded] == [
+        (topic, log_time) for topic, _, log_time, _ in messages]
+    for topic, log_time, message in decoded:
+        index = (log_time - START_NS) // STEP_NS
+        if topic == '/odom':
+            assert message.pose.pose.position.x == 0.5 * index
+        elif topic == '/wheel_torques':
+            assert list(message.data) == [float(index), -float(index)]
+
+
+def test_split_sizes_are_refused_below_the_rosbag2_minimum(tmp_path):
+    with pytest.raises(ValueError, match='1024'):
+        bag.BagWriter(tmp_path / 'a', max_bagfile_size=1000)
+    with pytest.raises(ValueError):
+        bag.BagWriter(tmp_path / 'b', max_bagfile_duration=-1.0)
+    with bag.BagWriter(tmp_path / 'c', max_bagfile_size=1024) as writer:
+        writer.add_topic('/clock', CLOCK)
+        # A file is never split before it holds a message, however large its header is.
+        writer.write('/clock', serialize_message(Clock()), START_NS)
+    assert [p.name for p in writer.paths] == ['c_0.mcap']
+
+
+def kill_copy(source, target):
+    """
+    Copy a bag being written as a SIGKILL would leave it.
+
+    No metadata.yaml, and the last file cut in the middle of the chunk being written.
+    """
+    target.mkdir()
+    paths = sorted(source.glob('*.mcap'))
+    for path in paths[:-1]:
+        shutil.copy(path, target / path.name.replace(source.name, target.name))
+    data = paths[-1].read_bytes()
+    last = target / paths[-1].name.replace(source.name, target.name)
+    # A Chunk record (opcode 6) announcing 500 bytes, of which 100 made it to disk.
+    last.write_bytes(data + b'\x06' + (500).to_bytes(8, 'little') + b'\x00' * 100)
+    return last
+
+
+@pytest.mark.parametrize('compression', [None, 'zstd'])
+def test_reindex_repairs_a_killed_split_bag(tmp_path, compression):
+    source = tmp_path / 'live'
+    writer = bag.BagWriter(
+        source, chunk_size=2048, compression=compression,
+        max_bagfile_size=SPLIT_SIZES[compression],
+        custom_data={'run': 'kill test'})
+    for topic, type_name in TOPICS.items():
+        writer.add_topic(topic, type_name, [QoSProfile(depth=10)])
+    written = []
+    for index in range(100):
+        for offset, topic in enumerate(TOPICS):
+            log_time = START_NS + index * STEP_NS + offset
+            data = serialize_message(make_message(topic, index))
+            writer.write(topic, data, log_time, log_time - 7, sequence=index + 1)
+            written.append((topic, TOPICS[topic], log_time, data))
+    writer.flush()
+    killed = tmp_path / 'killed'
+    last = kill_copy(source, killed)
+    assert not (killed / 'metadata.yaml').exists()
+    with pytest.raises(Exception):
+        Reader(killed).open()
+    before = bag.read_metadata(killed)
+    assert list(bag.read_messages(killed)) == written
+    assert before['message_count'] == len(written)
+
+    info = bag.reindex(killed)
+    assert info == before
+    assert bag.read_metadata(killed) == info
+    # What only the bag's own record held survives (rosbag2#1699).
+    assert info['custom_data'] == {'run': 'kill test'}
+    assert info['ros_distro'] == writer.ros_distro
+    assert not list(killed.glob('*.partial'))
+    with open(last, 'rb') as stream:
+        reader = make_reader(stream)
+        assert {i.compression for i in reader.get_summary().chunk_indexes} == {
+            compression or ''}
+        recovered = list(reader.iter_messages())
+    assert all(m.publish_time == m.log_time - 7 for _, _, m in recovered)
+    assert [m.sequence for _, _, m in recovered] == sorted(m.sequence for _, _, m in recovered)
+    count, decoded = decode_with_rosbags(killed)
+    assert count == len(decoded) == len(written)
+    writer.close()
+
+
+def test_reindex_leaves_a_closed_bag_as_it_was(written):
+    directory, messages = written
+    original = (directory / 'run_0.mcap').read_bytes()
+    expected = bag.read_metadata(directory)
+    assert bag.reindex(directory) == expected
+    assert (directory / 'run_0.mcap').read_bytes() == original
+    assert bag.read_metadata(directory) == expected
+    with pytest.raises(FileNotFoundError):
+        bag.reindex(directory / 'missing')

@@ -497,8 +497,14 @@ def _library() -> str:
     return f'tiny_decoupling bag.py; mcap-python {mcap_version}'
 
 
+# libyaml's dumper when PyYAML has it: a split bag writes its metadata into every file.
+_SAFE_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+
+
 def _dump_yaml(data: Any) -> str:
-    return yaml.safe_dump(data, default_flow_style=False, sort_keys=False, allow_unicode=True)
+    return yaml.dump(
+        data, Dumper=_SAFE_DUMPER, default_flow_style=False, sort_keys=False,
+        allow_unicode=True)
 
 
 class BagWriter:
@@ -649,7 +655,9 @@ class BagWriter:
         Write one serialized (CDR) message.
 
         ``log_time_ns`` is the receive time (rosbag2's ``recv_timestamp``), ``publish_time_ns``
-        the send time, defaulting to the log time.
+        the send time, defaulting to the log time; ``sequence`` is the MCAP message sequence,
+        the publisher's counter (32 bits). The message goes to a new file first if the
+        current one has reached ``max_bagfile_size`` or ``max_bagfile_duration``.
         """
         self._check_open()
         entry = self._topics.get(topic)

@@ -138,7 +138,7 @@ class PlantNode(ConfiguredNode):
         self._joint_state = JointState(name=list(get('joints').value))
         self._clock_message = Clock()
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
-        self._joint_publisher = self.create_publisher(JointState, 'joint_states', CONTROL_QOS)
+        self._joint_publisher = self.create_control_publisher(JointState, 'joint_states')
         torques = self.create_control_subscription(
             Float64MultiArray, 'wheel_torques', self._on_torque)
         self.diagnostics = Diagnostics(self)
@@ -155,7 +155,7 @@ class PlantNode(ConfiguredNode):
             needs += [(self._odometry_publisher, odom_subscribers + recorder), (torques, 1)]
             start = self._start_realtime
         elif self._owns_clock:
-            self._clock_publisher = self.create_publisher(Clock, '/clock', CONTROL_QOS)
+            self._clock_publisher = self.create_control_publisher(Clock, '/clock')
             # The reference and every follower listen to /clock.
             needs += [(self._clock_publisher, 1 + len(self._followers) + recorder),
                       (self._odometry_publisher, odom_subscribers + recorder)]

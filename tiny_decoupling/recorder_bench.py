@@ -5,7 +5,9 @@ Flood benchmark of the recorder: what it holds, what it loses, and the middlewar
 
 For each scenario (``odometry``: nav_msgs/Odometry, for messages per second; ``blob64k``: a
 64 KiB std_msgs/UInt8MultiArray, for MB/s) a publisher process sends as fast as it can for
-``--duration`` seconds, reliable QoS, KEEP_LAST 1000, and one subscriber takes it:
+``--duration`` seconds, reliable QoS, KEEP_LAST 1000; in ``paced`` it sends Odometry at a
+steady ``--paced-rate`` (10000/s), a fast control loop rather than a flood. One subscriber
+takes it:
 
 - ``floor``: a bare raw subscription in this process that only counts (no writing), on the
   same executor and QoS as the recorder: what rclpy and the middleware deliver at best;
@@ -41,7 +43,10 @@ import time
 SCENARIOS = {
     'odometry': 'nav_msgs/msg/Odometry',
     'blob64k': 'std_msgs/msg/UInt8MultiArray',
+    'paced': 'nav_msgs/msg/Odometry',
 }
+# Messages per second of the 'paced' scenario: a fast control loop, not a flood.
+PACED_RATE = 10000.0
 MODES = ('floor', 'inprocess', 'cli')
 BLOB_BYTES = 64 * 1024
 PUBLISHER_DEPTH = 1000
@@ -78,7 +83,7 @@ def _payload(scenario):
     Serialize the message the publisher sends, over and over.
     """
     from rclpy.serialization import serialize_message
-    if scenario == 'odometry':
+    if scenario in ('odometry', 'paced'):
         from nav_msgs.msg import Odometry
         message = Odometry()
         message.header.frame_id = 'odom'
@@ -100,11 +105,13 @@ def _reliable_qos(depth):
 # ----------------------------------------------------------------------------------------------
 # The publisher process
 
-def publish(scenario, topic, duration):
+def publish(scenario, topic, duration, rate=PACED_RATE):
     """
     Flood ``topic`` for ``duration`` s once a subscriber is matched and stdin says 'go'.
 
-    Prints 'matched', then one JSON line: published count, bytes, seconds, acked.
+    The 'paced' scenario sends ``rate`` messages per second instead, in bursts of what is
+    due every half millisecond. Prints 'matched', then one JSON line: published count,
+    bytes, seconds, acked.
     """
     import rclpy
     from rclpy.duration import Duration
@@ -133,12 +140,17 @@ def publish(scenario, topic, duration):
         published = 0
         start = time.monotonic()
         end = start + duration
-        while True:
-            for _ in range(32):
-                publisher.publish(data)
-            published += 32
-            if time.monotonic() >= end:
-                break
+        if scenario == 'paced':
+            while (now := time.monotonic()) < end:
+                while published < (now - start) * rate:
+                    publisher.publish(data)
+                    published += 1
+                time.sleep(0.0005)
+        else:
+            while time.monotonic() < end:
+                for _ in range(32):
+                    publisher.publish(data)
+                published += 32
         seconds = time.monotonic() - start
         acked = publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         print(json.dumps({
@@ -157,10 +169,10 @@ class _Publisher:
     The publisher process and the lines it prints, read by a thread.
     """
 
-    def __init__(self, scenario, topic, duration, environment):
+    def __init__(self, scenario, topic, duration, environment, rate=PACED_RATE):
         self.process = subprocess.Popen(
             [sys.executable, '-m', 'tiny_decoupling.recorder_bench', '--publish', scenario,
-             '--topic', topic, '--duration', repr(duration)],
+             '--topic', topic, '--duration', repr(duration), '--paced-rate', repr(rate)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
             text=True, env=environment)
         self.lines = queue.Queue()
@@ -267,11 +279,12 @@ def _bag_numbers(bag_dir, topic):
     }
 
 
-def _run_in_process(mode, scenario, topic, duration, environment, work_dir):
+def _run_in_process(mode, scenario, topic, duration, environment, work_dir, rate):
     """
     One run with the floor or the Recorder node as the subscriber in this process.
     """
     import rclpy
+    from rclpy.task import Future
     from tiny_decoupling.node_runtime import make_executor
     from tiny_decoupling.recorder import message_class, Recorder
 
@@ -291,7 +304,7 @@ def _run_in_process(mode, scenario, topic, duration, environment, work_dir):
             received = lambda: node.message_counts[topic]  # noqa: E731
         executor = make_executor(context)
         executor.add_node(node)
-        publisher = _Publisher(scenario, topic, duration, environment)
+        publisher = _Publisher(scenario, topic, duration, environment, rate)
         deadline = time.monotonic() + MATCH_TIMEOUT
         while not (publisher.matched and matched()):
             if time.monotonic() > deadline:
@@ -301,10 +314,13 @@ def _run_in_process(mode, scenario, topic, duration, environment, work_dir):
         publisher.go()
         deadline = time.monotonic() + duration + RUN_TIMEOUT
         seen, changed = received(), time.monotonic()
+        never = Future()
         while publisher.result is None or time.monotonic() - changed < IDLE_SECONDS:
             if time.monotonic() > deadline:
                 raise RuntimeError('the run did not end in time')
-            executor.spin_once(timeout_sec=0.05)
+            # Let the executor run its own loop for a while, as `recorder` does, rather than
+            # coming back to Python after every message.
+            executor.spin_until_future_complete(never, timeout_sec=0.1)
             publisher.poll()
             if received() != seen:
                 seen, changed = received(), time.monotonic()
@@ -333,7 +349,7 @@ def _bag_size(bag_dir):
     return sum(p.stat().st_size for p in Path(bag_dir).glob('*.mcap'))
 
 
-def _run_cli(scenario, topic, duration, environment, work_dir):
+def _run_cli(scenario, topic, duration, environment, work_dir, rate):
     """
     One run with the ``recorder`` executable as the subscriber.
     """
@@ -344,7 +360,7 @@ def _run_cli(scenario, topic, duration, environment, work_dir):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=environment)
     publisher = None
     try:
-        publisher = _Publisher(scenario, topic, duration, environment)
+        publisher = _Publisher(scenario, topic, duration, environment, rate)
         deadline = time.monotonic() + MATCH_TIMEOUT
         while not publisher.matched:
             if time.monotonic() > deadline or recorder.poll() is not None:
@@ -489,6 +505,9 @@ def summarise_runs(runs):
                     r['reported_dropped'] for r in chosen
                     if r.get('reported_dropped') is not None]),
                 'messages_per_second': _median([r['messages_per_second'] for r in chosen]),
+                'messages_per_second_range': [
+                    min(r['messages_per_second'] for r in chosen),
+                    max(r['messages_per_second'] for r in chosen)],
                 'mb_per_second': _median([r['mb_per_second'] for r in chosen]),
             }
         floor = table.get((scenario, 'floor'))
@@ -540,6 +559,7 @@ def print_table(table, lockstep_result, stream=sys.stdout):
 
 def run_benchmark(options):
     environment = _environment(options.domain_id)
+    load_before = os.getloadavg()
     runs = []
     work_dir = tempfile.mkdtemp(prefix='recorder_bench_')
     try:
@@ -549,10 +569,11 @@ def run_benchmark(options):
                 for mode in options.modes:
                     if mode == 'cli':
                         result = _run_cli(scenario, topic, options.duration, environment,
-                                          work_dir)
+                                          work_dir, options.paced_rate)
                     else:
                         result = _run_in_process(
-                            mode, scenario, topic, options.duration, environment, work_dir)
+                            mode, scenario, topic, options.duration, environment, work_dir,
+                            options.paced_rate)
                     result = _summarise(mode, result)
                     result.update({'scenario': scenario, 'mode': mode, 'repetition': repetition})
                     runs.append(result)
@@ -576,7 +597,9 @@ def run_benchmark(options):
         'machine': {'cpus': os.cpu_count(), 'platform': sys.platform,
                     'python': sys.version.split()[0],
                     'executor': os.environ.get('TINY_DECOUPLING_EXECUTOR', 'events'),
-                    'rmw': os.environ.get('RMW_IMPLEMENTATION', 'default')},
+                    'rmw': os.environ.get('RMW_IMPLEMENTATION', 'default'),
+                    # Other work on the machine skews every number: say how busy it was.
+                    'load_average_before': load_before, 'load_average_after': os.getloadavg()},
         'settings': {'duration_s': options.duration, 'repeat': options.repeat,
                      'publisher_qos': f'reliable, volatile, keep_last {PUBLISHER_DEPTH}',
                      'domain_id': options.domain_id},
@@ -601,6 +624,9 @@ def parse_arguments(argv):
     parser.add_argument('--scenarios', nargs='+', choices=sorted(SCENARIOS),
                         default=list(SCENARIOS))
     parser.add_argument('--modes', nargs='+', choices=MODES, default=list(MODES))
+    parser.add_argument('--paced-rate', type=float, default=PACED_RATE,
+                        help=f'messages per second of the paced scenario (default '
+                             f'{PACED_RATE:g})')
     parser.add_argument('--lockstep-duration', type=float, default=5.0,
                         help='sim time of the lockstep run, 0 to skip (default 5)')
     parser.add_argument('--params-file', help='params file of the lockstep run '
@@ -623,7 +649,8 @@ def main(args=None):
     """
     options = parse_arguments(sys.argv[1:] if args is None else args)
     if options.publish:
-        return publish(options.publish, options.topic, options.duration)
+        return publish(
+            options.publish, options.topic, options.duration, options.paced_rate)
     try:
         run_benchmark(options)
     except RuntimeError as error:

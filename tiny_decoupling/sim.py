@@ -25,6 +25,7 @@ from rclpy.task import Future
 import yaml
 
 from .node_runtime import make_executor
+from .recorder import QUEUE_DEPTH, Recorder
 
 NODES = ('plant', 'reference', 'controller')
 TOPICS = {
@@ -61,7 +62,6 @@ class Experiment:
     PROGRESS_PERIOD = 0.5  # s
 
     def __init__(self, params_file, duration, out_dir, context, realtime=False):
-        from .recorder import Recorder  # imports rclpy message types, keep it lazy
         self.params_file = str(params_file)
         self.duration = duration
         self.out_dir = Path(out_dir)
@@ -86,9 +86,11 @@ class Experiment:
             for name in NODES:
                 extra.setdefault(name, []).extend(['-p', 'mode:=realtime'])
         for name in NODES:
+            # Publishers as deep as the recorder's queues: a recorder that falls behind for a
+            # moment loses nothing (reliable KEEP_LAST repairs only what is still in history).
             command = [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
                        '--params-file', self.params_file, '-p', 'wait_for_recorder:=true',
-                       *extra.get(name, [])]
+                       '-p', f'qos_depth:={QUEUE_DEPTH}', *extra.get(name, [])]
             log = open(logs / f'{name}.log', 'w')
             self.processes[name] = (subprocess.Popen(
                 command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL), log)

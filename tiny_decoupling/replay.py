@@ -27,7 +27,6 @@ Replay a rosbag2 MCAP bag: republish its recorded messages as ``ros2 bag play`` 
 import argparse
 from array import array
 import collections
-import importlib
 import math
 import sys
 import threading
@@ -47,6 +46,7 @@ import yaml
 from tiny_decoupling.bag import read_messages, read_metadata
 from tiny_decoupling.messages import time_from_ns
 from tiny_decoupling.node_runtime import ConfigurationError, run, StartGate
+from tiny_decoupling.recorder import message_class
 
 # rosbag2 play offers keep-last with rmw_qos_profile_default's depth on every topic.
 PLAYBACK_DEPTH = 10
@@ -369,26 +369,6 @@ def _window(bag, topics: Iterable[str], first: int, last: Optional[int]):
 
 # ----------------------------------------------------------------------------------------------
 # The node
-
-def message_class(type_name: str):
-    """
-    Import the Python class of a message type such as 'nav_msgs/msg/Odometry'.
-
-    Raises
-    ------
-    LookupError
-        If the type's Python package is not installed.
-
-    """
-    parts = type_name.split('/')
-    if len(parts) != 3:
-        raise LookupError(f'not a message type name: {type_name!r}')
-    package, namespace, name = parts
-    try:
-        return getattr(importlib.import_module(f'{package}.{namespace}'), name)
-    except (ImportError, AttributeError):
-        raise LookupError(f'the Python interface of {type_name} is not installed') from None
-
 
 def absolute_topic(name: str) -> str:
     """

@@ -17,6 +17,7 @@ EXECUTABLES = {
     'compare': 'compare',
     'replay': 'replay',
     'recorder_bench': 'recorder_bench',
+    'bench': 'bench',
 }
 
 

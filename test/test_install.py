@@ -16,7 +16,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = ['plant_node', 'reference_node', 'controller_node', 'recorder', 'sim', 'plot',
-               'compare', 'replay', 'recorder_bench']
+               'compare', 'replay', 'recorder_bench', 'bench']
 SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'tiny_decoupling', 'config']
 
 

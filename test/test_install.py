@@ -79,8 +79,10 @@ def test_pip_install_puts_launchers_where_ros2_run_looks(tmp_path):
     build = tmp_path / 'source'
     copy_package(build)
     prefix = tmp_path / 'prefix'
+    # --ignore-installed: without it pip would first uninstall the package from the running
+    # environment (the .venv of make), to put it into the new prefix.
     subprocess.run([sys.executable, '-m', 'pip', 'install', '--quiet', '--no-deps',
-                    '--prefix', str(prefix), str(build)],
+                    '--ignore-installed', '--prefix', str(prefix), str(build)],
                    check=True, capture_output=True, timeout=300)
     assert_ros2_run_layout(prefix)
     environment = dict(os.environ)

@@ -154,25 +154,6 @@ def body_acceleration(v, w, torque, params, friction=(0.0, 0.0)):
     return v_dot, w_dot
 
 
-def state_derivative(t, state, torque, params):
-    """
-    Right-hand side f(t, x, u, params) of the cart on x = (x, y, theta, v, w).
-
-    Returns a tuple of floats (plain floats are ~3x faster than small numpy arrays here).
-    """
-    _, _, theta, v, w = state
-    d = params.com_offset
-    c, s = math.cos(theta), math.sin(theta)
-    v_dot, w_dot = body_acceleration(v, w, torque, params)
-    return (
-        v * c - d * w * s,  # x_dot: point c moves with the axle plus d w sideways
-        v * s + d * w * c,  # y_dot
-        w,                  # theta_dot
-        v_dot,              # v_dot
-        w_dot,              # w_dot
-    )
-
-
 class CartIntegrator:
     """
     Fixed-step RK4 of the reduced dynamics under a zero-order-hold torque.

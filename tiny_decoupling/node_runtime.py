@@ -231,11 +231,6 @@ class Diagnostics:
             level=self.OK, message='starting')
         node.create_wall_timer(1.0, self._publish)
 
-    @property
-    def level(self):
-        """The level last reported."""
-        return self._status.level
-
     def report(self, level, message, **values):
         """Set the node's state; publishes at once if level or message changed."""
         changed = (level, message) != (self._status.level, self._status.message)

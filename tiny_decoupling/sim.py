@@ -190,9 +190,7 @@ def run_experiment(params_file, duration, out_dir, realtime=False):
         raise outcome
     run = load_run(out_dir / 'bag')
     summary = summarize(run)
-    summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period))
-    if realtime:
-        summary.update(_command_spacing(out_dir / 'bag', experiment.period))
+    summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period, realtime))
     summary['diverged'] = experiment.divergence is not None
     summary['divergence_reason'] = experiment.divergence
     if not (summary['diverged'] or realtime) and summary['steps'] < experiment.steps:
@@ -202,44 +200,42 @@ def run_experiment(params_file, duration, out_dir, realtime=False):
     return summary, figures
 
 
-def _timing(bag_dir, steps, period):
-    """Wall time of the stepping, from the first /clock to the last torque received."""
+def _timing(bag_dir, steps, period, realtime):
+    """
+    Wall time of the stepping, from the first step to the last torque received; in realtime
+    also how regularly the controller's timer sent its commands. One pass over the bag.
+    """
+    import numpy as np
+
     from .bag import read_messages
-    first = last = None
+    first = None
+    torque_times = []
     # The first step: the first /clock in lockstep, the first odometry in realtime.
     for topic, _, log_time, _ in read_messages(
             bag_dir, topics=['/clock', '/odom', '/wheel_torques']):
-        if topic in ('/clock', '/odom') and first is None:
-            first = log_time
         if topic == '/wheel_torques':
-            last = log_time
-    wall = (last - first) * 1e-9 if first is not None and last is not None else float('nan')
-    return {
+            torque_times.append(log_time)
+        elif first is None:
+            first = log_time
+    wall = ((torque_times[-1] - first) * 1e-9 if first is not None and torque_times
+            else float('nan'))
+    timing = {
         'expected_steps': steps,
         'control_period_s': period,
         'wall_time_s': wall,
         'real_time_factor': steps * period / wall if wall > 0 else float('nan'),
         'step_time_us': wall / steps * 1e6 if steps else float('nan'),
     }
-
-
-def _command_spacing(bag_dir, period):
-    """How regularly the controller's timer sent its commands: spacing of their receipt."""
-    import numpy as np
-
-    from .bag import read_messages
-    times = np.array([log_time for _, _, log_time, _ in read_messages(
-        bag_dir, topics=['/wheel_torques'])], dtype=float) * 1e-9
-    spacing = np.diff(times)
-    if spacing.size == 0:
-        return {}
-    jitter = np.abs(spacing - period)
-    return {
-        'command_spacing_median_ms': float(np.median(spacing) * 1e3),
-        'command_jitter_median_ms': float(np.median(jitter) * 1e3),
-        'command_jitter_p99_ms': float(np.percentile(jitter, 99) * 1e3),
-        'command_jitter_max_ms': float(jitter.max() * 1e3),
-    }
+    spacing = np.diff(np.array(torque_times, dtype=float) * 1e-9)
+    if realtime and spacing.size:
+        jitter = np.abs(spacing - period)
+        timing.update({
+            'command_spacing_median_ms': float(np.median(spacing) * 1e3),
+            'command_jitter_median_ms': float(np.median(jitter) * 1e3),
+            'command_jitter_p99_ms': float(np.percentile(jitter, 99) * 1e3),
+            'command_jitter_max_ms': float(jitter.max() * 1e3),
+        })
+    return timing
 
 
 def main(args=None):

@@ -58,7 +58,8 @@ def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path)
             process.communicate(timeout=20)
         recorder.destroy_node()
     counts = recorder.message_counts
-    assert all(counts[topic] == STEPS for topic in TOPICS), counts
+    # The reference runs a step ahead: it has also sent the step after the last.
+    assert counts == {**{topic: STEPS for topic in TOPICS}, '/cart2/reference': STEPS + 1}
     poses = {'/cart1/odom': {}, '/cart2/odom': {}}
     for topic, _, _, data in read_messages(tmp_path / 'bag', topics=list(poses)):
         stamp, pose, _ = planar_from_odometry(deserialize_message(data, Odometry))

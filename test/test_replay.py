@@ -276,7 +276,7 @@ def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
         _, stderr = process.communicate(timeout=10)
         recorder.destroy_node()
     assert process.returncode == 0, stderr
-    assert 'replayed 2501 messages on 6 topics' in stderr
+    assert f'replayed {len(original)} messages on 6 topics' in stderr
     again = list(read_messages(tmp_path / 'again'))
     # Each topic's payloads in order. Across topics DDS promises no order (a sample resent
     # after a loss arrives late); on an idle machine the whole sequence came back identical.
@@ -313,10 +313,11 @@ def test_topics_filter_and_remap_renames(session, paper_bag):
                   bag=paper_bag, topics=['/reference', 'clock'],
                   remap=['/reference:=/replayed/reference'], buffer_messages=64)
     assert run.replayer.publishers['/reference'].topic_name == '/replayed/reference'
-    recorded = run.run_to_end(1000)
-    for topic, renamed in (('/reference', '/replayed/reference'), ('/clock', '/clock')):
-        assert [d for t, _, _, d in recorded if t == renamed] == [
-            d for _, _, _, d in read_messages(paper_bag, [topic])]
+    expected = {renamed: [d for _, _, _, d in read_messages(paper_bag, [topic])]
+                for topic, renamed in (('/reference', '/replayed/reference'), ('/clock', '/clock'))}
+    recorded = run.run_to_end(sum(map(len, expected.values())))
+    for renamed, payloads in expected.items():
+        assert [d for t, _, _, d in recorded if t == renamed] == payloads
     assert run.recorder.message_counts['/odom'] == 0
     assert not run.replayer.get_publishers_info_by_topic('/odom')
 

@@ -52,7 +52,8 @@ def test_bag_holds_every_step_of_every_topic(paper_run):
             assert channel.message_encoding == 'cdr'
             stamps.setdefault(channel.topic, []).append(message.log_time)
     for topic, type_name in STEP_TOPICS.items():
-        assert counts[topic] == 1500, topic
+        # The reference runs a step ahead: it has also sent the step after the last.
+        assert counts[topic] == 1500 + (topic == '/reference'), topic
         assert schemas[topic] == (type_name, 'ros2msg')
     assert counts['/reference_path'] == 1
 

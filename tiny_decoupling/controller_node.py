@@ -21,7 +21,8 @@ from std_msgs.msg import Float64MultiArray
 
 from .control import LAWS, world_velocity
 from .guards import extrapolate, InputGuard, TorqueShaper
-from .messages import planar_from_odometry
+from .cdr import Float64PairWriter
+from .messages import planar_from_cdr
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
     run, StartGate, WAIT_FOR_RECORDER)
@@ -115,7 +116,7 @@ class ControllerNode(ConfiguredNode):
         self._latest_reference = None  # (stamp_ns, ReferenceSample)
         self._answered_ns = None
         self._holding = False
-        self._command = Float64MultiArray(data=[0.0, 0.0])
+        self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
         recorder = 1 if self.get_parameter('wait_for_recorder').value else 0
@@ -140,9 +141,9 @@ class ControllerNode(ConfiguredNode):
     def _refuse(self, what, reason):
         self.get_logger().warning(f'dropped {what}: {reason}', throttle_duration_sec=1.0)
 
-    def _parse(self, msg, guard):
+    def _parse(self, data, guard):
         try:
-            stamp, pose, twist = planar_from_odometry(msg)
+            stamp, pose, twist = planar_from_cdr(data)
         except ValueError as error:
             self._refuse(guard.name, str(error))
             return None
@@ -153,15 +154,15 @@ class ControllerNode(ConfiguredNode):
                 return None
         return stamp, pose, twist
 
-    def _on_odometry(self, msg):
-        parsed = self._parse(msg, self._odometry_guard)
+    def _on_odometry(self, data):
+        parsed = self._parse(data, self._odometry_guard)
         if parsed is not None:
             self._odometry = parsed
             if not self._realtime:
                 self._answer_lockstep()
 
-    def _on_reference(self, msg):
-        parsed = self._parse(msg, self._reference_guard)
+    def _on_reference(self, data):
+        parsed = self._parse(data, self._reference_guard)
         if parsed is None:
             return
         stamp, pose, twist = parsed
@@ -233,8 +234,8 @@ class ControllerNode(ConfiguredNode):
         self._publish(self._shaper.shape(torque, dt))
 
     def _publish(self, torque):
-        self._command.data = [torque[index] for index in self.configuration.order]
-        self._publisher.publish(self._command)
+        first, second = self.configuration.order
+        self._publisher.publish(self._command.pack(torque[first], torque[second]))
 
     def on_exit(self):
         """The last word on the wheels is zero torque."""

@@ -12,6 +12,8 @@ from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .cdr import read_odometry
+
 # Reliable and deep enough that a lockstep loop never loses a step.
 CONTROL_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -66,20 +68,29 @@ def planar_from_odometry(msg):
     """
     position, q = msg.pose.pose.position, msg.pose.pose.orientation
     linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
-    values = (position.x, position.y, q.x, q.y, q.z, q.w, linear.x, linear.y, angular.z)
-    if not all(math.isfinite(value) for value in values):
+    return planar_state(ns_from_time(msg.header.stamp), (position.x, position.y),
+                        (q.x, q.y, q.z, q.w), (linear.x, linear.y, angular.z))
+
+
+def planar_from_cdr(data):
+    """:func:`planar_from_odometry` of a serialized Odometry (see :mod:`.cdr`)."""
+    return planar_state(*read_odometry(data))
+
+
+def planar_state(stamp, position, orientation, twist):
+    """(stamp_ns, (x, y, yaw), twist) of odometry fields, or raise ValueError."""
+    if not all(map(math.isfinite, position + orientation + twist)):
         raise ValueError('odometry has a non-finite field')
-    norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    qx, qy, qz, qw = orientation
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(norm - 1.0) > 1e-3:
         raise ValueError(f'odometry orientation is not a unit quaternion (norm {norm:.6g})')
-    yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-    return (ns_from_time(msg.header.stamp), (position.x, position.y, yaw),
-            (linear.x, linear.y, angular.z))
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return stamp, (position[0], position[1], yaw), twist
 
 
-def torque_from_message(msg):
-    """(tau_right, tau_left) of a Float64MultiArray, or raise ValueError saying what is wrong."""
-    data = msg.data
+def wheel_torques(data):
+    """(tau_right, tau_left) of a command array, or raise ValueError saying what is wrong."""
     if len(data) != 2:
         raise ValueError(f'wheel torque array must have 2 entries, got {len(data)}')
     tau_right, tau_left = float(data[0]), float(data[1])

@@ -197,10 +197,15 @@ class ConfiguredNode(Node):
             msg_type, topic, self.control_qos(), event_callbacks=PublisherEventCallbacks(
                 incompatible_qos=lambda event: self._incompatible(topic, 'subscriber', event)))
 
-    def create_control_subscription(self, msg_type, topic, callback):
-        """A subscription of a control topic that logs publishers offering incompatible QoS."""
+    def create_control_subscription(self, msg_type, topic, callback, raw=True):
+        """
+        A subscription of a control topic that logs publishers offering incompatible QoS.
+
+        The callback gets the serialized message (read it with :mod:`.cdr`) unless ``raw`` is
+        false.
+        """
         return self.create_subscription(
-            msg_type, topic, callback, self.control_qos(),
+            msg_type, topic, callback, self.control_qos(), raw=raw,
             event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=lambda event: self._incompatible(topic, 'publisher', event)))
 

@@ -17,10 +17,11 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from .cdr import (
+    ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_odometry, read_stamp)
 from .closed_loop import divergence
 from .control import saturate
-from .messages import (
-    CONTROL_QOS, fill_odometry, make_odometry, ns_from_time, time_from_ns, torque_from_message)
+from .messages import CONTROL_QOS, wheel_torques
 from .model import CartIntegrator, CartParameters
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
@@ -134,9 +135,9 @@ class PlantNode(ConfiguredNode):
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
         self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
-        self._odometry = make_odometry(get('frame_id').value, get('child_frame_id').value)
-        self._joint_state = JointState(name=list(get('joints').value))
-        self._clock_message = Clock()
+        self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
+        self._joint_state = JointStateWriter('', list(get('joints').value))
+        self._clock_message = ClockWriter()
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_control_publisher(JointState, 'joint_states')
         torques = self.create_control_subscription(
@@ -144,8 +145,8 @@ class PlantNode(ConfiguredNode):
         self.diagnostics = Diagnostics(self)
         for topic in self._followers:
             self.create_subscription(
-                Odometry, topic, lambda msg, topic=topic: self._on_follower(topic, msg),
-                CONTROL_QOS)
+                Odometry, topic, lambda data, topic=topic: self._on_follower(topic, data),
+                CONTROL_QOS, raw=True)
 
         recorder = 1 if get('wait_for_recorder').value else 0
         odom_subscribers = get('odom_subscribers').value
@@ -184,9 +185,10 @@ class PlantNode(ConfiguredNode):
         """Time of the current step in nanoseconds."""
         return self.step_index * self._period_ns
 
-    def _on_torque(self, msg):
+    def _on_torque(self, data):
         try:
-            torque = saturate(torque_from_message(msg), self.configuration.max_torque)
+            torque = saturate(wheel_torques(read_float64_array(data)),
+                              self.configuration.max_torque)
         except ValueError as error:
             self.get_logger().warning(f'dropped wheel torque: {error}; applying zero',
                                       throttle_duration_sec=1.0)
@@ -209,20 +211,22 @@ class PlantNode(ConfiguredNode):
         elif self._clock_step >= self.step_index:
             self._publish_step()
 
-    def _on_reference(self, msg):
-        position = msg.pose.pose.position
-        self._reference_position = (position.x, position.y)
+    def _on_reference(self, data):
+        try:
+            self._reference_position = read_odometry(data)[1]
+        except ValueError as error:
+            self.get_logger().warning(f'dropped reference: {error}', throttle_duration_sec=1.0)
 
-    def _on_follower(self, topic, msg):
-        self._followers[topic] = ns_from_time(msg.header.stamp)
+    def _on_follower(self, topic, data):
+        self._followers[topic] = read_stamp(data)
         if not self._awaiting_torque and not self.done.done() and self._gate.is_open:
             self._publish_step_when_followers_ready()
 
-    def _on_clock(self, msg):
+    def _on_clock(self, data):
         """Follower: step up to where /clock has got to (ticks may come bunched or skipped)."""
         if self.done.done():
             return
-        self._clock_step = max(self._clock_step, ns_from_time(msg.clock) // self._period_ns)
+        self._clock_step = max(self._clock_step, read_stamp(data) // self._period_ns)
         if not self._awaiting_torque and self._clock_step >= self.step_index:
             self._publish_step()
 
@@ -260,7 +264,7 @@ class PlantNode(ConfiguredNode):
 
     def _follow_clock(self):
         self._started_at = time.monotonic()
-        self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
+        self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
 
     def _publish_step_when_followers_ready(self):
         previous = self.sim_time_ns - self._period_ns
@@ -269,24 +273,22 @@ class PlantNode(ConfiguredNode):
 
     def _publish_step(self):
         """Publish the current step (lockstep) and wait for its torque."""
-        stamp = time_from_ns(self.sim_time_ns)
+        stamp = self.sim_time_ns
         self._awaiting_torque = True
         if self._owns_clock:
-            self._clock_message.clock = stamp
-            self._clock_publisher.publish(self._clock_message)
+            self._clock_publisher.publish(self._clock_message.pack(stamp))
         self._publish_state(stamp)
+
     def _publish_state(self, stamp):
+        """Publish odom and joint_states of the current state at ``stamp`` (ns)."""
         x, y, theta, v, w = self.state
         cart = self.configuration.cart
         self._odometry_publisher.publish(
-            fill_odometry(self._odometry, stamp, (x, y, theta), (v, cart.com_offset * w, w)))
-        joint = self._joint_state
-        joint.header.stamp = stamp
-        joint.position = list(self._wheel_angles)
-        joint.velocity = [(v + cart.half_track * w) / cart.wheel_radius,
-                          (v - cart.half_track * w) / cart.wheel_radius]
-        joint.effort = list(self._torque)
-        self._joint_publisher.publish(joint)
+            self._odometry.pack(stamp, (x, y, theta), (v, cart.com_offset * w, w)))
+        wheel_rates = ((v + cart.half_track * w) / cart.wheel_radius,
+                       (v - cart.half_track * w) / cart.wheel_radius)
+        self._joint_publisher.publish(
+            self._joint_state.pack(stamp, self._wheel_angles, wheel_rates, self._torque))
 
     def _start_realtime(self):
         self._started_at = time.monotonic()
@@ -296,7 +298,7 @@ class PlantNode(ConfiguredNode):
         self._publish_every = max(1, int(round(1.0 / (rate * period))))
         self._realtime_timer = self.create_wall_timer(period, self._realtime_tick)
         self._last_tick = time.monotonic()
-        self._publish_state(self.get_clock().now().to_msg())
+        self._publish_state(self.get_clock().now().nanoseconds)
 
     def _realtime_tick(self):
         """One control period on wall time; zero torque once the torques stop coming."""
@@ -331,7 +333,7 @@ class PlantNode(ConfiguredNode):
                 return
             published |= self.step_index % self._publish_every == 0
         if published:
-            self._publish_state(self.get_clock().now().to_msg())
+            self._publish_state(self.get_clock().now().nanoseconds)
 
 
 def main(args=None):

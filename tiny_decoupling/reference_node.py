@@ -2,8 +2,10 @@
 The reference cart: publishes the target's pose and twist for every tick of /clock.
 
 In lockstep the plant publishes /clock once a step; the reference answers each tick with the
-target at that time, stamped with it, so the controller can pair it with the odometry of the
-same step. The whole path is published once, latched, on ``reference_path`` for RViz and
+target one step later, stamped with that time, so the controller already holds the reference
+of a step when the odometry of that step comes, and a step costs the loop two hops (plant to
+controller and back), not three. The step is the spacing of the last two ticks; a tick that
+was not foreseen (the first two, or after an irregular one) is answered for itself too. The whole path is published once, latched, on ``reference_path`` for RViz and
 Foxglove. With ``shape: chase`` the reference is another cart: each message on
 ``target_topic`` is passed on as the reference, stamp and all.
 """
@@ -15,9 +17,8 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
-from .messages import (
-    CONTROL_QOS, fill_odometry, LATCHED_QOS, make_odometry, ns_from_time, planar_from_odometry,
-    time_from_ns)
+from .cdr import OdometryWriter, read_stamp
+from .messages import CONTROL_QOS, LATCHED_QOS, planar_from_cdr, time_from_ns
 from .node_runtime import (
     ConfiguredNode, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
 from .trajectory import make_reference, SHAPES
@@ -82,7 +83,10 @@ class ReferenceNode(ConfiguredNode):
     def __init__(self, **kwargs):
         super().__init__('reference', PARAMETERS, ReferenceConfiguration.build, **kwargs)
         get = self.get_parameter
-        self._message = make_odometry(get('frame_id').value, get('child_frame_id').value)
+        self._frames = (get('frame_id').value, get('child_frame_id').value)
+        self._message = OdometryWriter(*self._frames)
+        self._last_tick = None       # ns of the previous /clock tick
+        self._published_ahead = None  # ns of the reference published a step ahead
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self._publish_path()
@@ -101,35 +105,41 @@ class ReferenceNode(ConfiguredNode):
             self._started_ns = self.get_clock().now().nanoseconds
             self.create_wall_timer(1.0 / self.get_parameter('publish_rate').value, self._on_timer)
         else:
-            self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS)
+            self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
 
-    def _on_target(self, msg):
+    def _on_target(self, data):
         try:
-            planar_from_odometry(msg)
+            stamp, pose, twist = planar_from_cdr(data)
         except ValueError as error:
             self.get_logger().warning(f'dropped target odometry: {error}',
                                       throttle_duration_sec=1.0)
             return
-        msg.header.frame_id = self._message.header.frame_id
-        msg.child_frame_id = self._message.child_frame_id
-        self._publisher.publish(msg)
+        self._publisher.publish(self._message.pack(stamp, pose, twist))
 
     def _on_timer(self):
         """Realtime: the reference at the time since this node started, stamped now."""
-        now = self.get_clock().now()
-        sample = self.configuration.trajectory.sample((now.nanoseconds - self._started_ns) * 1e-9)
-        self._publisher.publish(
-            fill_odometry(self._message, now.to_msg(), sample.pose, sample.twist))
+        now = self.get_clock().now().nanoseconds
+        self._publish_at(now, (now - self._started_ns) * 1e-9)
 
-    def _on_clock(self, msg):
-        sample = self.configuration.trajectory.sample(ns_from_time(msg.clock) * 1e-9)
-        self._publisher.publish(fill_odometry(self._message, msg.clock, sample.pose, sample.twist))
+    def _on_clock(self, data):
+        tick = read_stamp(data)
+        if tick != self._published_ahead:
+            self._publish_at(tick, tick * 1e-9)
+        if self._last_tick is not None and tick > self._last_tick:
+            ahead = 2 * tick - self._last_tick
+            self._publish_at(ahead, ahead * 1e-9)
+            self._published_ahead = ahead
+        self._last_tick = tick
+
+    def _publish_at(self, stamp, t):
+        sample = self.configuration.trajectory.sample(t)
+        self._publisher.publish(self._message.pack(stamp, sample.pose, sample.twist))
 
     def _publish_path(self):
         config = self.configuration
         if config.trajectory is None:
             return
-        frame = self._message.header.frame_id
+        frame = self._frames[0]
         path = Path()
         path.header.frame_id = frame
         for i in range(self.PATH_POINTS + 1):

@@ -1,4 +1,4 @@
-"""`sim` end to end: three node processes in lockstep, recorded, summarised and plotted."""
+"""`sim` end to end: the three nodes in lockstep, recorded, summarised and plotted."""
 
 import json
 from pathlib import Path
@@ -90,8 +90,10 @@ def payloads(bag_dir):
     return by_topic
 
 
-def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path):
-    result = run_sim(tmp_path)
+@pytest.mark.parametrize('composition', [[], ['--in-process']], ids=['processes', 'composed'])
+def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path, composition):
+    """Lockstep is deterministic: again, and with the nodes composed in one process."""
+    result = run_sim(tmp_path, *composition)
     assert result.returncode == 0, result.stderr
     first, second = payloads(paper_run / 'bag'), payloads(tmp_path / 'bag')
     assert sorted(first) == sorted(second)
@@ -99,17 +101,20 @@ def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path):
         assert first[topic] == second[topic], topic
 
 
-def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path):
+@pytest.mark.parametrize('composition,failure', [
+    ([], 'plant exited with code 2'), (['--in-process'], 'plant: ')],
+    ids=['processes', 'composed'])
+def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composition, failure):
     params = tmp_path / 'bad.yaml'
     params.write_text((REPO / 'config' / 'paper.yaml').read_text().replace(
         'inertia: 5.0', 'inertia: 10.0', 1))  # the plant's: singular
     result = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(params),
-         '--duration', '1', '--out', str(tmp_path / 'out')],
+         '--duration', '1', '--out', str(tmp_path / 'out'), *composition],
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 1
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith('sim: run failed: plant exited with code 2') and 'singular' in last
+    assert last.startswith(f'sim: run failed: {failure}') and 'singular' in last
 
 
 def test_physical_cart_with_model_mismatch_friction_and_torque_limits(tmp_path):

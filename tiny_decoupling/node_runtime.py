@@ -321,7 +321,7 @@ def run(node_class, args=None):
 
     previous = {number: signal.signal(number, request_stop)
                 for number in (signal.SIGINT, signal.SIGTERM)}
-    node = None
+    node = executor = None
     try:
         try:
             node = node_class()
@@ -344,6 +344,11 @@ def run(node_class, args=None):
     except ExternalShutdownException:
         pass
     finally:
+        # The executor lets go of the node before the node is destroyed: a node destroyed
+        # while an EventsExecutor still holds it can leave the process spinning at exit.
+        if executor is not None:
+            executor.remove_node(node)
+            executor.shutdown(timeout_sec=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

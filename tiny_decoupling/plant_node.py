@@ -131,6 +131,7 @@ class PlantNode(ConfiguredNode):
         self._reference_position = None
         self.done = Future()
         self.exit_code = 0
+        self.stop_reason = None  # why the plant stopped a run early
 
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
@@ -245,8 +246,8 @@ class PlantNode(ConfiguredNode):
         reason = divergence(self.state, self._reference_position or self.state[:2],
                             self.configuration.max_position_error)
         if reason:
-            self.get_logger().error(
-                f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped')
+            self.stop_reason = f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped'
+            self.get_logger().error(self.stop_reason)
             self.exit_code = 3
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:

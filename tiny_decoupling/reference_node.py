@@ -46,6 +46,8 @@ PARAMETERS = [
               'wall time at publish_rate', choices=('lockstep', 'realtime'), read_only=True),
     Parameter('publish_rate', 100.0, 'Realtime: rate of the reference (Hz)', 1e-3, 1e6,
               read_only=True),
+    Parameter('reference_subscribers', 1, 'Subscribers of reference to wait for before the '
+              'first message (the controllers of a fleet)', 0, 1000, read_only=True),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'reference', 'Frame of the reference cart', read_only=True),
 ] + QOS_PARAMETERS + [WAIT_FOR_RECORDER]
@@ -91,7 +93,8 @@ class ReferenceNode(ConfiguredNode):
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self._publish_path()
         recorder = 1 if get('wait_for_recorder').value else 0
-        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe)
+        subscribers = get('reference_subscribers').value
+        StartGate(self, [(self._publisher, subscribers + recorder)], self._subscribe)
 
     def on_configuration(self, configuration):
         """The motion changed at run time: redraw the path."""

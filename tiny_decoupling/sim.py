@@ -1,11 +1,13 @@
 """
-Run a whole experiment: plant, reference and controller as separate processes, recorded.
+Run a whole experiment: plant, reference and controller in lockstep, recorded.
 
-    sim --params-file config/paper.yaml --duration 20 --out runs/paper
+    sim --params-file config/paper.yaml --duration 20 --out runs/paper [--in-process]
 
 writes into --out: ``bag/`` (a rosbag2 MCAP bag of every topic of the run), ``summary.json``,
-the figures, and ``logs/`` with each node's output. The recorder runs in this process and
-the nodes start only once it is matched to each of their topics, so nothing is lost.
+the figures, and ``logs/`` with each node's output. The nodes run as separate processes, or
+with --in-process composed with the recorder in this process on one executor. The recorder
+runs in this process and the nodes start only once it is matched to each of their topics,
+so nothing is lost.
 """
 
 import argparse
@@ -22,12 +24,11 @@ import time
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.task import Future
-import yaml
 
-from .node_runtime import make_executor
+from .composition import command, create_node, node_parameters, run_nodes
+from .node_runtime import ConfigurationError, make_executor
 from .recorder import QUEUE_DEPTH, Recorder
 
-NODES = ('plant', 'reference', 'controller')
 TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
     '/odom': 'nav_msgs/msg/Odometry',
@@ -46,22 +47,13 @@ class RunFailed(Exception):
     """The experiment could not be run; the message is the one-line reason."""
 
 
-def node_parameters(params_file, node_name):
-    """The ros__parameters of ``node_name`` in a ROS 2 params file ({} if absent)."""
-    with open(params_file) as stream:
-        document = yaml.safe_load(stream) or {}
-    merged = {}
-    for key in ('/**', node_name, '/' + node_name):
-        merged.update((document.get(key) or {}).get('ros__parameters', {}))
-    return merged
-
-
 class Experiment:
-    """The processes and the recorder of one run, and the bookkeeping to end it cleanly."""
+    """The nodes and the recorder of one run, and the bookkeeping to end it cleanly."""
 
     PROGRESS_PERIOD = 0.5  # s
 
-    def __init__(self, params_file, duration, out_dir, context, realtime=False):
+    def __init__(self, params_file, duration, out_dir, context, realtime=False,
+                 in_process=False):
         self.params_file = str(params_file)
         self.duration = duration
         self.out_dir = Path(out_dir)
@@ -70,32 +62,44 @@ class Experiment:
         self.steps = int(round(duration / self.period))
         self.context = context
         self.realtime = realtime
+        self.in_process = in_process
         self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
-        self.processes = {}
+        self.processes = {}  # kind: (Popen, log file)
+        self.nodes = {}      # kind: node, when composed
         self.finished = Future()
         self._plant_done_at = None
         self.divergence = None  # the plant's reason, if it stopped the run as diverged
         self._interactive = sys.stderr.isatty()
 
-    def start(self):
+    def start(self, executor):
         """Start the three nodes, each waiting for the recorder before it talks."""
         logs = self.out_dir / 'logs'
         logs.mkdir(parents=True, exist_ok=True)
-        extra = {'plant': ['-p', f'duration:={self.duration!r}']}
-        if self.realtime:
-            for name in NODES:
-                extra.setdefault(name, []).extend(['-p', 'mode:=realtime'])
-        for name in NODES:
-            # Publishers as deep as the recorder's queues: a recorder that falls behind for a
-            # moment loses nothing (reliable KEEP_LAST repairs only what is still in history).
-            command = [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
-                       '--params-file', self.params_file, '-p', 'wait_for_recorder:=true',
-                       '-p', f'qos_depth:={QUEUE_DEPTH}', *extra.get(name, [])]
-            log = open(logs / f'{name}.log', 'w')
-            self.processes[name] = (subprocess.Popen(
-                command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL), log)
+        # Publishers as deep as the recorder's queues: a recorder that falls behind for a
+        # moment loses nothing (reliable KEEP_LAST repairs only what is still in history).
+        specs = run_nodes(1, duration=self.duration, wait_for_recorder=True,
+                          qos_depth=QUEUE_DEPTH, mode='realtime' if self.realtime else 'lockstep')
+        for spec in specs:
+            if self.in_process:
+                try:
+                    self.nodes[spec.kind] = create_node(spec, self.params_file, self.context)
+                except ConfigurationError as error:
+                    raise RunFailed(f'{spec.kind}: {error}') from None
+                executor.add_node(self.nodes[spec.kind])
+                continue
+            log = open(logs / f'{spec.kind}.log', 'w')
+            self.processes[spec.kind] = (subprocess.Popen(
+                command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL), log)
         self.started = time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
+
+    def _plant_exit_code(self):
+        """The plant's exit code once it has stopped, else None."""
+        if self.in_process:
+            plant = self.nodes['plant']
+            return plant.exit_code if plant.done.done() else None
+        return self.processes['plant'][0].poll()
 
     def _poll(self):
         """Show progress; finish when the plant is done and every step is recorded."""
@@ -106,11 +110,12 @@ class Experiment:
             if code is not None and not (name == 'plant' and code in (0, PLANT_DIVERGED)):
                 self._fail(f'{name} exited with code {code}: {self._last_log_line(name)}')
                 return
-        code = self.processes['plant'][0].poll()
+        code = self._plant_exit_code()
         if code is None:
             return
         if code == PLANT_DIVERGED and self.divergence is None:
-            self.divergence = self._last_log_line('plant')
+            self.divergence = (self.nodes['plant'].stop_reason if self.in_process
+                               else self._last_log_line('plant'))
         if self._plant_done_at is None:
             self._plant_done_at = time.monotonic()
         # The plant has stopped; wait for its last messages to reach the bag. What is still
@@ -145,7 +150,10 @@ class Experiment:
             self.finished.set_result(outcome)
 
     def stop(self):
-        """End every process (SIGINT, then SIGKILL if it hangs) and close the bag."""
+        """End every node (processes: SIGINT, then SIGKILL if it hangs) and close the bag."""
+        for node in self.nodes.values():
+            if hasattr(node, 'on_exit'):
+                node.on_exit()
         for name, (process, log) in self.processes.items():
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
@@ -161,7 +169,7 @@ class Experiment:
             print(file=sys.stderr)
 
 
-def run_experiment(params_file, duration, out_dir, realtime=False):
+def run_experiment(params_file, duration, out_dir, realtime=False, in_process=False):
     """Run, record, summarise and plot one experiment; returns the summary dict."""
     from .analysis import load_run, summarize
     from .plot import make_figures
@@ -171,12 +179,12 @@ def run_experiment(params_file, duration, out_dir, realtime=False):
         shutil.rmtree(out_dir / 'bag')
     context = rclpy.Context()
     rclpy.init(context=context)
-    experiment = None
+    experiment = executor = None
     try:
-        experiment = Experiment(params_file, duration, out_dir, context, realtime)
+        experiment = Experiment(params_file, duration, out_dir, context, realtime, in_process)
         executor = make_executor(context)
         executor.add_node(experiment.recorder)
-        experiment.start()
+        experiment.start(executor)
         while not experiment.finished.done():
             # EventsExecutor processes nothing when this is called without a timeout.
             executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
@@ -184,7 +192,12 @@ def run_experiment(params_file, duration, out_dir, realtime=False):
     finally:
         if experiment is not None:
             experiment.stop()
-            experiment.recorder.destroy_node()
+        if executor is not None:
+            # Let go of the nodes before destroying them (see node_runtime.run).
+            executor.shutdown(timeout_sec=5.0)
+        if experiment is not None:
+            for node in [*experiment.nodes.values(), experiment.recorder]:
+                node.destroy_node()
         context.try_shutdown()
     if isinstance(outcome, RunFailed):
         raise outcome
@@ -248,6 +261,9 @@ def main(args=None):
     parser.add_argument('--out', required=True, help='output directory (its bag/ is replaced)')
     parser.add_argument('--realtime', action='store_true',
                         help='run every node in mode realtime, on wall time, instead of lockstep')
+    parser.add_argument('--in-process', action='store_true',
+                        help='compose the three nodes with the recorder in this process, on one '
+                        'executor, instead of one process each')
     options = parser.parse_args(args)
     if not os.path.isfile(options.params_file):
         print(f'sim: no such params file: {options.params_file}', file=sys.stderr)
@@ -257,7 +273,7 @@ def main(args=None):
         return 2
     try:
         summary, figures = run_experiment(options.params_file, options.duration, options.out,
-                                          options.realtime)
+                                          options.realtime, options.in_process)
     except RunFailed as error:
         print(f'sim: run failed: {error}', file=sys.stderr)
         return 1

@@ -1,0 +1,111 @@
+"""
+The nodes of a lockstep run as data, started as processes or composed in this one.
+
+One cart is a plant, a reference and a controller in the root namespace (/odom, /reference,
+/wheel_torques, ...). A fleet of N carts has a plant and a controller in each of /cart0 ...
+/cart<N-1> and one reference in the root namespace that every cart tracks: /cart0's plant
+owns /clock and each step waits for the other plants, which follow its clock. The same
+description gives the command lines of separate processes (``ros2 run`` style, as a user
+would type them) and the node objects of a composed run on one executor.
+"""
+
+from dataclasses import dataclass, field
+import json
+import sys
+
+import yaml
+
+KINDS = ('plant', 'reference', 'controller')
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of a run: its kind, namespace, parameter overrides and remappings."""
+
+    kind: str
+    namespace: str = ''
+    parameters: dict = field(default_factory=dict)
+    remaps: tuple = ()  # (from, to) topic pairs
+
+    @property
+    def name(self):
+        """Fully qualified node name."""
+        return f'{self.namespace}/{self.kind}'
+
+
+def run_nodes(carts=1, duration=None, **parameters):
+    """
+    The nodes of a run of ``carts`` carts; ``parameters`` are given to every node, and the
+    plants stop after ``duration`` seconds of sim time if it is given.
+
+    The reference node is listed first and the clock-owning plant last, the order in which
+    they are best started.
+    """
+    if carts < 1:
+        raise ValueError('a run needs at least one cart')
+    if duration is not None:
+        return [NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, duration=duration)
+                         if spec.kind == 'plant' else spec.parameters, spec.remaps)
+                for spec in run_nodes(carts, **parameters)]
+    if carts == 1:
+        return [NodeSpec(kind, '', dict(parameters)) for kind in ('reference', 'controller',
+                                                                   'plant')]
+    namespaces = [f'/cart{index}' for index in range(carts)]
+    shared = (('reference', '/reference'),)
+    nodes = [NodeSpec('reference', '', dict(parameters, reference_subscribers=carts))]
+    nodes += [NodeSpec('controller', namespace, dict(parameters), shared)
+              for namespace in namespaces]
+    nodes += [NodeSpec('plant', namespace, dict(parameters, publish_clock=False), shared)
+              for namespace in namespaces[1:]]
+    nodes.append(NodeSpec('plant', namespaces[0], dict(
+        parameters, follower_topics=[f'{namespace}/odom' for namespace in namespaces[1:]]),
+        shared))
+    return nodes
+
+
+def node_parameters(params_file, node_name):
+    """
+    The ros__parameters for ``node_name`` (fully qualified or bare) in a ROS 2 params file.
+
+    Keys are merged as rcl merges them, the more specific last: ``/**``, ``/**/<name>``,
+    ``<name>``, ``/<name>`` and the fully qualified name.
+    """
+    with open(params_file) as stream:
+        document = yaml.safe_load(stream) or {}
+    base = node_name.rsplit('/', 1)[-1]
+    merged = {}
+    for key in ('/**', f'/**/{base}', base, '/' + base, node_name):
+        merged.update((document.get(key) or {}).get('ros__parameters', {}))
+    return merged
+
+
+def command(spec, params_file):
+    """The command line that starts ``spec`` as its own process."""
+    arguments = [sys.executable, '-m', f'tiny_decoupling.{spec.kind}_node', '--ros-args']
+    if spec.namespace:
+        arguments += ['-r', f'__ns:={spec.namespace}']
+    for source, target in spec.remaps:
+        arguments += ['-r', f'{source}:={target}']
+    # The params file's values for this node, then the run's own (JSON is YAML for -p).
+    values = dict(node_parameters(params_file, spec.name), **spec.parameters)
+    for name, value in values.items():
+        arguments += ['-p', f'{name}:={json.dumps(value)}']
+    return arguments
+
+
+def create_node(spec, params_file, context):
+    """The node of ``spec`` in this process, on ``context``."""
+    from rclpy.parameter import Parameter
+
+    from .controller_node import ControllerNode
+    from .plant_node import PlantNode
+    from .reference_node import ReferenceNode
+    node_class = {'plant': PlantNode, 'reference': ReferenceNode,
+                  'controller': ControllerNode}[spec.kind]
+    values = dict(node_parameters(params_file, spec.name), **spec.parameters)
+    remaps = [argument for source, target in spec.remaps
+              for argument in ('-r', f'{source}:={target}')]
+    return node_class(
+        context=context, namespace=spec.namespace or None,
+        cli_args=['--ros-args', *remaps] if remaps else None,
+        parameter_overrides=[Parameter(name, value=value) for name, value in values.items()])

@@ -3,6 +3,7 @@
 from pathlib import Path
 import re
 import subprocess
+import time
 
 from conftest import make_test_executor
 import numpy as np
@@ -83,9 +84,11 @@ def test_composed_fleet_runs_every_cart_in_one_lockstep(ros_context):
     for node in nodes:
         executor.add_node(node)
     try:
-        while not all(plant.step_index >= steps for plant in plants):
-            executor.spin_until_future_complete(plants[-1].done, timeout_sec=30.0)
-            assert plants[-1].done.done(), 'the fleet did not finish in time'
+        deadline = time.monotonic() + 60.0
+        while not all(plant.done.done() for plant in plants):
+            assert time.monotonic() < deadline, 'the fleet did not finish in time'
+            executor.spin_once(timeout_sec=0.1)
+        assert [plant.step_index for plant in plants] == [steps] * 3
         expected = paper_state(0.3)
         for plant in plants:
             np.testing.assert_allclose(plant.state, expected, rtol=1e-6, atol=1e-8)

@@ -11,8 +11,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from tiny_decoupling.cdr import (
-    ClockWriter, Float64PairWriter, JointStateWriter, OdometryWriter, read_float64_array,
-    read_odometry, read_stamp)
+    ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
+    read_float64_array, read_odometry, read_stamp)
 from tiny_decoupling.messages import fill_odometry, make_odometry, time_from_ns
 
 FRAMES = [('odom', 'base_link'), ('', ''), ('o', 'ab'), ('map', 'cart_7/base_link_long_name')]
@@ -133,3 +133,15 @@ def test_joint_state_writer_is_what_rclpy_reads(names):
     reference = JointState(name=names, position=values[0], velocity=values[1],
                            effort=values[2])
     assert len(serialize_message(reference)) == len(writer.pack(0, *values))
+
+
+def test_one_reader_follows_messages_whose_frames_change():
+    reader = OdometryReader()
+    for index in range(6):
+        frame_id, child_frame_id = FRAMES[index % len(FRAMES)]
+        data = OdometryWriter(frame_id, child_frame_id).pack(index, (index, 1.0, 0.0),
+                                                             (2.0, 3.0, 4.0))
+        assert reader.read(data) == (index, (float(index), 1.0), (0.0, 0.0, 0.0, 1.0),
+                                     (2.0, 3.0, 4.0))
+    with pytest.raises(ValueError, match='truncated'):
+        reader.read(data[:-8])

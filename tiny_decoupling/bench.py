@@ -1,225 +1,421 @@
 """
 Measure the lockstep loop against the middleware floor, in the same run on the same machine.
 
-    bench [--steps 5000] [--repeat 3] [--out bench.json]
+    bench [--steps 5000] [--repeat 3] [--carts 1 2 4 8 16] [--no-paper] [--out bench.json]
 
-The floor is bare rclpy nodes of a lockstep step's shape (plant -> reference -> controller ->
-plant over /clock, odom, reference and wheel_torques, plus joint_states), forwarding
-messages of the same types and doing no math. Against it: the package's nodes in three
-processes, the same three nodes in one process (one executor), and the math core alone (one
-control period of plant integration and control law, no ROS). Medians of ``--repeat`` runs;
-on a shared 2-core machine quote the ratios. Asserts nothing.
+For each fleet size (1 is the single cart) the run's nodes, as :mod:`.composition` lays
+them out, are measured four ways: the package's nodes and the floor, each in separate
+processes and composed in one process on one EventsExecutor. The floor is bare rclpy nodes
+of the very same topology: the same node names, topics, subscriptions, start gates and
+message sizes, the reference a step ahead, the same waits (a plant steps on its torque and,
+for the clock owner, on every follower's odometry), but bytes prepared once and nothing
+parsed or computed. Also measured: the math core alone (one control period of plant
+integration and control law, no ROS), and the paper's 20 s run through ``sim``, recorded,
+in processes and composed. Medians of ``--repeat`` runs, interleaved; on a shared 2-core
+machine quote the ratios. Asserts nothing.
 """
 
 import argparse
 import json
 import os
+from pathlib import Path
 import re
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
-FLOOR_ROLES = ('reference', 'controller', 'plant')
+from .composition import command, create_node, NodeSpec, run_nodes
+
+PAPER = 'paper.yaml'
+LOOP_KINDS = ('floor', 'package')
+COMPOSITIONS = ('processes', 'composed')
+RAN = re.compile(r'ran (\d+) steps in ([0-9.]+) s wall time')
 
 
-def floor_node(role, steps):
-    """One bare node of the floor loop; the plant prints its microseconds a step."""
-    import rclpy
+def config_path(name):
+    """A config file of the package, from the source tree or the installed share/."""
+    path = Path(__file__).resolve().parents[1] / 'config' / name
+    if path.is_file():
+        return str(path)
+    from ament_index_python.packages import get_package_share_directory
+    return os.path.join(get_package_share_directory('tiny_decoupling'), 'config', name)
+
+
+# -- the floor ------------------------------------------------------------------------------
+
+def floor_node(spec, steps, context=None):
+    """
+    A bare rclpy node in the place of ``spec``: same name, namespace, topics, subscriptions
+    and start gate as the package's node, forwarding prepared bytes, counting instead of
+    reading stamps. A clock-owning plant completes ``node.done`` with its seconds a step.
+    """
+    import rclpy.node
     from nav_msgs.msg import Odometry
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from .node_runtime import make_executor
+    from .cdr import ClockWriter, Float64PairWriter, JointStateWriter, OdometryWriter
+    from .messages import CONTROL_QOS
+    from .node_runtime import StartGate
 
-    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    rclpy.init()
-    node = rclpy.create_node(f'floor_{role}')
-    done = Future()
-    if role == 'plant':
-        clock_pub = node.create_publisher(Clock, '/clock', qos)
-        odom_pub = node.create_publisher(Odometry, 'odom', qos)
-        joint_pub = node.create_publisher(JointState, 'joint_states', qos)
-        clock, odom = Clock(), Odometry()
-        joint = JointState(name=['right', 'left'], position=[0.0] * 2, velocity=[0.0] * 2,
-                           effort=[0.0] * 2)
-        state = {'k': 0, 'start': 0.0}
+    class FloorNode(rclpy.node.Node):
+        def create_wall_timer(self, period, callback):
+            return self.create_timer(period, callback)
 
-        def publish_step():
-            clock.clock.nanosec = odom.header.stamp.nanosec = state['k']
-            clock_pub.publish(clock)
-            odom_pub.publish(odom)
-            joint_pub.publish(joint)
+    remaps = [argument for source, target in spec.remaps
+              for argument in ('-r', f'{source}:={target}')]
+    node = FloorNode(spec.kind, namespace=spec.namespace or None, context=context,
+                     cli_args=['--ros-args', *remaps] if remaps else None)
+    node.done = Future()
+    parameters = spec.parameters
+    count = {'step': 0, 'torque': 0, 'clock': 0, 'odom': 0, 'reference': 0, 'answered': 0}
 
-        def on_torque(msg):
-            state['k'] += 1
-            if state['k'] == steps:
-                done.set_result(time.perf_counter() - state['start'])
-            else:
-                publish_step()
+    def subscribe(msg_type, topic, callback):
+        return node.create_subscription(msg_type, topic, callback, CONTROL_QOS, raw=True)
 
-        node.create_subscription(Float64MultiArray, 'wheel_torques', on_torque, qos)
+    if spec.kind == 'plant':
+        odometry = OdometryWriter('odom', 'base_link').pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+        joints = JointStateWriter('', ['right_wheel_joint', 'left_wheel_joint']).pack(
+            0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+        clock = ClockWriter().pack(0)
+        odometry_publisher = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
+        joint_publisher = node.create_publisher(JointState, 'joint_states', CONTROL_QOS)
+        subscribe(Float64MultiArray, 'wheel_torques', lambda data: on_torque())
+        followers = {topic: 0 for topic in parameters.get('follower_topics', [])}
+        for topic in followers:
+            subscribe(Odometry, topic, lambda data, topic=topic: on_follower(topic))
+        owner = parameters.get('publish_clock', True)
 
-        def gate():
-            if clock_pub.get_subscription_count() and odom_pub.get_subscription_count():
-                timer.cancel()
-                state['start'] = time.perf_counter()
-                publish_step()
-        timer = node.create_timer(0.01, gate)
-    elif role == 'reference':
-        reference_pub = node.create_publisher(Odometry, 'reference', qos)
-        reference = Odometry()
+        def publish_state():
+            odometry_publisher.publish(odometry)
+            joint_publisher.publish(joints)
 
-        def on_clock(msg):
-            reference.header.stamp = msg.clock
-            reference_pub.publish(reference)
-        node.create_subscription(Clock, '/clock', on_clock, qos)
+        if owner:
+            clock_publisher = node.create_publisher(Clock, '/clock', CONTROL_QOS)
+
+            def try_step():
+                # Step k + 1 once the torque of step k and every follower's odom k are in.
+                k = count['step']
+                if count['torque'] > k and all(n > k for n in followers.values()):
+                    count['step'] += 1
+                    if count['step'] == steps:
+                        node.done.set_result((time.monotonic() - count['start']) / steps)
+                    else:
+                        clock_publisher.publish(clock)
+                        publish_state()
+
+            def on_torque():
+                count['torque'] += 1
+                try_step()
+
+            def on_follower(topic):
+                followers[topic] += 1
+                try_step()
+
+            def start():
+                subscribe(Odometry, 'reference', lambda data: None)
+                count['start'] = time.monotonic()
+                clock_publisher.publish(clock)
+                publish_state()
+            needs = [(clock_publisher, 1 + len(followers)), (odometry_publisher, 1)]
+        else:
+            def try_publish():
+                # Step k when /clock has reached it and the torque of step k - 1 is in.
+                k = count['step']
+                if count['clock'] > k and count['torque'] >= k and k < steps:
+                    count['step'] += 1
+                    publish_state()
+
+            def on_torque():
+                count['torque'] += 1
+                try_publish()
+
+            def on_clock():
+                count['clock'] += 1
+                try_publish()
+
+            def start():
+                subscribe(Odometry, 'reference', lambda data: None)
+                subscribe(Clock, '/clock', lambda data: on_clock())
+            needs = [(odometry_publisher, 2)]
+    elif spec.kind == 'reference':
+        reference = OdometryWriter('odom', 'reference').pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+        reference_publisher = node.create_publisher(Odometry, 'reference', CONTROL_QOS)
+
+        def on_clock():
+            # As the reference node: the first tick answered for itself, the second for
+            # itself and a step ahead, every later one a step ahead.
+            count['clock'] += 1
+            reference_publisher.publish(reference)
+            if count['clock'] == 2:
+                reference_publisher.publish(reference)
+
+        def start():
+            subscribe(Clock, '/clock', lambda data: on_clock())
+        needs = [(reference_publisher, parameters.get('reference_subscribers', 1))]
     else:
-        torque_pub = node.create_publisher(Float64MultiArray, 'wheel_torques', qos)
-        command = Float64MultiArray(data=[0.0, 0.0])
-        stamps = {}
+        command_bytes = Float64PairWriter().pack(0.0, 0.0)
+        torque_publisher = node.create_publisher(Float64MultiArray, 'wheel_torques',
+                                                 CONTROL_QOS)
 
-        def answer(key, msg):
-            stamps[key] = msg.header.stamp.nanosec
-            if stamps.get('odom') is not None and stamps.get('odom') == stamps.get('reference'):
-                stamps['odom'] = None
-                torque_pub.publish(command)
-        node.create_subscription(Odometry, 'odom', lambda msg: answer('odom', msg), qos)
-        node.create_subscription(Odometry, 'reference', lambda msg: answer('reference', msg),
-                                 qos)
+        def answer(topic):
+            count[topic] += 1
+            if count['answered'] < count['odom'] <= count['reference']:
+                count['answered'] += 1
+                torque_publisher.publish(command_bytes)
+
+        def start():
+            subscribe(Odometry, 'odom', lambda data: answer('odom'))
+            subscribe(Odometry, 'reference', lambda data: answer('reference'))
+        needs = [(torque_publisher, 1)]
+    node.gate = StartGate(node, needs, start)
+    return node
+
+
+def floor_process(spec_json, steps):
+    """The body of one floor process; a clock owner prints its microseconds a step."""
+    import rclpy
+
+    from .node_runtime import make_executor
+    spec = NodeSpec(**json.loads(spec_json))
+    spec = NodeSpec(spec.kind, spec.namespace, spec.parameters,
+                    tuple(tuple(pair) for pair in spec.remaps))
+    rclpy.init()
+    node = floor_node(spec, steps)
     executor = make_executor()
     executor.add_node(node)
-    deadline = time.monotonic() + 120.0
-    while not done.done() and time.monotonic() < deadline:
-        executor.spin_until_future_complete(done, timeout_sec=0.5)
-    if role == 'plant' and done.done():
-        print(f'{done.result() / steps * 1e6:.1f}')
-    node.destroy_node()
-    rclpy.try_shutdown()
+    try:
+        # The clock owner ends by itself; the others run until SIGTERM.
+        deadline = time.monotonic() + 600.0
+        while not node.done.done() and time.monotonic() < deadline:
+            executor.spin_until_future_complete(node.done, timeout_sec=0.5)
+        if node.done.done():
+            print(f'{node.done.result() * 1e6:.2f}', flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
-def _spawn(module_args, environment):
-    return subprocess.Popen([sys.executable, '-m', *module_args], env=environment,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+# -- the measurements -----------------------------------------------------------------------
+
+def _owner_last(specs):
+    """The clock-owning plant is the last node of a run; start it last."""
+    assert specs[-1].kind == 'plant' and specs[-1].parameters.get('publish_clock', True)
+    return specs
 
 
-def floor_three_processes(steps, environment):
-    """Microseconds a step of the bare loop in three processes."""
-    others = [_spawn(['tiny_decoupling.bench', '--floor-role', role, '--steps', str(steps)],
-                     environment) for role in FLOOR_ROLES[:2]]
-    plant = _spawn(['tiny_decoupling.bench', '--floor-role', 'plant', '--steps', str(steps)],
-                   environment)
-    output, _ = plant.communicate(timeout=300)
-    for process in others:
-        process.terminate()
-        process.wait(timeout=20)
-    return float(output.strip().splitlines()[-1])
-
-
-def package_three_processes(steps, environment):
-    """Microseconds a step of plant_node, reference_node and controller_node in lockstep."""
-    config = os.path.join(os.path.dirname(__file__), '..', 'config', 'paper.yaml')
-    if not os.path.isfile(config):
-        from ament_index_python.packages import get_package_share_directory
-        config = os.path.join(get_package_share_directory('tiny_decoupling'), 'config',
-                              'paper.yaml')
-    others = [_spawn([f'tiny_decoupling.{name}_node', '--ros-args', '--params-file', config,
-                      '--log-level', 'warn'], environment) for name in ('reference', 'controller')]
-    plant = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.plant_node', '--ros-args', '--params-file',
-         config, '-p', f'duration:={steps * 0.001!r}'], env=environment,
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _, log = plant.communicate(timeout=300)
-    for process in others:
-        process.send_signal(2)
-        process.wait(timeout=20)
+def in_processes(kind, carts, steps, environment):
+    """Microseconds a step of a run whose nodes are each a process of their own."""
+    params = config_path(PAPER)
+    specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
+    processes = []
+    with tempfile.TemporaryDirectory() as logs:
+        try:
+            for index, spec in enumerate(specs):
+                if kind == 'floor':
+                    arguments = [sys.executable, '-m', 'tiny_decoupling.bench', '--floor-node',
+                                 json.dumps(spec.__dict__), '--steps', str(steps)]
+                else:
+                    arguments = command(spec, params) + ['--log-level', 'warn'] * (
+                        index < len(specs) - 1)
+                log = open(os.path.join(logs, f'{index}.log'), 'w+')
+                processes.append((subprocess.Popen(arguments, env=environment, stdout=log,
+                                                   stderr=subprocess.STDOUT), log))
+            owner, log = processes[-1]
+            owner.wait(timeout=900)
+            log.seek(0)
+            output = log.read()
+        finally:
+            for process, _ in processes:
+                if process.poll() is None:
+                    process.terminate()
+            for process, log in processes:
+                try:
+                    process.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+                log.close()
+    if kind == 'floor':
+        return float(output.strip().splitlines()[-1])
     # The plant logs 'ran N steps in T s wall time (...)': its own measure, from the first
     # step to the last, without the start-up.
-    match = re.search(r'ran (\d+) steps in ([0-9.]+) s wall time', log)
+    match = RAN.search(output)
+    if match is None:
+        raise RuntimeError(f'the plant did not finish: {output[-500:]}')
     return float(match.group(2)) / int(match.group(1)) * 1e6
 
 
-def package_one_process(steps):
-    """Microseconds a step of the three nodes composed in one process, one executor."""
+def composed(kind, carts, steps):
+    """Microseconds a step of a run composed in this process on one EventsExecutor."""
     import rclpy
-    from rclpy.parameter import Parameter
 
-    from .controller_node import ControllerNode
     from .node_runtime import make_executor
-    from .plant_node import PlantNode
-    from .reference_node import ReferenceNode
-
+    params = config_path(PAPER)
+    specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     context = rclpy.Context()
     rclpy.init(context=context)
+    nodes = []
+    executor = make_executor(context)
     try:
-        plant = PlantNode(context=context, parameter_overrides=[
-            Parameter('duration', value=steps * 0.001)])
-        nodes = [plant, ReferenceNode(context=context), ControllerNode(context=context)]
-        executor = make_executor(context)
-        for node in nodes:
+        for spec in specs:
+            node = (floor_node(spec, steps, context) if kind == 'floor'
+                    else create_node(spec, params, context))
+            nodes.append(node)
             executor.add_node(node)
-        while not plant.done.done():
-            executor.spin_until_future_complete(plant.done, timeout_sec=1.0)
-        elapsed = time.monotonic() - plant._started_at
+        owner = nodes[-1]
+        deadline = time.monotonic() + 900.0
+        while not owner.done.done():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'{kind} of {carts} carts composed did not finish')
+            executor.spin_until_future_complete(owner.done, timeout_sec=1.0)
+        seconds = owner.done.result() if kind == 'floor' else owner.wall_time / steps
+    finally:
+        executor.shutdown(timeout_sec=5.0)
         for node in nodes:
             node.destroy_node()
-        executor.shutdown()
-    finally:
         context.try_shutdown()
-    return elapsed / steps * 1e6
+    return seconds * 1e6
 
 
 def math_core(steps):
-    """Microseconds of one control period of integration and law, no ROS."""
-    from .closed_loop import run_closed_loop
-    from .control import PaperLaw
-    from .model import CartParameters
+    """
+    Microseconds of the math of one control period, no ROS: what the nodes compute each
+    step (the reference sample, the law with its world velocity, one RK4 period).
+    """
+    from .control import PaperLaw, world_velocity
+    from .model import CartIntegrator, CartParameters
     from .trajectory import Circle
     cart = CartParameters()
+    law, integrator, reference = PaperLaw(cart, 1000.0, 100.0), CartIntegrator(cart), Circle()
+    state, d = (0.1, 1.0, 0.0, 0.0, 0.0), cart.com_offset
     start = time.perf_counter()
-    run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0), Circle(), (0.1, 1.0, 0.0, 0.0, 0.0),
-                    1e-3, steps * 1e-3)
+    for k in range(steps):
+        sample = reference.sample(k * 1e-3)
+        x, y, theta, v, w = state
+        torque = law.torque((x, y, theta), world_velocity((x, y, theta), (v, d * w, w)), sample)
+        state = integrator.step(state, torque, 1e-3)
     return (time.perf_counter() - start) / steps * 1e6
+
+
+def paper_run(composition, environment):
+    """The real-time factor of sim's 20 s paper run, recorded, and its final error."""
+    with tempfile.TemporaryDirectory() as out:
+        arguments = [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+                     config_path(PAPER), '--duration', '20', '--out', out]
+        subprocess.run(arguments + ['--in-process'] * (composition == 'composed'),
+                       env=environment, check=True, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=900)
+        summary = json.loads(Path(out, 'summary.json').read_text())
+    return summary['real_time_factor'], summary['final_position_error_m']
+
+
+def fleet_steps(steps, carts):
+    """Steps of a run of ``carts`` carts: fewer for bigger fleets, 500 at least."""
+    return max(500, steps // carts)
+
+
+def measure(options, environment):
+    """Every measurement, ``options.repeat`` times interleaved; returns the raw runs."""
+    runs = {'loops': {}, 'math core': [], 'paper': {}}
+    for _ in range(options.repeat):
+        for carts in options.carts:
+            steps = fleet_steps(options.steps, carts)
+            for composition in COMPOSITIONS:
+                for kind in LOOP_KINDS:
+                    value = (in_processes(kind, carts, steps, environment)
+                             if composition == 'processes' else composed(kind, carts, steps))
+                    runs['loops'].setdefault(f'{carts} {composition} {kind}', []).append(value)
+                    print(f'  {carts:2} carts {composition:9} {kind:7} {value:9.1f} us a step',
+                          file=sys.stderr, flush=True)
+        runs['math core'].append(math_core(options.steps))
+    if options.paper:
+        for composition in COMPOSITIONS:
+            for _ in range(options.repeat):
+                rtf, error = paper_run(composition, environment)
+                runs['paper'].setdefault(composition, []).append(
+                    {'real_time_factor': rtf, 'final_position_error_m': error})
+                print(f'  paper run {composition:9} real-time factor {rtf:.2f}',
+                      file=sys.stderr, flush=True)
+    return runs
+
+
+def table(runs, carts_list):
+    """Rows of medians: one a fleet size and composition, then the math core and paper runs."""
+    rows = []
+    single = {}
+    for carts in carts_list:
+        for composition in COMPOSITIONS:
+            floor = statistics.median(runs['loops'][f'{carts} {composition} floor'])
+            package = statistics.median(runs['loops'][f'{carts} {composition} package'])
+            per_cart = package / carts
+            single.setdefault(composition, per_cart)
+            rows.append({
+                'carts': carts, 'composition': composition, 'floor_us_per_step': floor,
+                'us_per_step': package, 'steps_per_s': 1e6 / package,
+                'real_time_factor_1khz': 1e3 / package, 'vs_floor': package / floor,
+                'us_per_cart_step': per_cart, 'per_cart_vs_single': per_cart / single[
+                    composition]})
+    return rows
+
+
+def print_report(rows, runs, options):
+    """The table as text."""
+    print(f'{"carts":>5} {"nodes in":10} {"floor us":>9} {"us/step":>9} {"steps/s":>8} '
+          f'{"RTF@1kHz":>8} {"vs floor":>8} {"us/cart":>8} {"vs 1 cart":>9}')
+    for row in rows:
+        print(f'{row["carts"]:5} {row["composition"]:10} {row["floor_us_per_step"]:9.1f} '
+              f'{row["us_per_step"]:9.1f} {row["steps_per_s"]:8.0f} '
+              f'{row["real_time_factor_1khz"]:8.2f} {row["vs_floor"]:8.2f} '
+              f'{row["us_per_cart_step"]:8.1f} {row["per_cart_vs_single"]:9.2f}')
+    core = statistics.median(runs['math core'])
+    print(f'math core: {core:.1f} us a control period (plant integration and control law)')
+    for row in rows:
+        if row['carts'] == 1:
+            print(f'  {core / row["us_per_step"]:.1%} of a 1-cart step, {row["composition"]}')
+    for composition, results in runs['paper'].items():
+        rtf = statistics.median(result['real_time_factor'] for result in results)
+        print(f'paper run (sim, 20 s at 1 kHz, recorded), {composition}: real-time factor '
+              f'{rtf:.2f}')
+    print(f'(medians of {options.repeat} runs; {options.steps} steps for one cart, '
+          f'{options.steps} / carts, at least 500, for fleets)')
 
 
 def main(args=None):
     """Command line of ``bench``."""
     parser = argparse.ArgumentParser(prog='bench', description=__doc__.split('\n\n')[0])
-    parser.add_argument('--steps', type=int, default=5000, help='lockstep steps a run')
+    parser.add_argument('--steps', type=int, default=5000, help='lockstep steps of one cart')
     parser.add_argument('--repeat', type=int, default=3, help='runs of each measurement')
+    parser.add_argument('--carts', type=int, nargs='+', default=[1, 2, 4, 8, 16],
+                        help='fleet sizes (1: the single cart)')
+    parser.add_argument('--no-paper', dest='paper', action='store_false',
+                        help='skip the 20 s paper runs through sim')
     parser.add_argument('--out', help='write the results as JSON here')
-    parser.add_argument('--floor-role', choices=FLOOR_ROLES, help=argparse.SUPPRESS)
+    parser.add_argument('--floor-node', help=argparse.SUPPRESS)
     options = parser.parse_args(args)
-    if options.floor_role:
-        floor_node(options.floor_role, options.steps)
+    if options.floor_node:
+        floor_process(options.floor_node, options.steps)
         return 0
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                       ROS_DOMAIN_ID=str(220 + os.getpid() % 10))
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                      ROS_DOMAIN_ID=environment['ROS_DOMAIN_ID'])
-    runs = {'floor, 3 processes': [], 'package, 3 processes': [],
-            'package, 1 process': [], 'math core': []}
-    for _ in range(options.repeat):
-        # Interleaved, so that the machine's mood weighs on each alike.
-        runs['floor, 3 processes'].append(floor_three_processes(options.steps, environment))
-        runs['package, 3 processes'].append(package_three_processes(options.steps, environment))
-        runs['package, 1 process'].append(package_one_process(options.steps))
-        runs['math core'].append(math_core(options.steps))
-    medians = {name: statistics.median(values) for name, values in runs.items()}
-    floor = medians['floor, 3 processes']
-    print(f'{"loop":24} {"us/step":>9} {"steps/s":>9} {"RTF @1kHz":>10} {"vs floor":>9}')
-    for name, value in medians.items():
-        print(f'{name:24} {value:9.1f} {1e6 / value:9.0f} {1000.0 / value:10.2f} '
-              f'{value / floor:9.2f}')
-    print(f'(medians of {options.repeat} runs of {options.steps} steps; the math core is '
-          f'{medians["math core"] / medians["package, 3 processes"]:.1%} of a 3-process step)')
+    if 1 not in options.carts:
+        options.carts.insert(0, 1)  # the fleet's per-cart cost is against one cart's
+    domain = str(220 + os.getpid() % 10)
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain)
+    environment = dict(os.environ)
+    runs = measure(options, environment)
+    rows = table(runs, options.carts)
+    print_report(rows, runs, options)
     if options.out:
         with open(options.out, 'w') as stream:
-            json.dump({'steps': options.steps, 'runs': runs, 'medians': medians}, stream,
-                      indent=2)
+            json.dump({'steps': options.steps, 'repeat': options.repeat, 'rows': rows,
+                       'runs': runs}, stream, indent=2)
     return 0
 
 

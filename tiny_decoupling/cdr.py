@@ -22,7 +22,6 @@ _HEADER = 4  # alignment is counted from the end of the encapsulation header
 # Odometry, after the two frame ids: pose.pose (3 + 4 doubles), pose.covariance (36),
 # twist.twist (3 + 3), twist.covariance (36).
 _ODOMETRY_BODY = 8 * (7 + 36 + 6 + 36)
-_TWIST_OFFSET = 8 * (7 + 36)
 
 
 def _structs(layout):
@@ -32,9 +31,8 @@ def _structs(layout):
 
 _STAMP = _structs('iI')
 _UINT32 = _structs('I')
-_POSE = _structs('7d')
-_TWIST = _structs('6d')
-_STAMP_LE = _STAMP[1]
+# pose.pose, pose.covariance skipped, twist.twist.
+_POSE_TWIST = _structs('7d288x6d')
 
 
 def _align(offset, size):
@@ -64,22 +62,51 @@ def _odometry_body_offset(data, order):
     return offset
 
 
-def read_odometry(data):
+class OdometryReader:
     """
-    The fields of a serialized nav_msgs/Odometry the loop uses, or raise ValueError.
+    Reads the fields of serialized nav_msgs/Odometry messages the loop uses.
 
-    Returns ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))``: the stamp, the pose's
-    position and orientation and the twist's forward, lateral and yaw rates.
+    The offset of the pose depends on the two frame-id strings; a reader remembers the frame
+    ids of the last message and finds the fields of the next with the same ids at once.
     """
-    try:
-        order = _byte_order(data)
-        sec, nanosec = _STAMP[order].unpack_from(data, _HEADER)
-        offset = _odometry_body_offset(data, order)
-        x, y, _, qx, qy, qz, qw = _POSE[order].unpack_from(data, offset)
-        v_x, v_y, _, _, _, w = _TWIST[order].unpack_from(data, offset + _TWIST_OFFSET)
-    except struct.error:
-        raise ValueError('odometry is truncated') from None
-    return sec * 1_000_000_000 + nanosec, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
+
+    def __init__(self):
+        self._frames = None  # bytes from frame_id's length to the pose, of the last message
+        self._offset = 0
+
+    def read(self, data):
+        """
+        ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))`` of a serialized Odometry: the
+        stamp, the position and orientation of the pose, the twist's forward, lateral and
+        yaw rates; or raise ValueError.
+        """
+        offset = self._offset
+        if data[:2] != b'\x00\x01' or data[_HEADER + 8:offset] != self._frames:
+            offset = self._layout(data)
+        elif len(data) < offset + _ODOMETRY_BODY:
+            raise ValueError('odometry is truncated')
+        try:
+            order = data[1]
+            sec, nanosec = _STAMP[order].unpack_from(data, _HEADER)
+            x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = _POSE_TWIST[order].unpack_from(
+                data, offset)
+        except struct.error:
+            raise ValueError('odometry is truncated') from None
+        return sec * 1_000_000_000 + nanosec, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
+
+    def _layout(self, data):
+        try:
+            offset = _odometry_body_offset(data, _byte_order(data))
+        except struct.error:
+            raise ValueError('odometry is truncated') from None
+        if data[1] == 1:  # the little-endian layout is the one remembered
+            self._frames, self._offset = bytes(data[_HEADER + 8:offset]), offset
+        return offset
+
+
+def read_odometry(data):
+    """:meth:`OdometryReader.read` of one message."""
+    return OdometryReader().read(data)
 
 
 def read_stamp(data):
@@ -91,8 +118,14 @@ def read_stamp(data):
     return sec * 1_000_000_000 + nanosec
 
 
+_PAIR_HEAD = _ENCAPSULATION_LE + struct.pack('<III', 0, 0, 2)
+_PAIR = struct.Struct('<20x2d')
+
+
 def read_float64_array(data):
     """The data of a serialized std_msgs/Float64MultiArray as a tuple, or raise ValueError."""
+    if len(data) == 36 and data[:16] == _PAIR_HEAD:  # two entries, no layout: the usual
+        return _PAIR.unpack(data)
     try:
         order = _byte_order(data)
         uint32 = _UINT32[order]
@@ -120,91 +153,90 @@ def _cdr_string(offset, text):
     return chunk, offset + len(chunk)
 
 
+def _padding(offset, size):
+    return bytes(_align(offset, size) - offset)
+
+
+# Each writer packs a whole message with one struct: the parts that never change (the
+# encapsulation header, strings, lengths, padding) as byte strings, zero covariances as pad
+# bytes, and the changing fields as numbers.
+
 class OdometryWriter:
     """Serialized nav_msgs/Odometry with fixed frame ids; covariances zero."""
 
-    _pose = struct.Struct('<7d')
-    _twist = struct.Struct('<6d')
-
     def __init__(self, frame_id, child_frame_id):
-        head = bytearray(_ENCAPSULATION_LE + bytes(8))
+        frames = b''
         for text in (frame_id, child_frame_id):
-            chunk, _ = _cdr_string(len(head), text)
-            head += chunk
-        self._pose_offset = _align(len(head), 8)
-        head += bytes(self._pose_offset - len(head) + _ODOMETRY_BODY)
-        self._buffer = head
+            chunk, _ = _cdr_string(_HEADER + 8 + len(frames), text)
+            frames += chunk
+        frames += _padding(_HEADER + 8 + len(frames), 8)
+        self._frames = frames
+        self._struct = struct.Struct(f'<4siI{len(frames)}s7d288x6d288x')
 
     def pack(self, stamp_ns, pose, twist):
         """
         The bytes of the odometry of a planar ``pose`` (x, y, theta) and body ``twist``
         (v_x, v_y, w) at ``stamp_ns``.
         """
-        buffer = self._buffer
-        _STAMP_LE.pack_into(buffer, _HEADER, *divmod(stamp_ns, 1_000_000_000))
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         half = 0.5 * pose[2]
-        self._pose.pack_into(buffer, self._pose_offset, pose[0], pose[1], 0.0, 0.0, 0.0,
-                             math.sin(half), math.cos(half))
-        self._twist.pack_into(buffer, self._pose_offset + _TWIST_OFFSET, twist[0], twist[1],
-                              0.0, 0.0, 0.0, twist[2])
-        return bytes(self._buffer)
+        return self._struct.pack(
+            _ENCAPSULATION_LE, sec, nanosec, self._frames, pose[0], pose[1], 0.0, 0.0, 0.0,
+            math.sin(half), math.cos(half), twist[0], twist[1], 0.0, 0.0, 0.0, twist[2])
 
 
 class ClockWriter:
     """Serialized rosgraph_msgs/Clock."""
 
-
-    def __init__(self):
-        self._buffer = bytearray(_ENCAPSULATION_LE + bytes(8))
+    _struct = struct.Struct('<4siI')
 
     def pack(self, stamp_ns):
         """The bytes of a Clock at ``stamp_ns``."""
-        _STAMP_LE.pack_into(self._buffer, _HEADER, *divmod(stamp_ns, 1_000_000_000))
-        return bytes(self._buffer)
+        return self._struct.pack(_ENCAPSULATION_LE, *divmod(stamp_ns, 1_000_000_000))
 
 
 class Float64PairWriter:
     """Serialized std_msgs/Float64MultiArray of two entries and an empty layout."""
 
-    _data = struct.Struct('<2d')
-
-    def __init__(self):
-        # layout.dim: 0 entries; layout.data_offset: 0; data: 2 entries, then 4 bytes of
-        # padding to the doubles' alignment.
-        self._buffer = bytearray(
-            _ENCAPSULATION_LE + struct.pack('<III', 0, 0, 2) + bytes(4 + 16))
+    # layout.dim: 0 entries; layout.data_offset: 0; data: 2 entries, padded to 8.
+    _struct = struct.Struct('<16s4x2d')
 
     def pack(self, first, second):
         """The bytes of data = [first, second]."""
-        self._data.pack_into(self._buffer, _HEADER + 16, first, second)
-        return bytes(self._buffer)
+        return self._struct.pack(_PAIR_HEAD, first, second)
 
 
 class JointStateWriter:
     """Serialized sensor_msgs/JointState of fixed joint names, positions, velocities, efforts."""
 
-
     def __init__(self, frame_id, names):
-        head = bytearray(_ENCAPSULATION_LE + bytes(8))
-        chunk, _ = _cdr_string(len(head), frame_id)
-        head += chunk
-        head += bytes(_align(len(head), 4) - len(head)) + struct.pack('<I', len(names))
+        count = len(names)
+        head, _ = _cdr_string(_HEADER + 8, frame_id)
+        offset = _HEADER + 8 + len(head)
+        head += _padding(offset, 4) + struct.pack('<I', count)
         for name in names:
-            chunk, _ = _cdr_string(len(head), name)
+            chunk, _ = _cdr_string(_HEADER + 8 + len(head), name)
             head += chunk
-        self._arrays = []
-        for _ in range(3):  # position, velocity, effort
-            head += bytes(_align(len(head), 4) - len(head)) + struct.pack('<I', len(names))
-            head += bytes(_align(len(head), 8) - len(head))
-            self._arrays.append(len(head))
-            head += bytes(8 * len(names))
-        self._values = struct.Struct(f'<{len(names)}d')
-        self._buffer = head
+        offset = _HEADER + 8 + len(head)
+        # Each array: its length (aligned to 4), then its doubles (aligned to 8).
+        arrays = []
+        for _ in range(3):
+            prefix = _padding(offset, 4) + struct.pack('<I', count)
+            prefix += _padding(offset + len(prefix), 8)
+            arrays.append(prefix)
+            offset += len(prefix) + 8 * count
+        self._parts = (head, *arrays)
+        self._struct = struct.Struct('<4siI' + ''.join(
+            f'{len(part)}s' + (f'{count}d' if index else '')
+            for index, part in enumerate(self._parts)))
+        self._count = count
 
     def pack(self, stamp_ns, position, velocity, effort):
         """The bytes of a joint state at ``stamp_ns``; each array has one entry per name."""
-        buffer = self._buffer
-        _STAMP_LE.pack_into(buffer, _HEADER, *divmod(stamp_ns, 1_000_000_000))
-        for offset, values in zip(self._arrays, (position, velocity, effort)):
-            self._values.pack_into(buffer, offset, *values)
-        return bytes(self._buffer)
+        head, *arrays = self._parts
+        values = []
+        for prefix, array in zip(arrays, (position, velocity, effort)):
+            values.append(prefix)
+            values.extend(array)
+        return self._struct.pack(_ENCAPSULATION_LE, *divmod(stamp_ns, 1_000_000_000), head,
+                                 *values)

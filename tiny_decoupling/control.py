@@ -68,19 +68,23 @@ class PaperLaw:
         """
         p = self.params
         m, d, inertia = p.mass, p.com_offset, p.inertia
+        k0, k1 = self.k0, self.k1
         q_r = reference.pose
         q_dot_r = world_velocity(q_r, reference.twist)
-        e = (q_r[0] - q[0], q_r[1] - q[1], wrap_angle(q_r[2] - q[2]))
-        u = [self.k0 * e[i] + self.k1 * (q_dot_r[i] - q_dot[i]) for i in range(3)]
+        u0 = k0 * (q_r[0] - q[0]) + k1 * (q_dot_r[0] - q_dot[0])
+        u1 = k0 * (q_r[1] - q[1]) + k1 * (q_dot_r[1] - q_dot[1])
+        u2 = k0 * wrap_angle(q_r[2] - q[2]) + k1 * (q_dot_r[2] - q_dot[2])
         if self.feedforward:
-            u = [u[i] + reference.acceleration[i] for i in range(3)]
+            a = reference.acceleration
+            u0, u1, u2 = u0 + a[0], u1 + a[1], u2 + a[2]
         c, s = math.cos(q[2]), math.sin(q[2])
         w = q_dot[2]
         lam = -m * (q_dot[0] * c + q_dot[1] * s) * w
         # f = M u + C q_dot + A^T lambda, the generalised force the law asks for.
-        f1 = m * u[0] + m * d * s * u[2] + m * d * w * w * c - s * lam
-        f2 = m * u[1] - m * d * c * u[2] + m * d * w * w * s + c * lam
-        f3 = m * d * s * u[0] - m * d * c * u[1] + inertia * u[2] - d * lam
+        md = m * d
+        f1 = m * u0 + md * s * u2 + md * w * w * c - s * lam
+        f2 = m * u1 - md * c * u2 + md * w * w * s + c * lam
+        f3 = md * s * u0 - md * c * u1 + inertia * u2 - d * lam
         # tau = psi f: psi is the left inverse of E.
         along = 0.5 * p.wheel_radius * (c * f1 + s * f2)
         turn = 0.5 * p.wheel_radius * f3 / p.half_track

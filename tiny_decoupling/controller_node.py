@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray
 from .control import LAWS, world_velocity
 from .guards import extrapolate, InputGuard, TorqueShaper
 from .cdr import Float64PairWriter
-from .messages import planar_from_cdr
+from .messages import PlanarReader
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
     run, StartGate, WAIT_FOR_RECORDER)
@@ -107,6 +107,7 @@ class ControllerNode(ConfiguredNode):
         config = self.configuration
         self._odometry_guard = InputGuard('odom')
         self._reference_guard = InputGuard('reference')
+        self._readers = {'odom': PlanarReader(), 'reference': PlanarReader()}
         self._shaper = TorqueShaper()
         self.on_configuration(config)
         self._odometry = None    # (stamp_ns, pose, twist)
@@ -143,7 +144,7 @@ class ControllerNode(ConfiguredNode):
 
     def _parse(self, data, guard):
         try:
-            stamp, pose, twist = planar_from_cdr(data)
+            stamp, pose, twist = self._readers[guard.name](data)
         except ValueError as error:
             self._refuse(guard.name, str(error))
             return None

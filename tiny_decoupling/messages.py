@@ -12,7 +12,7 @@ from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .cdr import read_odometry
+from .cdr import OdometryReader
 
 # Reliable and deep enough that a lockstep loop never loses a step.
 CONTROL_QOS = QoSProfile(
@@ -72,16 +72,24 @@ def planar_from_odometry(msg):
                         (q.x, q.y, q.z, q.w), (linear.x, linear.y, angular.z))
 
 
-def planar_from_cdr(data):
-    """:func:`planar_from_odometry` of a serialized Odometry (see :mod:`.cdr`)."""
-    return planar_state(*read_odometry(data))
+class PlanarReader:
+    """:func:`planar_from_odometry` of the serialized Odometry messages of one topic."""
+
+    def __init__(self):
+        self._read = OdometryReader().read
+
+    def __call__(self, data):
+        """(stamp_ns, pose, twist) of serialized odometry, or raise ValueError."""
+        return planar_state(*self._read(data))
 
 
 def planar_state(stamp, position, orientation, twist):
     """(stamp_ns, (x, y, yaw), twist) of odometry fields, or raise ValueError."""
-    if not all(map(math.isfinite, position + orientation + twist)):
-        raise ValueError('odometry has a non-finite field')
     qx, qy, qz, qw = orientation
+    # A NaN or an infinity in any field makes the sum non-finite (so would finite values
+    # near 1e308, which no odometry has).
+    if not math.isfinite(position[0] + position[1] + qx + qy + qz + qw + sum(twist)):
+        raise ValueError('odometry has a non-finite field')
     norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(norm - 1.0) > 1e-3:
         raise ValueError(f'odometry orientation is not a unit quaternion (norm {norm:.6g})')

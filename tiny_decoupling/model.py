@@ -189,28 +189,33 @@ class CartIntegrator:
         moment = p.half_track * (torque[0] - torque[1]) / p.wheel_radius
         inv_m, inv_j = 1.0 / p.mass, 1.0 / p.reduced_inertia
         cos, sin = math.cos, math.sin
-
-        def derivative(th, v, w):
-            c, s = cos(th), sin(th)
-            return (v * c - d * w * s,              # x_dot
-                    v * s + d * w * c,              # y_dot
-                    w,                              # theta_dot
-                    (force - b_v * v) * inv_m,      # v_dot
-                    (moment - b_w * w) * inv_j)     # w_dot
-
         h = period / self.substeps
-        x = list(state)
+        half, sixth = 0.5 * h, h / 6.0
+        x, y, th, v, w = state
         try:
             for _ in range(self.substeps):
-                # Classical RK4; the derivative depends on (theta, v, w) only.
-                k1 = derivative(x[2], x[3], x[4])
-                k2 = derivative(x[2] + 0.5 * h * k1[2], x[3] + 0.5 * h * k1[3],
-                                x[4] + 0.5 * h * k1[4])
-                k3 = derivative(x[2] + 0.5 * h * k2[2], x[3] + 0.5 * h * k2[3],
-                                x[4] + 0.5 * h * k2[4])
-                k4 = derivative(x[2] + h * k3[2], x[3] + h * k3[3], x[4] + h * k3[4])
-                for i in range(5):
-                    x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+                # Classical RK4, written out: the derivative depends on (theta, v, w) only,
+                #   x_dot = v cos - d w sin, y_dot = v sin + d w cos, theta_dot = w,
+                #   v_dot = (F - b_v v) / m, w_dot = (M - b_w w) / (I - m d^2).
+                v1, w1 = v, w
+                a1, b1 = (force - b_v * v1) * inv_m, (moment - b_w * w1) * inv_j
+                c1, s1 = cos(th), sin(th)
+                v2, w2, th2 = v + half * a1, w + half * b1, th + half * w1
+                a2, b2 = (force - b_v * v2) * inv_m, (moment - b_w * w2) * inv_j
+                c2, s2 = cos(th2), sin(th2)
+                v3, w3, th3 = v + half * a2, w + half * b2, th + half * w2
+                a3, b3 = (force - b_v * v3) * inv_m, (moment - b_w * w3) * inv_j
+                c3, s3 = cos(th3), sin(th3)
+                v4, w4, th4 = v + h * a3, w + h * b3, th + h * w3
+                a4, b4 = (force - b_v * v4) * inv_m, (moment - b_w * w4) * inv_j
+                c4, s4 = cos(th4), sin(th4)
+                x += sixth * ((v1 * c1 - d * w1 * s1) + 2.0 * (v2 * c2 - d * w2 * s2)
+                              + 2.0 * (v3 * c3 - d * w3 * s3) + (v4 * c4 - d * w4 * s4))
+                y += sixth * ((v1 * s1 + d * w1 * c1) + 2.0 * (v2 * s2 + d * w2 * c2)
+                              + 2.0 * (v3 * s3 + d * w3 * c3) + (v4 * s4 + d * w4 * c4))
+                th += sixth * (w1 + 2.0 * w2 + 2.0 * w3 + w4)
+                v += sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+                w += sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
         except (ValueError, OverflowError):  # cos(inf): the state has blown up
             return (math.nan,) * 5
-        return tuple(x)
+        return (x, y, th, v, w)

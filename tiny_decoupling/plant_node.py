@@ -18,7 +18,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from .cdr import (
-    ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_odometry, read_stamp)
+    ClockWriter, JointStateWriter, OdometryReader, OdometryWriter, read_float64_array, read_stamp)
 from .closed_loop import divergence
 from .control import saturate
 from .messages import CONTROL_QOS, wheel_torques
@@ -129,9 +129,11 @@ class PlantNode(ConfiguredNode):
         self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._clock_step = -1          # follower: the newest step /clock has reached
         self._reference_position = None
+        self._read_reference = OdometryReader().read
         self.done = Future()
         self.exit_code = 0
         self.stop_reason = None  # why the plant stopped a run early
+        self.wall_time = None    # s from the first step to the last, once the run is over
 
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
@@ -214,7 +216,7 @@ class PlantNode(ConfiguredNode):
 
     def _on_reference(self, data):
         try:
-            self._reference_position = read_odometry(data)[1]
+            self._reference_position = self._read_reference(data)[1]
         except ValueError as error:
             self.get_logger().warning(f'dropped reference: {error}', throttle_duration_sec=1.0)
 
@@ -252,7 +254,7 @@ class PlantNode(ConfiguredNode):
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:
             x, y, theta, v, w = self.state
-            wall = time.monotonic() - self._started_at
+            wall = self.wall_time = time.monotonic() - self._started_at
             self.get_logger().info(
                 f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
                 f'real time, {wall / steps * 1e6:.0f} us a step); final state x={x:.4f} '

@@ -18,7 +18,7 @@ from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
 from .cdr import OdometryWriter, read_stamp
-from .messages import CONTROL_QOS, LATCHED_QOS, planar_from_cdr, time_from_ns
+from .messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
 from .node_runtime import (
     ConfiguredNode, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
 from .trajectory import make_reference, SHAPES
@@ -87,6 +87,7 @@ class ReferenceNode(ConfiguredNode):
         get = self.get_parameter
         self._frames = (get('frame_id').value, get('child_frame_id').value)
         self._message = OdometryWriter(*self._frames)
+        self._read_target = PlanarReader()
         self._last_tick = None       # ns of the previous /clock tick
         self._published_ahead = None  # ns of the reference published a step ahead
         self._publisher = self.create_control_publisher(Odometry, 'reference')
@@ -112,7 +113,7 @@ class ReferenceNode(ConfiguredNode):
 
     def _on_target(self, data):
         try:
-            stamp, pose, twist = planar_from_cdr(data)
+            stamp, pose, twist = self._read_target(data)
         except ValueError as error:
             self.get_logger().warning(f'dropped target odometry: {error}',
                                       throttle_duration_sec=1.0)

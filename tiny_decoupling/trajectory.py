@@ -13,13 +13,13 @@ name from parameter values. No ROS here.
 from dataclasses import dataclass, fields
 from functools import cached_property
 import math
+from typing import NamedTuple
 
 _TWO_PI = 2.0 * math.pi
 
 
-@dataclass(frozen=True)
-class ReferenceSample:
-    """One sample of the reference cart."""
+class ReferenceSample(NamedTuple):
+    """One sample of the reference cart (a named tuple: made at every step, kept cheap)."""
 
     pose: tuple          # (x, y, theta) in m, m, rad
     twist: tuple         # (v_x, v_y, w) in the reference's frame, m/s, m/s, rad/s

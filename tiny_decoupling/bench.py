@@ -90,8 +90,10 @@ def floor_node(spec, steps, context=None):
             subscribe(Odometry, topic, lambda data, topic=topic: on_follower(topic))
         owner = parameters.get('publish_clock', True)
 
-        def publish_state():
+        def publish_state(clock_publisher=None):
             odometry_publisher.publish(odometry)
+            if clock_publisher is not None:
+                clock_publisher.publish(clock)
             joint_publisher.publish(joints)
 
         if owner:
@@ -105,8 +107,7 @@ def floor_node(spec, steps, context=None):
                     if count['step'] == steps:
                         node.done.set_result((time.monotonic() - count['start']) / steps)
                     else:
-                        clock_publisher.publish(clock)
-                        publish_state()
+                        publish_state(clock_publisher)
 
             def on_torque():
                 count['torque'] += 1
@@ -119,8 +120,7 @@ def floor_node(spec, steps, context=None):
             def start():
                 subscribe(Odometry, 'reference', lambda data: None)
                 count['start'] = time.monotonic()
-                clock_publisher.publish(clock)
-                publish_state()
+                publish_state(clock_publisher)
             needs = [(clock_publisher, 1 + len(followers)), (odometry_publisher, 1)]
         else:
             def try_publish():

@@ -278,16 +278,19 @@ class PlantNode(ConfiguredNode):
         """Publish the current step (lockstep) and wait for its torque."""
         stamp = self.sim_time_ns
         self._awaiting_torque = True
-        if self._owns_clock:
-            self._clock_publisher.publish(self._clock_message.pack(stamp))
         self._publish_state(stamp)
 
     def _publish_state(self, stamp):
-        """Publish odom and joint_states of the current state at ``stamp`` (ns)."""
+        """
+        Publish odom, /clock (lockstep, if this plant owns time) and joint_states at
+        ``stamp`` (ns): odom first, for the controller's answer is what the loop waits for.
+        """
         x, y, theta, v, w = self.state
         cart = self.configuration.cart
         self._odometry_publisher.publish(
             self._odometry.pack(stamp, (x, y, theta), (v, cart.com_offset * w, w)))
+        if self._owns_clock and self.configuration.mode == 'lockstep':
+            self._clock_publisher.publish(self._clock_message.pack(stamp))
         wheel_rates = ((v + cart.half_track * w) / cart.wheel_radius,
                        (v - cart.half_track * w) / cart.wheel_radius)
         self._joint_publisher.publish(

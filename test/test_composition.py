@@ -120,3 +120,17 @@ def test_fleet_in_separate_processes(tmp_path):
     for log in logs[-2:]:
         final = [float(value) for value in FINAL_STATE.search(log.read_text()).groups()]
         np.testing.assert_allclose(final, expected, atol=1e-4)  # the log prints 4 decimals
+
+
+def test_config_fleet_yaml_is_the_two_cart_fleet():
+    """config/fleet.yaml, as README starts it by hand, is what run_nodes(2) lays out."""
+    fleet = REPO / 'config' / 'fleet.yaml'
+    for spec in run_nodes(2):
+        values = node_parameters(fleet, spec.name)
+        assert {name: values.get(name) for name in spec.parameters} == spec.parameters
+        if spec.kind != 'reference':
+            assert spec.remaps == (('reference', '/reference'),)
+    paper = node_parameters(PAPER, 'plant')
+    cart = node_parameters(fleet, '/cart1/plant')
+    assert {name: cart[name] for name in ('mass', 'inertia', 'initial_pose')} == {
+        name: paper[name] for name in ('mass', 'inertia', 'initial_pose')}

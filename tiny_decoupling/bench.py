@@ -20,13 +20,14 @@ import json
 import os
 from pathlib import Path
 import re
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
-from .composition import command, create_node, NodeSpec, run_nodes
+from .composition import command, create_node, NodeSpec, run_nodes, stop_processes
 
 PAPER = 'paper.yaml'
 LOOP_KINDS = ('floor', 'package')
@@ -234,16 +235,7 @@ def in_processes(kind, carts, steps, environment):
             log.seek(0)
             output = log.read()
         finally:
-            for process, _ in processes:
-                if process.poll() is None:
-                    process.terminate()
-            for process, log in processes:
-                try:
-                    process.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
-                log.close()
+            stop_processes(processes, signal.SIGTERM, timeout=20)
     if kind == 'floor':
         return float(output.strip().splitlines()[-1])
     # The plant logs 'ran N steps in T s wall time (...)': its own measure, from the first

@@ -11,6 +11,7 @@ would type them) and the node objects of a composed run on one executor.
 
 from dataclasses import dataclass, field
 import json
+import subprocess
 import sys
 
 import yaml
@@ -91,6 +92,23 @@ def command(spec, params_file):
     for name, value in values.items():
         arguments += ['-p', f'{name}:={json.dumps(value)}']
     return arguments
+
+
+def stop_processes(processes, signum, timeout):
+    """
+    Send ``signum`` to each running process of ``processes`` ((Popen, log file) pairs), wait
+    up to ``timeout`` seconds for each, kill those that hang, and close the logs.
+    """
+    for process, _ in processes:
+        if process.poll() is None:
+            process.send_signal(signum)
+    for process, log in processes:
+        try:
+            process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        log.close()
 
 
 def create_node(spec, params_file, context):

@@ -25,7 +25,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.task import Future
 
-from .composition import command, create_node, node_parameters, run_nodes
+from .composition import command, create_node, node_parameters, run_nodes, stop_processes
 from .node_runtime import ConfigurationError, make_executor
 from .recorder import QUEUE_DEPTH, Recorder
 
@@ -154,16 +154,7 @@ class Experiment:
         for node in self.nodes.values():
             if hasattr(node, 'on_exit'):
                 node.on_exit()
-        for name, (process, log) in self.processes.items():
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for name, (process, log) in self.processes.items():
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-            log.close()
+        stop_processes(self.processes.values(), signal.SIGINT, timeout=10)
         self.recorder.close()
         if self._interactive:
             print(file=sys.stderr)

@@ -334,15 +334,19 @@ def test_plant_stops_as_diverged_beyond_the_error_bound(ros_context, second_cont
     executors = spin_pair(plant, ros_context, harness, second_context)
     try:
         spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and reference.get_subscription_count() == 1
                   and torques.get_subscription_count() == 1)
+        # The plant reads reference from its first torque on (see PlantNode._watch_reference).
+        assert reference.get_subscription_count() == 0
+        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
+        spin_both(executors, lambda: len(harness.received['odom']) == 2
+                  and reference.get_subscription_count() == 1)
         reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
                                         (3.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
         spin_both(executors, lambda: plant._reference_position is not None)
         torques.publish(Float64MultiArray(data=[0.0, 0.0]))
         spin_both(executors, plant.done.done)
         assert plant.done.result() == 'diverged' and plant.exit_code == 3
-        assert len(harness.received['odom']) == 1  # nothing published after the stop
+        assert len(harness.received['odom']) == 2  # nothing published after the stop
     finally:
         plant.destroy_node()
         harness.node.destroy_node()

@@ -91,6 +91,13 @@ def floor_node(spec, steps, context=None):
             subscribe(Odometry, topic, lambda data, topic=topic: on_follower(topic))
         owner = parameters.get('publish_clock', True)
 
+        watching = []
+
+        def watch_reference():
+            # As the plant: reference is read from the first torque on.
+            if not watching:
+                watching.append(subscribe(Odometry, 'reference', lambda data: None))
+
         def publish_state(clock_publisher=None):
             odometry_publisher.publish(odometry)
             if clock_publisher is not None:
@@ -111,6 +118,7 @@ def floor_node(spec, steps, context=None):
                         publish_state(clock_publisher)
 
             def on_torque():
+                watch_reference()
                 count['torque'] += 1
                 try_step()
 
@@ -119,7 +127,6 @@ def floor_node(spec, steps, context=None):
                 try_step()
 
             def start():
-                subscribe(Odometry, 'reference', lambda data: None)
                 count['start'] = time.monotonic()
                 publish_state(clock_publisher)
             needs = [(clock_publisher, 1 + len(followers)), (odometry_publisher, 1)]
@@ -132,6 +139,7 @@ def floor_node(spec, steps, context=None):
                     publish_state()
 
             def on_torque():
+                watch_reference()
                 count['torque'] += 1
                 try_publish()
 
@@ -140,7 +148,6 @@ def floor_node(spec, steps, context=None):
                 try_publish()
 
             def start():
-                subscribe(Odometry, 'reference', lambda data: None)
                 subscribe(Clock, '/clock', lambda data: on_clock())
             needs = [(odometry_publisher, 2)]
     elif spec.kind == 'reference':

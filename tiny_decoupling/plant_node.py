@@ -129,6 +129,7 @@ class PlantNode(ConfiguredNode):
         self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._clock_step = -1          # follower: the newest step /clock has reached
         self._reference_position = None
+        self._reference_subscription = None
         self._read_reference = OdometryReader().read
         self.done = Future()
         self.exit_code = 0
@@ -168,14 +169,17 @@ class PlantNode(ConfiguredNode):
             # The clock owner listens to this plant's odom too.
             needs.append((self._odometry_publisher, odom_subscribers + 1 + recorder))
             start = self._follow_clock
-        self._gate = StartGate(self, needs, lambda: self._start(start))
+        self._gate = StartGate(self, needs, start)
 
-    def _start(self, start):
-        if self.configuration.max_position_error > 0.0:
-            # Only now: a reader of reference must not be what opens the reference's start
-            # gate, which waits for the controller.
-            self.create_control_subscription(Odometry, 'reference', self._on_reference)
-        start()
+    def _watch_reference(self):
+        """
+        Subscribe to reference for max_position_error, once a torque has come: the reference
+        node's start gate counts the readers of reference and must count controllers only,
+        and a first torque means the reference has started.
+        """
+        if self._reference_subscription is None and self.configuration.max_position_error > 0:
+            self._reference_subscription = self.create_control_subscription(
+                Odometry, 'reference', self._on_reference)
 
     def on_configuration(self, configuration):
         """Model parameters changed at run time: integrate with the new cart from now on."""
@@ -189,6 +193,7 @@ class PlantNode(ConfiguredNode):
         return self.step_index * self._period_ns
 
     def _on_torque(self, data):
+        self._watch_reference()
         try:
             torque = saturate(wheel_torques(read_float64_array(data)),
                               self.configuration.max_torque)

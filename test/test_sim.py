@@ -101,8 +101,10 @@ def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path, c
         assert first[topic] == second[topic], topic
 
 
-@pytest.mark.parametrize('composition', [[], ['--in-process']], ids=['processes', 'composed'])
-def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composition):
+@pytest.mark.parametrize('composition,failure', [
+    ([], 'plant exited with code 2'), (['--in-process'], 'plant: ')],
+    ids=['processes', 'composed'])
+def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composition, failure):
     params = tmp_path / 'bad.yaml'
     params.write_text((REPO / 'config' / 'paper.yaml').read_text().replace(
         'inertia: 5.0', 'inertia: 10.0', 1))  # the plant's: singular
@@ -112,7 +114,7 @@ def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composit
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 1
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith('sim: run failed: plant exited with code 2') and 'singular' in last
+    assert last.startswith(f'sim: run failed: {failure}') and 'singular' in last
 
 
 def test_physical_cart_with_model_mismatch_friction_and_torque_limits(tmp_path):

@@ -7,16 +7,9 @@ One cart is a plant, a reference and a controller in the root namespace (/odom, 
 owns /clock and each step waits for the other plants, which follow its clock. The same
 description gives the command lines of separate processes (``ros2 run`` style, as a user
 would type them) and the node objects of a composed run on one executor.
-
-    python -m tiny_decoupling.composition --params-file F --nodes JSON
-
-runs nodes (a JSON list of NodeSpec fields) composed in one process, like a component
-container, until the clock-owning plant is done or SIGINT/SIGTERM; the exit code is the
-plant's. ``sim --in-process`` runs its three nodes so.
 """
 
-import argparse
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 import json
 import subprocess
 import sys
@@ -134,31 +127,3 @@ def create_node(spec, params_file, context):
         context=context, namespace=spec.namespace or None,
         cli_args=['--ros-args', *remaps] if remaps else None,
         parameter_overrides=[Parameter(name, value=value) for name, value in values.items()])
-
-
-def nodes_to_json(specs):
-    """The ``--nodes`` argument of :func:`main` for ``specs``."""
-    return json.dumps([asdict(spec) for spec in specs])
-
-
-def nodes_from_json(text):
-    """The NodeSpecs of a ``--nodes`` argument."""
-    return [NodeSpec(item['kind'], item.get('namespace', ''), item.get('parameters', {}),
-                     tuple(tuple(pair) for pair in item.get('remaps', ())))
-            for item in json.loads(text)]
-
-
-def main(args=None):
-    """Run nodes composed in this process (see the module's docstring)."""
-    from .node_runtime import run_nodes
-    parser = argparse.ArgumentParser(prog='python -m tiny_decoupling.composition',
-                                     description='Run nodes composed in one process.')
-    parser.add_argument('--params-file', required=True, help='ROS 2 params file')
-    parser.add_argument('--nodes', required=True, help='JSON list of node specs')
-    options = parser.parse_args(args)
-    specs = nodes_from_json(options.nodes)
-    return run_nodes(lambda: [create_node(spec, options.params_file, None) for spec in specs])
-
-
-if __name__ == '__main__':
-    raise SystemExit(main())

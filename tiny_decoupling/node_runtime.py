@@ -306,17 +306,9 @@ def run(node_class, args=None):
     Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
 
     A node may expose ``done``, an rclpy Future it completes when its work is over (a plant
-    that has run its ``duration``), ``exit_code``, and ``on_exit()``, called while the context
-    is still up (a controller's last zero torque, a recorder closing its bag). A
-    configuration error prints one line naming the parameter and exits with 2.
-    """
-    return run_nodes(lambda: [node_class()], args)
-
-
-def run_nodes(make_nodes, args=None):
-    """
-    Run the nodes ``make_nodes()`` returns on one executor, as :func:`run` runs one; the
-    last node that has ``done`` ends the run and gives the exit code.
+    that has run its ``duration``), and ``on_exit()``, called while the context is still up
+    (a controller's last zero torque, a recorder closing its bag). A configuration error
+    prints one line naming the parameter and exits with 2.
     """
     # The signals are handled here rather than by rclpy, so that the context outlives them
     # and a node can still publish its last word.
@@ -329,42 +321,37 @@ def run_nodes(make_nodes, args=None):
 
     previous = {number: signal.signal(number, request_stop)
                 for number in (signal.SIGINT, signal.SIGTERM)}
-    nodes, executor, last = [], None, None
+    node = executor = None
     try:
         try:
-            nodes = make_nodes()
+            node = node_class()
         except ConfigurationError as error:
             print(f'error: {error}', file=sys.stderr)
             return 2
         # Python runs signal handlers only between bytecodes of the main thread, and the
         # executor waits in C++: a no-op timer lets a pending handler run within 0.1 s.
-        nodes[0].create_timer(0.1, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        last = next((node for node in reversed(nodes) if hasattr(node, 'done')), None)
-        if last is not None:
-            last.done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
+        node.create_timer(0.1, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        done = getattr(node, 'done', None)
+        if done is not None:
+            done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
         executor = make_executor()
-        for node in nodes:
-            executor.add_node(node)
+        executor.add_node(node)
         while not stop.done():
             # EventsExecutor processes nothing when this is called without a timeout.
             executor.spin_until_future_complete(stop, timeout_sec=3600.0)
-        # Stopped from outside, every node has its last word; a run over because its last
-        # node is done (a simulated plant's duration) ends with that node's only.
-        for node in (nodes if stop.result() != 'done' else [last]):
-            if hasattr(node, 'on_exit'):
-                node.on_exit()
+        if hasattr(node, 'on_exit'):
+            node.on_exit()
     except ExternalShutdownException:
         pass
     finally:
-        # The executor lets go of the nodes before they are destroyed: a node destroyed
+        # The executor lets go of the node before the node is destroyed: a node destroyed
         # while an EventsExecutor still holds it can leave the process spinning at exit.
         if executor is not None:
-            for node in nodes:
-                executor.remove_node(node)
+            executor.remove_node(node)
             executor.shutdown(timeout_sec=5.0)
-        for node in nodes:
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         for number, handler in previous.items():
             signal.signal(number, handler)
-    return getattr(last, 'exit_code', 0)
+    return getattr(node, 'exit_code', 0)

@@ -5,9 +5,9 @@ Run a whole experiment: plant, reference and controller in lockstep, recorded.
 
 writes into --out: ``bag/`` (a rosbag2 MCAP bag of every topic of the run), ``summary.json``,
 the figures, and ``logs/`` with each node's output. The nodes run as separate processes, or
-with --in-process composed in one process on one executor. The recorder runs in this
-process, off the loop's critical path, and the nodes start only once it is matched to each
-of their topics, so nothing is lost.
+with --in-process composed with the recorder in this process on one executor. The recorder
+runs in this process and the nodes start only once it is matched to each of their topics,
+so nothing is lost.
 """
 
 import argparse
@@ -25,8 +25,8 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.task import Future
 
-from .composition import command, node_parameters, nodes_to_json, run_nodes, stop_processes
-from .node_runtime import make_executor
+from .composition import command, create_node, node_parameters, run_nodes, stop_processes
+from .node_runtime import ConfigurationError, make_executor
 from .recorder import QUEUE_DEPTH, Recorder
 
 TOPICS = {
@@ -64,13 +64,14 @@ class Experiment:
         self.realtime = realtime
         self.in_process = in_process
         self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
-        self.processes = {}  # 'plant' (or the composed nodes): (Popen, log file), ...
+        self.processes = {}  # kind: (Popen, log file)
+        self.nodes = {}      # kind: node, when composed
         self.finished = Future()
         self._plant_done_at = None
         self.divergence = None  # the plant's reason, if it stopped the run as diverged
         self._interactive = sys.stderr.isatty()
 
-    def start(self):
+    def start(self, executor):
         """Start the three nodes, each waiting for the recorder before it talks."""
         logs = self.out_dir / 'logs'
         logs.mkdir(parents=True, exist_ok=True)
@@ -78,21 +79,27 @@ class Experiment:
         # moment loses nothing (reliable KEEP_LAST repairs only what is still in history).
         specs = run_nodes(1, duration=self.duration, wait_for_recorder=True,
                           qos_depth=QUEUE_DEPTH, mode='realtime' if self.realtime else 'lockstep')
-        if self.in_process:
-            # One process for the three nodes, which ends with the plant, as the plant's.
-            commands = {'plant': [sys.executable, '-m', 'tiny_decoupling.composition',
-                                  '--params-file', self.params_file,
-                                  '--nodes', nodes_to_json(specs)]}
-            log_names = {'plant': 'nodes'}
-        else:
-            commands = {spec.kind: command(spec, self.params_file) for spec in specs}
-            log_names = {}
-        for name, arguments in commands.items():
-            log = open(logs / f'{log_names.get(name, name)}.log', 'w')
-            self.processes[name] = (subprocess.Popen(
-                arguments, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL), log)
+        for spec in specs:
+            if self.in_process:
+                try:
+                    self.nodes[spec.kind] = create_node(spec, self.params_file, self.context)
+                except ConfigurationError as error:
+                    raise RunFailed(f'{spec.kind}: {error}') from None
+                executor.add_node(self.nodes[spec.kind])
+                continue
+            log = open(logs / f'{spec.kind}.log', 'w')
+            self.processes[spec.kind] = (subprocess.Popen(
+                command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL), log)
         self.started = time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
+
+    def _plant_exit_code(self):
+        """The plant's exit code once it has stopped, else None."""
+        if self.in_process:
+            plant = self.nodes['plant']
+            return plant.exit_code if plant.done.done() else None
+        return self.processes['plant'][0].poll()
 
     def _poll(self):
         """Show progress; finish when the plant is done and every step is recorded."""
@@ -103,11 +110,12 @@ class Experiment:
             if code is not None and not (name == 'plant' and code in (0, PLANT_DIVERGED)):
                 self._fail(f'{name} exited with code {code}: {self._last_log_line(name)}')
                 return
-        code = self.processes['plant'][0].poll()
+        code = self._plant_exit_code()
         if code is None:
             return
         if code == PLANT_DIVERGED and self.divergence is None:
-            self.divergence = self._last_log_line('plant')
+            self.divergence = (self.nodes['plant'].stop_reason if self.in_process
+                               else self._last_log_line('plant'))
         if self._plant_done_at is None:
             self._plant_done_at = time.monotonic()
         # The plant has stopped; wait for its last messages to reach the bag. What is still
@@ -129,7 +137,7 @@ class Experiment:
 
     def _last_log_line(self, name):
         """The node's last log line, without rclpy's severity, time and name prefix."""
-        path = Path(self.processes[name][1].name)
+        path = self.out_dir / 'logs' / f'{name}.log'
         lines = [line for line in path.read_text(errors='replace').splitlines() if line.strip()]
         return lines[-1].split(']: ', 1)[-1] if lines else 'no output'
 
@@ -142,7 +150,10 @@ class Experiment:
             self.finished.set_result(outcome)
 
     def stop(self):
-        """End every process (SIGINT, then SIGKILL if it hangs) and close the bag."""
+        """End every node (processes: SIGINT, then SIGKILL if it hangs) and close the bag."""
+        for node in self.nodes.values():
+            if hasattr(node, 'on_exit'):
+                node.on_exit()
         stop_processes(self.processes.values(), signal.SIGINT, timeout=10)
         self.recorder.close()
         if self._interactive:
@@ -164,7 +175,7 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
         experiment = Experiment(params_file, duration, out_dir, context, realtime, in_process)
         executor = make_executor(context)
         executor.add_node(experiment.recorder)
-        experiment.start()
+        experiment.start(executor)
         while not experiment.finished.done():
             # EventsExecutor processes nothing when this is called without a timeout.
             executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
@@ -176,7 +187,8 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
             # Let go of the nodes before destroying them (see node_runtime.run).
             executor.shutdown(timeout_sec=5.0)
         if experiment is not None:
-            experiment.recorder.destroy_node()
+            for node in [*experiment.nodes.values(), experiment.recorder]:
+                node.destroy_node()
         context.try_shutdown()
     if isinstance(outcome, RunFailed):
         raise outcome
@@ -241,8 +253,8 @@ def main(args=None):
     parser.add_argument('--realtime', action='store_true',
                         help='run every node in mode realtime, on wall time, instead of lockstep')
     parser.add_argument('--in-process', action='store_true',
-                        help='compose the three nodes in one process, on one executor, instead '
-                        'of one process each (the recorder stays in its own)')
+                        help='compose the three nodes with the recorder in this process, on one '
+                        'executor, instead of one process each')
     options = parser.parse_args(args)
     if not os.path.isfile(options.params_file):
         print(f'sim: no such params file: {options.params_file}', file=sys.stderr)

@@ -306,13 +306,18 @@ def math_core(steps):
 
 
 def paper_run(composition, environment):
-    """The real-time factor of sim's 20 s paper run, recorded, and its final error."""
+    """
+    The real-time factor of sim's 20 s paper run, recorded, and its final error; or None and
+    sim's last line when the run failed.
+    """
     with tempfile.TemporaryDirectory() as out:
         arguments = [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
                      config_path(PAPER), '--duration', '20', '--out', out]
-        subprocess.run(arguments + ['--in-process'] * (composition == 'composed'),
-                       env=environment, check=True, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.DEVNULL, timeout=900)
+        result = subprocess.run(arguments + ['--in-process'] * (composition == 'composed'),
+                                env=environment, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True, timeout=900)
+        if result.returncode != 0:
+            return None, result.stderr.strip().splitlines()[-1]
         summary = json.loads(Path(out, 'summary.json').read_text())
     return summary['real_time_factor'], summary['final_position_error_m']
 
@@ -339,9 +344,13 @@ def measure(options, environment):
     if options.paper:
         for composition in COMPOSITIONS:
             for _ in range(options.repeat):
-                rtf, error = paper_run(composition, environment)
+                rtf, outcome = paper_run(composition, environment)
+                if rtf is None:
+                    runs['paper'].setdefault(composition, []).append({'failed': outcome})
+                    print(f'  paper run {composition:9} failed: {outcome}', file=sys.stderr)
+                    continue
                 runs['paper'].setdefault(composition, []).append(
-                    {'real_time_factor': rtf, 'final_position_error_m': error})
+                    {'real_time_factor': rtf, 'final_position_error_m': outcome})
                 print(f'  paper run {composition:9} real-time factor {rtf:.2f}',
                       file=sys.stderr, flush=True)
     return runs
@@ -381,9 +390,11 @@ def print_report(rows, runs, options):
         if row['carts'] == 1:
             print(f'  {core / row["us_per_step"]:.1%} of a 1-cart step, {row["composition"]}')
     for composition, results in runs['paper'].items():
-        rtf = statistics.median(result['real_time_factor'] for result in results)
-        print(f'paper run (sim, 20 s at 1 kHz, recorded), {composition}: real-time factor '
-              f'{rtf:.2f}')
+        done = [result['real_time_factor'] for result in results if 'failed' not in result]
+        failed = len(results) - len(done)
+        rtf = f'real-time factor {statistics.median(done):.2f}' if done else 'no run finished'
+        print(f'paper run (sim, 20 s at 1 kHz, recorded), {composition}: {rtf}'
+              + (f', {failed} of {len(results)} runs failed' if failed else ''))
     print(f'(medians of {options.repeat} runs; {options.steps} steps for one cart, '
           f'{options.steps} / carts, at least 500, for fleets)')
 

@@ -1,0 +1,24 @@
+"""`bench` runs end to end: every loop of a small fleet against its floor, and the JSON."""
+
+import json
+import subprocess
+import sys
+
+
+def test_bench_measures_each_loop_against_its_floor(tmp_path):
+    out = tmp_path / 'bench.json'
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.bench', '--steps', '500', '--repeat', '1',
+         '--carts', '1', '2', '--no-paper', '--out', str(out)],
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines()[0].split()[:3] == ['carts', 'nodes', 'in']
+    report = json.loads(out.read_text())
+    rows = {(row['carts'], row['composition']): row for row in report['rows']}
+    assert sorted(rows) == [(1, 'composed'), (1, 'processes'), (2, 'composed'),
+                            (2, 'processes')]
+    for row in rows.values():
+        assert row['floor_us_per_step'] > 0 and row['us_per_step'] > 0
+        assert row['vs_floor'] == row['us_per_step'] / row['floor_us_per_step']
+    assert rows[(1, 'processes')]['per_cart_vs_single'] == 1.0
+    assert len(report['runs']['math core']) == 1

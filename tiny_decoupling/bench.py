@@ -67,10 +67,8 @@ def floor_node(spec, steps, context=None):
         def create_wall_timer(self, period, callback):
             return self.create_timer(period, callback)
 
-    remaps = [argument for source, target in spec.remaps
-              for argument in ('-r', f'{source}:={target}')]
     node = FloorNode(spec.kind, namespace=spec.namespace or None, context=context,
-                     cli_args=['--ros-args', *remaps] if remaps else None)
+                     cli_args=spec.node_arguments)
     node.done = Future()
     parameters = spec.parameters
     count = {'step': 0, 'torque': 0, 'clock': 0, 'odom': 0, 'reference': 0, 'answered': 0}
@@ -189,9 +187,7 @@ def floor_process(spec_json, steps):
     import rclpy
 
     from .node_runtime import make_executor
-    spec = NodeSpec(**json.loads(spec_json))
-    spec = NodeSpec(spec.kind, spec.namespace, spec.parameters,
-                    tuple(tuple(pair) for pair in spec.remaps))
+    spec = NodeSpec.from_json(spec_json)
     rclpy.init()
     node = floor_node(spec, steps)
     executor = make_executor()

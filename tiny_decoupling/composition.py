@@ -33,6 +33,23 @@ class NodeSpec:
         """Fully qualified node name."""
         return f'{self.namespace}/{self.kind}'
 
+    @property
+    def remap_arguments(self):
+        """The remappings as ROS arguments: ['-r', 'from:=to', ...]."""
+        return [argument for source, target in self.remaps
+                for argument in ('-r', f'{source}:={target}')]
+
+    @property
+    def node_arguments(self):
+        """``cli_args`` for a node created in this process (None when there is nothing)."""
+        return ['--ros-args', *self.remap_arguments] if self.remaps else None
+
+    @staticmethod
+    def from_json(text):
+        """The spec of ``json.dumps(spec.__dict__)``."""
+        fields = json.loads(text)
+        return NodeSpec(**dict(fields, remaps=tuple(map(tuple, fields['remaps']))))
+
 
 def run_nodes(carts=1, duration=None, **parameters):
     """
@@ -85,8 +102,7 @@ def command(spec, params_file):
     arguments = [sys.executable, '-m', f'tiny_decoupling.{spec.kind}_node', '--ros-args']
     if spec.namespace:
         arguments += ['-r', f'__ns:={spec.namespace}']
-    for source, target in spec.remaps:
-        arguments += ['-r', f'{source}:={target}']
+    arguments += spec.remap_arguments
     # The params file's values for this node, then the run's own (JSON is YAML for -p).
     values = dict(node_parameters(params_file, spec.name), **spec.parameters)
     for name, value in values.items():
@@ -121,9 +137,6 @@ def create_node(spec, params_file, context):
     node_class = {'plant': PlantNode, 'reference': ReferenceNode,
                   'controller': ControllerNode}[spec.kind]
     values = dict(node_parameters(params_file, spec.name), **spec.parameters)
-    remaps = [argument for source, target in spec.remaps
-              for argument in ('-r', f'{source}:={target}')]
     return node_class(
-        context=context, namespace=spec.namespace or None,
-        cli_args=['--ros-args', *remaps] if remaps else None,
+        context=context, namespace=spec.namespace or None, cli_args=spec.node_arguments,
         parameter_overrides=[Parameter(name, value=value) for name, value in values.items()])

@@ -10,7 +10,7 @@ def test_bench_measures_each_loop_against_its_floor(tmp_path):
     result = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.bench', '--steps', '500', '--repeat', '1',
          '--carts', '1', '2', '--no-paper', '--out', str(out)],
-        capture_output=True, text=True, timeout=300)
+        capture_output=True, text=True, timeout=300, cwd=tmp_path)  # as installed, not the tree
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.splitlines()[0].split()[:3] == ['carts', 'nodes', 'in']
     report = json.loads(out.read_text())

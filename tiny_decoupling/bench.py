@@ -36,10 +36,14 @@ RAN = re.compile(r'ran (\d+) steps in ([0-9.]+) s wall time')
 
 
 def config_path(name):
-    """A config file of the package, from the source tree or the installed share/."""
-    path = Path(__file__).resolve().parents[1] / 'config' / name
-    if path.is_file():
-        return str(path)
+    """
+    A config file of the package: from the source tree, the share/ of the Python prefix it is
+    installed in (pip, as ``make`` installs it), or the ament index (colcon).
+    """
+    installed = Path(sys.prefix, 'share', 'tiny_decoupling')
+    for root in (Path(__file__).resolve().parents[1], installed):
+        if (root / 'config' / name).is_file():
+            return str(root / 'config' / name)
     from ament_index_python.packages import get_package_share_directory
     return os.path.join(get_package_share_directory('tiny_decoupling'), 'config', name)
 

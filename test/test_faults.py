@@ -24,19 +24,27 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.bag import read_messages
+from tiny_decoupling.control import world_velocity
 from tiny_decoupling.messages import CONTROL_QOS, ns_from_time, planar_from_odometry
 from tiny_decoupling.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = str(REPO / 'config' / 'physical.yaml')
 TORQUE_TIMEOUT = 0.1
+# Tracking, at these gains: the friction the controller does not model (20 N s/m against
+# 2.5 m/s on 10 kg) holds the cart some 6 cm behind the reference; the faults put it metres
+# off.
+TRACKING = 0.1
 NODE_ARGS = {
     'plant': ['-p', 'mode:=realtime', '-p', 'linear_friction:=20.0',
               '-p', 'angular_friction:=20.0', '-p', f'torque_timeout:={TORQUE_TIMEOUT}',
               '-p', 'publish_rate:=100.0', '-p', 'max_position_error:=0.0'],
     'reference': ['-p', 'mode:=realtime', '-p', 'publish_rate:=50.0'],
+    # Gains for a loop over processes on a busy machine: k0 = 1000, k1 = 100 go unstable past
+    # 14.6 ms of loop delay, which odometry at 100 Hz and a stall or two exceed; these take
+    # 65 ms.
     'controller': ['-p', 'mode:=realtime', '-p', 'input_timeout:=0.1',
-                   '-p', 'control_period:=0.005'],
+                   '-p', 'control_period:=0.005', '-p', 'k0:=100.0', '-p', 'k1:=20.0'],
 }
 
 
@@ -77,9 +85,17 @@ class Observer:
                 self.holding.append(status.message)
 
     def error(self):
+        """
+        Distance of the cart from the reference at the odometry's stamp: the newest reference
+        (50 Hz) is some 10 ms from the newest odometry (100 Hz), which at 2.7 m/s is
+        centimetres, so it is moved on to the odometry's time at its own velocity.
+        """
         if self.odometry is None or self.reference is None:
             return math.inf
-        return math.dist(self.odometry[1][:2], self.reference[1][:2])
+        (odometry_ns, pose, _), (reference_ns, target, twist) = self.odometry, self.reference
+        dt = (odometry_ns - reference_ns) * 1e-9
+        velocity = world_velocity(target, twist)
+        return math.dist(pose[:2], (target[0] + velocity[0] * dt, target[1] + velocity[1] * dt))
 
     def speed(self):
         return math.inf if self.odometry is None else abs(self.odometry[2][0])
@@ -133,7 +149,7 @@ def loop(ros_context, tmp_path):
 
 
 def test_faults_are_survived(loop):
-    loop.spin_until(lambda: loop.error() < 0.01)
+    loop.spin_until(lambda: loop.error() < TRACKING)
 
     # The controller is killed: the plant applies zero torque within torque_timeout and the
     # cart coasts to a stop.
@@ -149,20 +165,29 @@ def test_faults_are_survived(loop):
     last_torque = first_zero - 1
     while efforts[last_torque - 1] == efforts[first_zero - 1]:
         last_torque -= 1
-    # Counted on the plant's own ticks: torque_timeout, give or take a publish period (5 ms),
-    # plus any stall of the plant's timer in between (a loaded 2-core machine has them).
+    # Counted on the plant's own ticks: torque_timeout, give or take a publish period
+    # (10 ms), and any stall of the plant's timer (a loaded 2-core machine has them). The
+    # last torque came some time in the tick gap before it was first published, and the
+    # zero is published at most a tick gap after torque_timeout has passed.
     latency = stamps[first_zero] - stamps[last_torque]
+    arrived_within = stamps[last_torque] - stamps[last_torque - 1]
     stall = max(b - a for a, b in zip(stamps[last_torque:first_zero],
                                       stamps[last_torque + 1:first_zero + 1]))
     publish_period = 1.0 / 100.0
-    print(f'zero torque {latency:.3f} s after the last command (longest tick gap {stall:.3f} s)')
-    assert TORQUE_TIMEOUT - publish_period <= latency
-    assert latency <= TORQUE_TIMEOUT + publish_period + max(0.0, stall - publish_period)
+    print(f'zero torque {latency:.3f} s after the last command (tick gaps: '
+          f'{arrived_within:.3f} s before it, up to {stall:.3f} s after)')
+    assert TORQUE_TIMEOUT - max(publish_period, arrived_within) <= latency
+    assert latency <= TORQUE_TIMEOUT + max(publish_period, stall)
     loop.spin_until(lambda: loop.speed() < 0.05)
 
     # The controller is restarted: tracking resumes by itself.
     loop.processes['controller'] = loop.start('controller')
-    loop.spin_until(lambda: loop.error() < 0.01)
+    restarted = time.monotonic()
+    # The controller's zero on a hold is one volatile message: the observer sees it only once
+    # it is matched with the new controller, which on a loaded machine can take seconds after
+    # the controller has started. Its torques coming in say it is.
+    loop.spin_until(lambda: loop.error() < TRACKING and loop.torques
+                    and loop.torques[-1][0] > restarted)
 
     # The plant is killed and restarted: the controller holds, then resumes.
     loop.processes['plant'].kill()
@@ -172,7 +197,7 @@ def test_faults_are_survived(loop):
                     and loop.torques and loop.torques[-1][1] == (0.0, 0.0))
     loop.processes['plant'] = loop.start('plant')
     loop.odometry = None
-    loop.spin_until(lambda: loop.error() < 0.01)
+    loop.spin_until(lambda: loop.error() < TRACKING)
 
     # The reference falls silent: the controller holds with zero torque.
     loop.processes['reference'].kill()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import IoLinearizationLaw, world_velocity, wrap_angle
+from tiny_decoupling.control import delay_margin, IoLinearizationLaw, world_velocity, wrap_angle
 from tiny_decoupling.model import CartParameters, generalized_acceleration
 from tiny_decoupling.trajectory import Circle
 
@@ -109,3 +109,24 @@ def test_torque_grows_as_point_c_approaches_the_axle():
         assert not result.diverged and result.position_error[-1] < 1e-3
         peaks.append(np.abs(result.torque).max())
     assert peaks[0] < peaks[1] < peaks[2]
+
+
+def _delayed_error_peak(k0, k1, delay, duration=4.0, h=1e-4):
+    """Largest |e| over the last second of e_ddot = -k0 e - k1 e_dot fed back ``delay`` s late."""
+    lag = int(round(delay / h))
+    e, e_dot = [1.0] * (lag + 1), [0.0] * (lag + 1)
+    for _ in range(int(duration / h)):
+        a = -k0 * e[-1 - lag] - k1 * e_dot[-1 - lag]
+        e_dot.append(e_dot[-1] + a * h)
+        e.append(e[-1] + e_dot[-1] * h)
+    return max(abs(value) for value in e[-int(1.0 / h):])
+
+
+@pytest.mark.parametrize('k0, k1, expected_ms', [(1000.0, 100.0, 14.6), (100.0, 20.0, 64.7)])
+def test_delay_margin_is_where_the_delayed_loop_goes_unstable(k0, k1, expected_ms):
+    margin = delay_margin(k0, k1)
+    assert margin * 1e3 == pytest.approx(expected_ms, abs=0.1)
+    # Below the margin the error dies out; above it, it grows.
+    assert _delayed_error_peak(k0, k1, 0.85 * margin) < 0.5
+    assert _delayed_error_peak(k0, k1, 1.15 * margin) > 1.0
+    assert delay_margin(0.0, 0.0) == math.inf

@@ -102,6 +102,36 @@ def test_controller_runs_on_its_timer_holds_when_inputs_go_stale_and_resumes(con
     assert torques(bench)[-1] != (0.0, 0.0)
 
 
+def controller_statuses(bench):
+    return [status for array in bench.received['/diagnostics'] for status in array.status
+            if status.name.endswith('controller')]
+
+
+def test_controller_says_when_the_loop_is_slower_than_its_gains_allow(controller_bench):
+    bench = controller_bench
+
+    def status_with_inputs_aged(age, wanted):
+        """Publish input pairs ``age`` s old every 5 ms until the controller says ``wanted``."""
+        published = [0.0]
+
+        def said():
+            if time.monotonic() - published[0] > 0.005:
+                published[0] = time.monotonic()
+                stamp = bench.now() - rclpy.duration.Duration(seconds=age)
+                publish_inputs(bench, stamp.to_msg())
+            return any(status.message == wanted for status in controller_statuses(bench))
+        bench.spin(said)
+        status = [status for status in controller_statuses(bench) if status.message == wanted][-1]
+        return status.level, {pair.key: pair.value for pair in status.values}
+
+    # k0 = 1000, k1 = 100 tolerate 14.6 ms of delay.
+    level, values = status_with_inputs_aged(0.0, 'tracking')
+    assert level == DiagnosticStatus.OK and values['delay_margin_ms'] == '14.6'
+    assert float(values['loop_delay_ms']) < 14.6
+    level, values = status_with_inputs_aged(0.03, 'tracking, loop slower than the gains allow')
+    assert level == DiagnosticStatus.WARN and float(values['loop_delay_ms']) > 14.6
+
+
 @pytest.mark.parametrize('case', [
     'odometry with NaN', 'non-unit quaternion', 'stamp in the past', 'stamp in the future',
     'reference jump'])

@@ -33,6 +33,21 @@ def world_velocity(pose, twist):
     return (twist[0] * c - twist[1] * s, twist[0] * s + twist[1] * c, twist[2])
 
 
+def delay_margin(k0, k1):
+    """
+    The loop delay (s) the outer loop's PD tolerates: the error dynamics e_ddot = -k0 e - k1
+    e_dot, fed back tau seconds late, are unstable for tau above this.
+
+    The loop gain (k1 s + k0) / s^2 crosses 1 at w_c, where w^4 = k1^2 w^2 + k0^2; the phase
+    margin there is atan2(k1 w_c, k0), and a delay tau takes w_c tau of it. Infinite when
+    k0 = k1 = 0 (no feedback).
+    """
+    if k0 <= 0.0 and k1 <= 0.0:
+        return math.inf
+    crossover = math.sqrt(0.5 * (k1 * k1 + math.sqrt(k1 ** 4 + 4.0 * k0 * k0)))
+    return math.atan2(k1 * crossover, k0) / crossover
+
+
 class PaperLaw:
     """
     The paper's decoupling law (eqs. 9-12) with gains H0 = k0 I, H1 = k1 I.

@@ -19,7 +19,7 @@ import math
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from .control import LAWS, world_velocity
+from .control import delay_margin, LAWS, world_velocity
 from .guards import extrapolate, InputGuard, TorqueShaper
 from .cdr import Float64PairWriter
 from .messages import PlanarReader
@@ -117,6 +117,7 @@ class ControllerNode(ConfiguredNode):
         self._latest_reference = None  # (stamp_ns, ReferenceSample)
         self._answered_ns = None
         self._holding = False
+        self._loop_delay = None  # realtime: s from an odometry's stamp to its use, smoothed
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
@@ -128,6 +129,7 @@ class ControllerNode(ConfiguredNode):
         self.warn_once_if_not_physical(configuration.law.params)
         self._shaper.max_torque = configuration.max_torque
         self._shaper.max_torque_rate = configuration.max_torque_rate
+        self._delay_margin = delay_margin(configuration.law.k0, configuration.law.k1)
         if self._realtime:
             self._reference_guard.max_jump = configuration.max_reference_jump
             self._reference_guard.horizon = configuration.input_timeout
@@ -217,9 +219,31 @@ class ControllerNode(ConfiguredNode):
             self.get_logger().info('fresh input: tracking again')
         odometry_stamp = self._odometry[0]
         reference_stamp, sample = self._latest_reference
-        self._send(self._law_torque(extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)),
-                   self.get_parameter('control_period').value)
-        self.diagnostics.report(Diagnostics.OK, 'tracking', law=self.configuration.law.name)
+        period = self.get_parameter('control_period').value
+        reference = extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)
+        self._send(self._law_torque(reference), period)
+        self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * period)
+
+    def _report_tracking(self, delay):
+        """
+        Diagnostics of a realtime period, and a warning when the loop is slower than the
+        gains allow: ``delay`` is the odometry's age at use plus half a period of holding the
+        command, a lower bound of the loop's delay, smoothed over some 20 periods.
+        """
+        smoothed = self._loop_delay = (delay if self._loop_delay is None
+                                       else self._loop_delay + 0.05 * (delay - self._loop_delay))
+        law, margin = self.configuration.law, self._delay_margin
+        values = {'law': law.name, 'loop_delay_ms': f'{smoothed * 1e3:.1f}',
+                  'delay_margin_ms': f'{margin * 1e3:.1f}'}
+        if smoothed <= margin:
+            self.diagnostics.report(Diagnostics.OK, 'tracking', **values)
+            return
+        self.get_logger().warning(
+            f'loop delay {smoothed * 1e3:.1f} ms is more than the {margin * 1e3:.1f} ms that '
+            f'k0 = {law.k0:g} and k1 = {law.k1:g} tolerate: the loop is unstable. Lower the '
+            'gains, or publish odometry more often', throttle_duration_sec=5.0)
+        self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains allow',
+                                **values)
 
     def _law_torque(self, reference):
         _, pose, twist = self._odometry

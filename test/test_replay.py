@@ -4,6 +4,7 @@
 
 import math
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -286,7 +287,11 @@ def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
     assert len(again) == len(original)
     # Spacing of the topic recorded at every step (the others share its steps).
     clock = [m[2] for m in again if m[0] == '/clock']
-    assert_spacing(clock, [m[2] for m in original if m[0] == '/clock'])
+    # The replay's report says how late it was by its own clock.
+    late = re.search(r'late by at most ([0-9.]+) ms', stderr)
+    assert late, stderr
+    assert_spacing(clock, [m[2] for m in original if m[0] == '/clock'],
+                   {'lateness_max_s': float(late.group(1)) * 1e-3})
     # The reference path was offered transient-local, and is recorded as such again.
     offered = {entry['topic_metadata']['name']: entry['topic_metadata']['offered_qos_profiles']
                for entry in read_metadata(tmp_path / 'again')['topics_with_message_count']}

@@ -677,7 +677,8 @@ class Replayer(Node):
                   f'in {wall:.3f} s')
         if timing['messages'] > 1:
             report += (f'; spacing error median {timing["spacing_error_median_s"] * 1e6:.0f} us, '
-                       f'p99 {timing["spacing_error_p99_s"] * 1e6:.0f} us')
+                       f'p99 {timing["spacing_error_p99_s"] * 1e6:.0f} us, '
+                       f'late by at most {timing["lateness_max_s"] * 1e3:.1f} ms')
         if self._underruns:
             report += f'; the reader fell behind {self._underruns} times'
         self._log(report)

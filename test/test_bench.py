@@ -21,4 +21,10 @@ def test_bench_measures_each_loop_against_its_floor(tmp_path):
         assert row['floor_us_per_step'] > 0 and row['us_per_step'] > 0
         assert row['vs_floor'] == row['us_per_step'] / row['floor_us_per_step']
     assert rows[(1, 'processes')]['per_cart_vs_single'] == 1.0
+    # The lean loop (the floor's nodes reading, computing and writing) for the single cart.
+    for composition in ('processes', 'composed'):
+        lean = rows[(1, composition)]
+        assert lean['lean_vs_floor'] == lean['lean_us_per_step'] / lean['floor_us_per_step']
+        assert 'lean_us_per_step' not in rows[(2, composition)]
+    assert 'lean loop, 1 cart, composed:' in result.stdout
     assert len(report['runs']['math core']) == 1

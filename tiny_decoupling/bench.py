@@ -9,7 +9,10 @@ processes and composed in one process on one EventsExecutor. The floor is bare r
 of the very same topology: the same node names, topics, subscriptions, start gates and
 message sizes, the reference a step ahead, the same waits (a plant steps on its torque and,
 for the clock owner, on every follower's odometry), but bytes prepared once and nothing
-parsed or computed. Also measured: the math core alone (one control period of plant
+parsed or computed. For one cart the lean loop sits between them: the floor's nodes doing
+the least any Python nodes must (read every message, compute, pack), so the table tells
+what Python costs the loop from what the package's own checks and features cost. Also
+measured: the math core alone (one control period of plant
 integration and control law, no ROS), and the paper's 20 s run through ``sim``, recorded,
 in processes and composed. Medians of ``--repeat`` runs, interleaved; on a shared 2-core
 machine quote the ratios. Asserts nothing.
@@ -30,7 +33,7 @@ import time
 from .composition import command, create_node, NodeSpec, run_nodes, stop_processes
 
 PAPER = 'paper.yaml'
-LOOP_KINDS = ('floor', 'package')
+LOOP_KINDS = ('floor', 'lean', 'package')
 COMPOSITIONS = ('processes', 'composed')
 RAN = re.compile(r'ran (\d+) steps in ([0-9.]+) s wall time')
 
@@ -50,11 +53,15 @@ def config_path(name):
 
 # -- the floor ------------------------------------------------------------------------------
 
-def floor_node(spec, steps, context=None):
+def floor_node(spec, steps, context=None, work=False):
     """
     A bare rclpy node in the place of ``spec``: same name, namespace, topics, subscriptions
     and start gate as the package's node, forwarding prepared bytes, counting instead of
     reading stamps. A clock-owning plant completes ``node.done`` with its seconds a step.
+
+    With ``work`` (the lean loop) it also does the least a Python node must: read each
+    message it gets, compute (the plant's RK4 period, the reference's sample, the law) and
+    pack what it sends; still no checks, stamps or anything else the package's nodes do.
     """
     import rclpy.node
     from nav_msgs.msg import Odometry
@@ -63,9 +70,15 @@ def floor_node(spec, steps, context=None):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from .cdr import ClockWriter, Float64PairWriter, JointStateWriter, OdometryWriter
-    from .messages import CONTROL_QOS
+    from .cdr import (
+        ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
+        read_float64_array, read_stamp)
+    from .control import PaperLaw, world_velocity
+    from .controller_node import reference_acceleration
+    from .messages import CONTROL_QOS, planar_state
+    from .model import CartIntegrator, CartParameters
     from .node_runtime import StartGate
+    from .trajectory import Circle, ReferenceSample
 
     class FloorNode(rclpy.node.Node):
         def create_wall_timer(self, period, callback):
@@ -80,14 +93,24 @@ def floor_node(spec, steps, context=None):
     def subscribe(msg_type, topic, callback):
         return node.create_subscription(msg_type, topic, callback, CONTROL_QOS, raw=True)
 
+    cart = CartParameters()
     if spec.kind == 'plant':
-        odometry = OdometryWriter('odom', 'base_link').pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
-        joints = JointStateWriter('', ['right_wheel_joint', 'left_wheel_joint']).pack(
-            0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
-        clock = ClockWriter().pack(0)
+        odometry_writer, clock_writer = OdometryWriter('odom', 'base_link'), ClockWriter()
+        joints_writer = JointStateWriter('', ['right_wheel_joint', 'left_wheel_joint'])
+        odometry = odometry_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+        joints = joints_writer.pack(0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+        clock = clock_writer.pack(0)
+        integrator, plant = CartIntegrator(cart), {'state': (0.1, 1.0, 0.0, 0.0, 0.0)}
+        read_reference = OdometryReader().read
         odometry_publisher = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
         joint_publisher = node.create_publisher(JointState, 'joint_states', CONTROL_QOS)
-        subscribe(Float64MultiArray, 'wheel_torques', lambda data: on_torque())
+
+        def integrate(data):
+            if work:
+                torque = read_float64_array(data)
+                plant['state'] = integrator.step(plant['state'], (torque[0], torque[1]), 1e-3)
+            on_torque()
+        subscribe(Float64MultiArray, 'wheel_torques', integrate)
         followers = {topic: 0 for topic in parameters.get('follower_topics', [])}
         for topic in followers:
             subscribe(Odometry, topic, lambda data, topic=topic: on_follower(topic))
@@ -98,13 +121,23 @@ def floor_node(spec, steps, context=None):
         def watch_reference():
             # As the plant: reference is read from the first torque on.
             if not watching:
-                watching.append(subscribe(Odometry, 'reference', lambda data: None))
+                watching.append(subscribe(
+                    Odometry, 'reference', read_reference if work else lambda data: None))
 
         def publish_state(clock_publisher=None):
-            odometry_publisher.publish(odometry)
+            if not work:
+                odometry_publisher.publish(odometry)
+                if clock_publisher is not None:
+                    clock_publisher.publish(clock)
+                joint_publisher.publish(joints)
+                return
+            x, y, theta, v, w = plant['state']
+            stamp = count['step'] * 1_000_000
+            odometry_publisher.publish(odometry_writer.pack(
+                stamp, (x, y, theta), (v, cart.com_offset * w, w)))
             if clock_publisher is not None:
-                clock_publisher.publish(clock)
-            joint_publisher.publish(joints)
+                clock_publisher.publish(clock_writer.pack(stamp))
+            joint_publisher.publish(joints_writer.pack(stamp, (0.0, 0.0), (v, w), (0.0, 0.0)))
 
         if owner:
             clock_publisher = node.create_publisher(Clock, '/clock', CONTROL_QOS)
@@ -153,47 +186,74 @@ def floor_node(spec, steps, context=None):
                 subscribe(Clock, '/clock', lambda data: on_clock())
             needs = [(odometry_publisher, 2)]
     elif spec.kind == 'reference':
-        reference = OdometryWriter('odom', 'reference').pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+        reference_writer, circle = OdometryWriter('odom', 'reference'), Circle()
+        reference = reference_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
         reference_publisher = node.create_publisher(Odometry, 'reference', CONTROL_QOS)
 
-        def on_clock():
+        def publish_reference(tick, ahead):
+            if work:
+                stamp = read_stamp(tick) + 1_000_000 * ahead
+                sample = circle.sample(stamp * 1e-9)
+                reference_publisher.publish(reference_writer.pack(stamp, sample.pose,
+                                                                  sample.twist))
+            else:
+                reference_publisher.publish(reference)
+
+        def on_clock(data):
             # As the reference node: the first tick answered for itself, the second for
             # itself and a step ahead, every later one a step ahead.
             count['clock'] += 1
-            reference_publisher.publish(reference)
+            publish_reference(data, count['clock'] > 1)
             if count['clock'] == 2:
-                reference_publisher.publish(reference)
+                publish_reference(data, False)
 
         def start():
-            subscribe(Clock, '/clock', lambda data: on_clock())
+            subscribe(Clock, '/clock', on_clock)
         needs = [(reference_publisher, parameters.get('reference_subscribers', 1))]
     else:
-        command_bytes = Float64PairWriter().pack(0.0, 0.0)
+        command_writer, law = Float64PairWriter(), PaperLaw(cart, 1000.0, 100.0)
+        command_bytes = command_writer.pack(0.0, 0.0)
         torque_publisher = node.create_publisher(Float64MultiArray, 'wheel_torques',
                                                  CONTROL_QOS)
+        readers = {'odom': OdometryReader().read, 'reference': OdometryReader().read}
+        latest = {'odom': None, 'reference': None, 'sample': None}
 
-        def answer(topic):
+        def read(topic, data):
+            stamp, pose, twist = latest[topic] = planar_state(*readers[topic](data))
+            if topic == 'reference':
+                previous = latest['sample']
+                latest['sample'] = ReferenceSample(pose, twist, reference_acceleration(
+                    pose, twist, previous and previous.twist, 1e-3))
+
+        def answer(topic, data):
             count[topic] += 1
+            if work:
+                read(topic, data)
             if count['answered'] < count['odom'] <= count['reference']:
                 count['answered'] += 1
-                torque_publisher.publish(command_bytes)
+                if not work:
+                    torque_publisher.publish(command_bytes)
+                    return
+                _, pose, twist = latest['odom']
+                torque = law.torque(pose, world_velocity(pose, twist), latest['sample'])
+                torque_publisher.publish(command_writer.pack(*torque))
 
         def start():
-            subscribe(Odometry, 'odom', lambda data: answer('odom'))
-            subscribe(Odometry, 'reference', lambda data: answer('reference'))
+            subscribe(Odometry, 'odom', lambda data: answer('odom', data))
+            subscribe(Odometry, 'reference', lambda data: answer('reference', data))
         needs = [(torque_publisher, 1)]
     node.gate = StartGate(node, needs, start)
     return node
 
 
-def floor_process(spec_json, steps):
-    """The body of one floor process; a clock owner prints its microseconds a step."""
+def floor_process(spec_json, steps, work=False):
+    """The body of one floor (or lean) process; a clock owner prints its microseconds a step."""
     import rclpy
 
     from .node_runtime import make_executor
     spec = NodeSpec.from_json(spec_json)
     rclpy.init()
-    node = floor_node(spec, steps)
+    node = floor_node(spec, steps, work=work)
     executor = make_executor()
     executor.add_node(node)
     try:
@@ -228,9 +288,10 @@ def in_processes(kind, carts, steps, environment):
     with tempfile.TemporaryDirectory() as logs:
         try:
             for index, spec in enumerate(specs):
-                if kind == 'floor':
+                if kind != 'package':
                     arguments = [sys.executable, '-m', 'tiny_decoupling.bench', '--floor-node',
-                                 json.dumps(spec.__dict__), '--steps', str(steps)]
+                                 json.dumps(spec.__dict__), '--steps', str(steps)] + [
+                                     '--work'] * (kind == 'lean')
                 else:
                     arguments = command(spec, params) + ['--log-level', 'warn'] * (
                         index < len(specs) - 1)
@@ -243,7 +304,7 @@ def in_processes(kind, carts, steps, environment):
             output = log.read()
         finally:
             stop_processes(processes, signal.SIGTERM, timeout=20)
-    if kind == 'floor':
+    if kind != 'package':
         return float(output.strip().splitlines()[-1])
     # The plant logs 'ran N steps in T s wall time (...)': its own measure, from the first
     # step to the last, without the start-up.
@@ -266,8 +327,8 @@ def composed(kind, carts, steps):
     executor = make_executor(context)
     try:
         for spec in specs:
-            node = (floor_node(spec, steps, context) if kind == 'floor'
-                    else create_node(spec, params, context))
+            node = (create_node(spec, params, context) if kind == 'package'
+                    else floor_node(spec, steps, context, work=kind == 'lean'))
             nodes.append(node)
             executor.add_node(node)
         owner = nodes[-1]
@@ -276,7 +337,7 @@ def composed(kind, carts, steps):
             if time.monotonic() > deadline:
                 raise RuntimeError(f'{kind} of {carts} carts composed did not finish')
             executor.spin_until_future_complete(owner.done, timeout_sec=1.0)
-        seconds = owner.done.result() if kind == 'floor' else owner.wall_time / steps
+        seconds = owner.wall_time / steps if kind == 'package' else owner.done.result()
     finally:
         executor.shutdown(timeout_sec=5.0)
         for node in nodes:
@@ -335,6 +396,8 @@ def measure(options, environment):
             steps = fleet_steps(options.steps, carts)
             for composition in COMPOSITIONS:
                 for kind in LOOP_KINDS:
+                    if kind == 'lean' and carts != 1:
+                        continue  # what Python costs the loop, for one cart
                     value = (in_processes(kind, carts, steps, environment)
                              if composition == 'processes' else composed(kind, carts, steps))
                     runs['loops'].setdefault(f'{carts} {composition} {kind}', []).append(value)
@@ -372,6 +435,10 @@ def table(runs, carts_list):
                 'real_time_factor_1khz': 1e3 / package, 'vs_floor': package / floor,
                 'us_per_cart_step': per_cart, 'per_cart_vs_single': per_cart / single[
                     composition]})
+            lean = runs['loops'].get(f'{carts} {composition} lean')
+            if lean:
+                rows[-1].update(lean_us_per_step=statistics.median(lean),
+                                lean_vs_floor=statistics.median(lean) / floor)
     return rows
 
 
@@ -384,6 +451,11 @@ def print_report(rows, runs, options):
               f'{row["us_per_step"]:9.1f} {row["steps_per_s"]:8.0f} '
               f'{row["real_time_factor_1khz"]:8.2f} {row["vs_floor"]:8.2f} '
               f'{row["us_per_cart_step"]:8.1f} {row["per_cart_vs_single"]:9.2f}')
+    for row in rows:
+        if 'lean_us_per_step' in row:
+            print(f'lean loop, 1 cart, {row["composition"]}: {row["lean_us_per_step"]:.1f} us a '
+                  f'step, {row["lean_vs_floor"]:.2f}x the floor (the package: '
+                  f'{row["vs_floor"]:.2f}x)')
     core = statistics.median(runs['math core'])
     print(f'math core: {core:.1f} us a control period (plant integration and control law)')
     for row in rows:
@@ -410,9 +482,10 @@ def main(args=None):
                         help='skip the 20 s paper runs through sim')
     parser.add_argument('--out', help='write the results as JSON here')
     parser.add_argument('--floor-node', help=argparse.SUPPRESS)
+    parser.add_argument('--work', action='store_true', help=argparse.SUPPRESS)
     options = parser.parse_args(args)
     if options.floor_node:
-        floor_process(options.floor_node, options.steps)
+        floor_process(options.floor_node, options.steps, options.work)
         return 0
     if 1 not in options.carts:
         options.carts.insert(0, 1)  # the fleet's per-cart cost is against one cart's

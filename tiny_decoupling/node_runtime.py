@@ -8,6 +8,7 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 """
 
 from dataclasses import dataclass
+import faulthandler
 import os
 import signal
 import sys
@@ -301,6 +302,9 @@ def make_executor(context=None):
     return EventsExecutor(context=context)
 
 
+TEARDOWN_TIMEOUT = 20.0  # s an executable may take to let go of its node and its context
+
+
 def run(node_class, args=None):
     """
     Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
@@ -346,12 +350,17 @@ def run(node_class, args=None):
     finally:
         # The executor lets go of the node before the node is destroyed: a node destroyed
         # while an EventsExecutor still holds it can leave the process spinning at exit.
+        # Rarely it spins anyway, in rclpy's C++ (Node.destroy_node waiting for the node to be
+        # out of use, holding the GIL): a watchdog outside Python ends the process then, with
+        # exit code 1 and the stack on stderr, rather than leave it busy for good.
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True)
         if executor is not None:
             executor.remove_node(node)
             executor.shutdown(timeout_sec=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
         for number, handler in previous.items():
             signal.signal(number, handler)
     return getattr(node, 'exit_code', 0)

@@ -305,6 +305,15 @@ def make_executor(context=None):
 TEARDOWN_TIMEOUT = 20.0  # s an executable may take to let go of its node and its context
 
 
+def _arm_teardown_watchdog():
+    """End the process in TEARDOWN_TIMEOUT s unless cancelled; False if there is no stderr."""
+    try:
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True, file=sys.__stderr__)
+    except (AttributeError, TypeError, ValueError):
+        return False  # no file descriptor to write the stack to (inside a test harness)
+    return True
+
+
 def run(node_class, args=None):
     """
     Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
@@ -353,14 +362,15 @@ def run(node_class, args=None):
         # Rarely it spins anyway, in rclpy's C++ (Node.destroy_node waiting for the node to be
         # out of use, holding the GIL): a watchdog outside Python ends the process then, with
         # exit code 1 and the stack on stderr, rather than leave it busy for good.
-        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True)
+        watched = _arm_teardown_watchdog()
         if executor is not None:
             executor.remove_node(node)
             executor.shutdown(timeout_sec=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        faulthandler.cancel_dump_traceback_later()
+        if watched:
+            faulthandler.cancel_dump_traceback_later()
         for number, handler in previous.items():
             signal.signal(number, handler)
     return getattr(node, 'exit_code', 0)

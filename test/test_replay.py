@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 from conftest import make_test_executor, spin_until
+from mcap.reader import make_reader
 import numpy as np
 import pytest
 import rclpy
@@ -61,6 +62,13 @@ def spacing_errors(log_times, intended):
     """
     return [abs((log_times[i] - log_times[i - 1]) - (intended[i] - intended[i - 1]))
             for i in range(1, len(log_times))]
+
+
+def publish_times(bag_dir, topic):
+    """The MCAP publish times (the sender's DDS source timestamps) of ``topic``, in order."""
+    with open(next(Path(bag_dir).glob('*.mcap')), 'rb') as stream:
+        return [message.publish_time for _, _, message
+                in make_reader(stream).iter_messages(topics=[topic], log_time_order=True)]
 
 
 def assert_spacing(log_times, intended, timing=None):
@@ -285,8 +293,10 @@ def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
         assert [d for t, _, _, d in again if t == topic] == [
             d for t, _, _, d in original if t == topic], topic
     assert len(again) == len(original)
-    # Spacing of the topic recorded at every step (the others share its steps).
-    clock = [m[2] for m in again if m[0] == '/clock']
+    # Spacing of the topic recorded at every step (the others share its steps), by the send
+    # times DDS stamped (the recording's publish times): the receive times add this test
+    # process's own scheduling, which a loaded machine stretches by tens of percent.
+    clock = publish_times(tmp_path / 'again', '/clock')
     # The replay's report says how late it was by its own clock.
     late = re.search(r'late by at most ([0-9.]+) ms', stderr)
     assert late, stderr

@@ -17,6 +17,7 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import (
     DurabilityPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.serialization import deserialize_message, serialize_message
@@ -461,3 +462,37 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
         assert reader.message_count == len(recorded)
         assert [deserialize_message(data, Odometry) for _, _, data in reader.messages()] == (
             recorded)
+
+
+@pytest.mark.parametrize('sim_time', [False, True])
+def test_log_time_is_the_node_clock_at_receipt(context, tmp_path, sim_time):
+    """Wall time by default; with use_sim_time, the time /clock says (as --use-sim-time)."""
+    publisher_node = rclpy.create_node('publisher', context=context)
+    clock = publisher_node.create_publisher(Clock, '/clock', 10)
+    odom = publisher_node.create_publisher(Odometry, 'odom', 10)
+    recorder = Recorder(tmp_path / 'bag', {'odom': ODOMETRY}, context=context,
+                        parameter_overrides=[Parameter('use_sim_time', value=sim_time)])
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(publisher_node)
+    executor.add_node(recorder)
+    sim_now = 42_000_000_000
+    try:
+        spin_until(executor, lambda: odom.get_subscription_count() == 1
+                   and (not sim_time or clock.get_subscription_count() >= 1))
+        if sim_time:
+            clock.publish(Clock(clock=rclpy.time.Time(nanoseconds=sim_now).to_msg()))
+            spin_until(executor, lambda: recorder.get_clock().now().nanoseconds == sim_now)
+        before = time.time_ns()
+        odom.publish(odometry(1))
+        spin_until(executor, lambda: recorder.message_counts['/odom'] == 1)
+        after = time.time_ns()
+        recorder.close()
+    finally:
+        executor.shutdown()
+        recorder.destroy_node()
+        publisher_node.destroy_node()
+    (_, _, log_time, _), = bag.read_messages(tmp_path / 'bag')
+    if sim_time:
+        assert log_time == sim_now
+    else:
+        assert before <= log_time <= after

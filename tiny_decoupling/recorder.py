@@ -31,6 +31,7 @@ import argparse
 import importlib
 import inspect
 import sys
+import time
 from typing import Dict, Iterable, List, Mapping, Optional, Union
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
@@ -248,6 +249,10 @@ class Recorder(Node):
                 floating_point_range=[
                     FloatingPointRange(from_value=0.01, to_value=3600.0, step=0.0)],
             )).value
+        # The log time is the node's clock at receipt: the wall clock (time.time_ns, what
+        # rclpy's ROS clock reads then, for a fraction of its 2.4 us) unless use_sim_time.
+        self._sim_time = self.get_parameter('use_sim_time').value
+        self.add_post_set_parameters_callback(self._on_parameters)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=steady)
         self._flush_timer = self.create_timer(flush_period, self._flush, clock=steady)
@@ -387,15 +392,21 @@ class Recorder(Node):
             adapted_qos(publishers), raw=True)
         self.get_logger().info(f'recording {name} ({type_name})')
 
+    def _on_parameters(self, parameters) -> None:
+        for parameter in parameters:
+            if parameter.name == 'use_sim_time':
+                self._sim_time = parameter.value
+
     def _on_message(self, topic: str, data: bytes, info: Mapping) -> None:
         if self._closed:
             return
+        log_time = self.get_clock().now().nanoseconds if self._sim_time else time.time_ns()
         sequence = info.get('publication_sequence_number')
         statistics = self._statistics[topic]
         statistics.gaps.add(sequence)
         self._bag.write(
-            topic, data, self.get_clock().now().nanoseconds,
-            info.get('source_timestamp') or None, sequence=(sequence or 0) & SEQUENCE_MASK)
+            topic, data, log_time, info.get('source_timestamp') or None,
+            sequence=(sequence or 0) & SEQUENCE_MASK)
         statistics.recorded += 1
 
     def _flush(self) -> None:

@@ -12,10 +12,10 @@ for the clock owner, on every follower's odometry), but bytes prepared once and 
 parsed or computed. For one cart the lean loop sits between them: the floor's nodes doing
 the least any Python nodes must (read every message, compute, pack), so the table tells
 what Python costs the loop from what the package's own checks and features cost. Also
-measured: the math core alone (one control period of plant
-integration and control law, no ROS), and the paper's 20 s run through ``sim``, recorded,
-in processes and composed. Medians of ``--repeat`` runs, interleaved; on a shared 2-core
-machine quote the ratios. Asserts nothing.
+measured: the math core alone (one control period of plant integration and control law, no
+ROS), and the paper's 20 s run through ``sim``, recorded, in processes and composed.
+Medians of ``--repeat`` runs, interleaved; on a shared 2-core machine quote the ratios.
+Asserts nothing.
 """
 
 import argparse

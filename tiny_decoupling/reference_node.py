@@ -5,9 +5,10 @@ In lockstep the plant publishes /clock once a step; the reference answers each t
 target one step later, stamped with that time, so the controller already holds the reference
 of a step when the odometry of that step comes, and a step costs the loop two hops (plant to
 controller and back), not three. The step is the spacing of the last two ticks; a tick that
-was not foreseen (the first two, or after an irregular one) is answered for itself too. The whole path is published once, latched, on ``reference_path`` for RViz and
-Foxglove. With ``shape: chase`` the reference is another cart: each message on
-``target_topic`` is passed on as the reference, stamp and all.
+was not foreseen (the first two, or after an irregular one) is answered for itself too.
+The whole path is published once, latched, on ``reference_path`` for RViz and Foxglove.
+With ``shape: chase`` the reference is another cart: each message on ``target_topic`` is
+passed on as the reference, stamp and all.
 """
 
 from dataclasses import dataclass

@@ -261,3 +261,36 @@ def test_signals_end_every_executable_cleanly(ros_context, tmp_path, executable,
     assert 'Traceback' not in output
     if executable == 'recorder':
         assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
+
+
+STUCK_AT_TEARDOWN = '''
+import sys
+from rclpy.node import Node
+from rclpy.task import Future
+from tiny_decoupling import node_runtime
+
+node_runtime.TEARDOWN_TIMEOUT = 1.0
+
+
+class StuckAtTeardown(Node):
+    def __init__(self):
+        super().__init__('stuck')
+        self.done = Future()
+        self.create_timer(0.05, lambda: self.done.done() or self.done.set_result('done'))
+
+    def destroy_node(self):
+        while True:  # as rclpy's C++ once spun, waiting for a node to be out of use
+            pass
+
+
+sys.exit(node_runtime.run(StuckAtTeardown))
+'''
+
+
+def test_an_executable_stuck_in_its_teardown_is_ended():
+    """The teardown watchdog ends the process with exit code 1 and says where it was stuck."""
+    result = subprocess.run([sys.executable, '-c', STUCK_AT_TEARDOWN], capture_output=True,
+                            text=True, timeout=30)
+    assert result.returncode == 1, result.stderr
+    assert 'Timeout (0:00:01)!' in result.stderr
+    assert 'in destroy_node' in result.stderr

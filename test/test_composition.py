@@ -2,6 +2,7 @@
 
 from pathlib import Path
 import re
+import signal
 import subprocess
 import time
 
@@ -11,7 +12,7 @@ import pytest
 
 from tiny_decoupling.closed_loop import run_closed_loop
 from tiny_decoupling.composition import (
-    command, create_node, node_parameters, NodeSpec, run_nodes)
+    command, create_node, node_parameters, NodeSpec, run_nodes, stop_processes)
 from tiny_decoupling.control import PaperLaw
 from tiny_decoupling.model import CartParameters
 from tiny_decoupling.trajectory import Circle
@@ -104,18 +105,13 @@ def test_fleet_in_separate_processes(tmp_path):
     try:
         for index, spec in enumerate(run_nodes(2, duration=0.5)):
             logs.append(tmp_path / f'{index}.log')
-            with open(logs[-1], 'w') as log:
-                processes.append(subprocess.Popen(command(spec, PAPER), stdout=log,
-                                                  stderr=subprocess.STDOUT))
-        plants = processes[-2:]
-        for plant in plants:
+            log = open(logs[-1], 'w')
+            processes.append((subprocess.Popen(command(spec, PAPER), stdout=log,
+                                               stderr=subprocess.STDOUT), log))
+        for plant, _ in processes[-2:]:
             assert plant.wait(timeout=90) == 0
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.send_signal(2)
-        for process in processes:
-            process.wait(timeout=20)
+        stop_processes(processes, signal.SIGINT, timeout=20)
     expected = paper_state(0.5)
     for log in logs[-2:]:
         final = [float(value) for value in FINAL_STATE.search(log.read_text()).groups()]

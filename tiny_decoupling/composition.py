@@ -16,8 +16,6 @@ import sys
 
 import yaml
 
-KINDS = ('plant', 'reference', 'controller')
-
 
 @dataclass(frozen=True)
 class NodeSpec:

@@ -104,6 +104,7 @@ class ControllerNode(ConfiguredNode):
     def __init__(self, **kwargs):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
         self._realtime = self.get_parameter('mode').value == 'realtime'
+        self._period = self.get_parameter('control_period').value  # read-only
         config = self.configuration
         self._odometry_guard = InputGuard('odom')
         self._reference_guard = InputGuard('reference')
@@ -138,7 +139,7 @@ class ControllerNode(ConfiguredNode):
         self.create_control_subscription(Odometry, 'odom', self._on_odometry)
         self.create_control_subscription(Odometry, 'reference', self._on_reference)
         if self._realtime:
-            self.create_wall_timer(self.get_parameter('control_period').value, self._on_timer)
+            self.create_wall_timer(self._period, self._on_timer)
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
     def _refuse(self, what, reason):
@@ -219,10 +220,9 @@ class ControllerNode(ConfiguredNode):
             self.get_logger().info('fresh input: tracking again')
         odometry_stamp = self._odometry[0]
         reference_stamp, sample = self._latest_reference
-        period = self.get_parameter('control_period').value
         reference = extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)
-        self._send(self._law_torque(reference), period)
-        self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * period)
+        self._send(self._law_torque(reference), self._period)
+        self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * self._period)
 
     def _report_tracking(self, delay):
         """

@@ -232,21 +232,26 @@ class Diagnostics:
     def __init__(self, node):
         self._node = node
         self._publisher = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._status = DiagnosticStatus(
-            name=f'{node.get_fully_qualified_name()}', hardware_id=node.get_name(),
-            level=self.OK, message='starting')
+        self._name, self._hardware_id = node.get_fully_qualified_name(), node.get_name()
+        self._level, self._message, self._values = self.OK, 'starting', {}
         node.create_wall_timer(1.0, self._publish)
 
     def report(self, level, message, **values):
-        """Set the node's state; publishes at once if level or message changed."""
-        changed = (level, message) != (self._status.level, self._status.message)
-        self._status.level, self._status.message = level, message
-        self._status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        """
+        Set the node's state; publishes at once if level or message changed. Cheap enough
+        for every control period: the message is built only when it is published.
+        """
+        changed = (level, message) != (self._level, self._message)
+        self._level, self._message, self._values = level, message, values
         if changed:
             self._publish()
 
     def _publish(self):
-        array = DiagnosticArray(status=[self._status])
+        status = DiagnosticStatus(
+            name=self._name, hardware_id=self._hardware_id, level=self._level,
+            message=self._message,
+            values=[KeyValue(key=key, value=str(value)) for key, value in self._values.items()])
+        array = DiagnosticArray(status=[status])
         array.header.stamp = self._node.get_clock().now().to_msg()
         self._publisher.publish(array)
 

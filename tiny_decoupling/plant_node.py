@@ -142,6 +142,7 @@ class PlantNode(ConfiguredNode):
         self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointStateWriter('', list(get('joints').value))
         self._clock_message = ClockWriter()
+        self._clock_publisher = None  # lockstep, owning time only
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_control_publisher(JointState, 'joint_states')
         torques = self.create_control_subscription(
@@ -294,7 +295,7 @@ class PlantNode(ConfiguredNode):
         cart = self.configuration.cart
         self._odometry_publisher.publish(
             self._odometry.pack(stamp, (x, y, theta), (v, cart.com_offset * w, w)))
-        if self._owns_clock and self.configuration.mode == 'lockstep':
+        if self._clock_publisher is not None:
             self._clock_publisher.publish(self._clock_message.pack(stamp))
         wheel_rates = ((v + cart.half_track * w) / cart.wheel_radius,
                        (v - cart.half_track * w) / cart.wheel_radius)

@@ -1,4 +1,4 @@
-"""`bench` runs end to end: every loop of a small fleet against its floor, and the JSON."""
+"""`bench` runs end to end: every loop of a small fleet against its two floors, and the JSON."""
 
 import json
 import subprocess
@@ -18,13 +18,21 @@ def test_bench_measures_each_loop_against_its_floor(tmp_path):
     assert sorted(rows) == [(1, 'composed'), (1, 'processes'), (2, 'composed'),
                             (2, 'processes')]
     for row in rows.values():
-        assert row['floor_us_per_step'] > 0 and row['us_per_step'] > 0
+        assert row['floor_us_per_step'] > 0 and row['bytes_floor_us_per_step'] > 0
+        assert row['us_per_step'] > 0
         assert row['vs_floor'] == row['us_per_step'] / row['floor_us_per_step']
+        assert row['vs_bytes_floor'] == row['us_per_step'] / row['bytes_floor_us_per_step']
     assert rows[(1, 'processes')]['per_cart_vs_single'] == 1.0
-    # The lean loop (the floor's nodes reading, computing and writing) for the single cart.
+    # Each floor was run for each fleet, each composition, as its own nodes.
+    for carts in (1, 2):
+        for composition in ('processes', 'composed'):
+            for kind in ('floor', 'bytes floor', 'package'):
+                assert len(report['runs']['loops'][f'{carts} {composition} {kind}']) == 1
+    # The lean loop (the bytes floor's nodes reading, computing and writing), one cart only.
     for composition in ('processes', 'composed'):
         lean = rows[(1, composition)]
-        assert lean['lean_vs_floor'] == lean['lean_us_per_step'] / lean['floor_us_per_step']
+        assert lean['lean_vs_bytes_floor'] == (lean['lean_us_per_step']
+                                               / lean['bytes_floor_us_per_step'])
         assert 'lean_us_per_step' not in rows[(2, composition)]
     assert 'lean loop, 1 cart, composed:' in result.stdout
     assert len(report['runs']['math core']) == 1

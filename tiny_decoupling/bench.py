@@ -4,16 +4,18 @@ Measure the lockstep loop against the middleware floor, in the same run on the s
     bench [--steps 5000] [--repeat 3] [--carts 1 2 4 8 16] [--no-paper] [--out bench.json]
 
 For each fleet size (1 is the single cart) the run's nodes, as :mod:`.composition` lays
-them out, are measured four ways: the package's nodes and the floor, each in separate
-processes and composed in one process on one EventsExecutor. The floor is bare rclpy nodes
-of the very same topology: the same node names, topics, subscriptions, start gates and
-message sizes, the reference a step ahead, the same waits (a plant steps on its torque and,
-for the clock owner, on every follower's odometry), but bytes prepared once and nothing
-parsed or computed. For one cart the lean loop sits between them: the floor's nodes doing
-the least any Python nodes must (read every message, compute, pack), so the table tells
-what Python costs the loop from what the package's own checks and features cost. Also
-measured: the math core alone (one control period of plant integration and control law, no
-ROS), and the paper's 20 s run through ``sim``, recorded, in processes and composed.
+them out, are measured in separate processes and composed in one process on one
+EventsExecutor, each time against two floors of the same node names, topics, subscriptions,
+start gates and waits (a plant steps on its torque and, for the clock owner, on every
+follower's odometry), prepared messages and nothing parsed or computed. The floor is bare
+rclpy nodes as they are usually written, message objects in and out, in the three-hop
+shape of a step (plant -> reference -> controller -> plant). The bytes floor is the least
+rclpy and DDS can cost for the package's own design: raw bytes, the reference a step ahead
+(two hops). For one cart the lean loop sits above the bytes floor: its nodes doing the
+least any Python nodes must (read every message, compute, pack), so the table tells what
+Python costs the loop from what the package's own checks and features cost. Also measured:
+the math core alone (one control period of plant integration and control law, no ROS), and
+the paper's 20 s run through ``sim``, recorded, in processes and composed.
 Medians of ``--repeat`` runs, interleaved; on a shared 2-core machine quote the ratios.
 Asserts nothing.
 """
@@ -33,7 +35,7 @@ import time
 from .composition import command, create_node, NodeSpec, run_nodes, stop_processes
 
 PAPER = 'paper.yaml'
-LOOP_KINDS = ('floor', 'lean', 'package')
+LOOP_KINDS = ('floor', 'bytes floor', 'lean', 'package')
 COMPOSITIONS = ('processes', 'composed')
 RAN = re.compile(r'ran (\d+) steps in ([0-9.]+) s wall time')
 
@@ -53,15 +55,22 @@ def config_path(name):
 
 # -- the floor ------------------------------------------------------------------------------
 
-def floor_node(spec, steps, context=None, work=False):
+def floor_node(spec, steps, context=None, kind='bytes floor'):
     """
     A bare rclpy node in the place of ``spec``: same name, namespace, topics, subscriptions
-    and start gate as the package's node, forwarding prepared bytes, counting instead of
+    and start gate as the package's node, forwarding prepared messages, counting instead of
     reading stamps. A clock-owning plant completes ``node.done`` with its seconds a step.
 
-    With ``work`` (the lean loop) it also does the least a Python node must: read each
-    message it gets, compute (the plant's RK4 period, the reference's sample, the law) and
-    pack what it sends; still no checks, stamps or anything else the package's nodes do.
+    ``kind`` is one of:
+
+    - ``'floor'``: bare rclpy nodes as they are usually written, taking and publishing
+      message objects, in the three-hop shape of a step (plant -> /clock -> reference ->
+      controller -> plant: the reference answers each tick for that tick);
+    - ``'bytes floor'``: the least rclpy and DDS cost for the package's own shape: raw
+      subscriptions, bytes, the reference a step ahead (two hops);
+    - ``'lean'``: the bytes floor doing the least a Python node must: read each message it
+      gets, compute (the plant's RK4 period, the reference's sample, the law) and pack what
+      it sends; still no checks, stamps or anything else the package's nodes do.
     """
     import rclpy.node
     from nav_msgs.msg import Odometry
@@ -88,10 +97,12 @@ def floor_node(spec, steps, context=None, work=False):
                      cli_args=spec.node_arguments)
     node.done = Future()
     parameters = spec.parameters
+    typed, work = kind == 'floor', kind == 'lean'
+
     count = {'step': 0, 'torque': 0, 'clock': 0, 'odom': 0, 'reference': 0, 'answered': 0}
 
     def subscribe(msg_type, topic, callback):
-        return node.create_subscription(msg_type, topic, callback, CONTROL_QOS, raw=True)
+        return node.create_subscription(msg_type, topic, callback, CONTROL_QOS, raw=not typed)
 
     cart = CartParameters()
     if spec.kind == 'plant':
@@ -100,6 +111,12 @@ def floor_node(spec, steps, context=None, work=False):
         odometry = odometry_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
         joints = joints_writer.pack(0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
         clock = clock_writer.pack(0)
+        if typed:
+            odometry = Odometry(child_frame_id='base_link')
+            odometry.header.frame_id = 'odom'
+            joints = JointState(name=['right_wheel_joint', 'left_wheel_joint'],
+                                position=[0.0] * 2, velocity=[0.0] * 2, effort=[0.0] * 2)
+            clock = Clock()
         integrator, plant = CartIntegrator(cart), {'state': (0.1, 1.0, 0.0, 0.0, 0.0)}
         read_reference = OdometryReader().read
         odometry_publisher = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
@@ -188,6 +205,9 @@ def floor_node(spec, steps, context=None, work=False):
     elif spec.kind == 'reference':
         reference_writer, circle = OdometryWriter('odom', 'reference'), Circle()
         reference = reference_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+        if typed:
+            reference = Odometry(child_frame_id='reference')
+            reference.header.frame_id = 'odom'
         reference_publisher = node.create_publisher(Odometry, 'reference', CONTROL_QOS)
 
         def publish_reference(tick, ahead):
@@ -203,6 +223,9 @@ def floor_node(spec, steps, context=None, work=False):
             # As the reference node: the first tick answered for itself, the second for
             # itself and a step ahead, every later one a step ahead.
             count['clock'] += 1
+            if typed:  # three hops: each tick answered for itself
+                publish_reference(data, False)
+                return
             publish_reference(data, count['clock'] > 1)
             if count['clock'] == 2:
                 publish_reference(data, False)
@@ -212,7 +235,8 @@ def floor_node(spec, steps, context=None, work=False):
         needs = [(reference_publisher, parameters.get('reference_subscribers', 1))]
     else:
         command_writer, law = Float64PairWriter(), PaperLaw(cart, 1000.0, 100.0)
-        command_bytes = command_writer.pack(0.0, 0.0)
+        command_message = (Float64MultiArray(data=[0.0, 0.0]) if typed
+                         else command_writer.pack(0.0, 0.0))
         torque_publisher = node.create_publisher(Float64MultiArray, 'wheel_torques',
                                                  CONTROL_QOS)
         readers = {'odom': OdometryReader().read, 'reference': OdometryReader().read}
@@ -232,7 +256,7 @@ def floor_node(spec, steps, context=None, work=False):
             if count['answered'] < count['odom'] <= count['reference']:
                 count['answered'] += 1
                 if not work:
-                    torque_publisher.publish(command_bytes)
+                    torque_publisher.publish(command_message)
                     return
                 _, pose, twist = latest['odom']
                 torque = law.torque(pose, world_velocity(pose, twist), latest['sample'])
@@ -246,14 +270,14 @@ def floor_node(spec, steps, context=None, work=False):
     return node
 
 
-def floor_process(spec_json, steps, work=False):
+def floor_process(spec_json, steps, kind):
     """The body of one floor (or lean) process; a clock owner prints its microseconds a step."""
     import rclpy
 
     from .node_runtime import make_executor
     spec = NodeSpec.from_json(spec_json)
     rclpy.init()
-    node = floor_node(spec, steps, work=work)
+    node = floor_node(spec, steps, kind=kind)
     executor = make_executor()
     executor.add_node(node)
     try:
@@ -290,8 +314,8 @@ def in_processes(kind, carts, steps, environment):
             for index, spec in enumerate(specs):
                 if kind != 'package':
                     arguments = [sys.executable, '-m', 'tiny_decoupling.bench', '--floor-node',
-                                 json.dumps(spec.__dict__), '--steps', str(steps)] + [
-                                     '--work'] * (kind == 'lean')
+                                 json.dumps(spec.__dict__), '--steps', str(steps),
+                                 '--floor-kind', kind]
                 else:
                     arguments = command(spec, params) + ['--log-level', 'warn'] * (
                         index < len(specs) - 1)
@@ -328,7 +352,7 @@ def composed(kind, carts, steps):
     try:
         for spec in specs:
             node = (create_node(spec, params, context) if kind == 'package'
-                    else floor_node(spec, steps, context, work=kind == 'lean'))
+                    else floor_node(spec, steps, context, kind))
             nodes.append(node)
             executor.add_node(node)
         owner = nodes[-1]
@@ -425,37 +449,43 @@ def table(runs, carts_list):
     single = {}
     for carts in carts_list:
         for composition in COMPOSITIONS:
-            floor = statistics.median(runs['loops'][f'{carts} {composition} floor'])
-            package = statistics.median(runs['loops'][f'{carts} {composition} package'])
+            floor, bytes_floor, package = (
+                statistics.median(runs['loops'][f'{carts} {composition} {kind}'])
+                for kind in ('floor', 'bytes floor', 'package'))
             per_cart = package / carts
             single.setdefault(composition, per_cart)
             rows.append({
                 'carts': carts, 'composition': composition, 'floor_us_per_step': floor,
-                'us_per_step': package, 'steps_per_s': 1e6 / package,
-                'real_time_factor_1khz': 1e3 / package, 'vs_floor': package / floor,
+                'bytes_floor_us_per_step': bytes_floor, 'us_per_step': package,
+                'steps_per_s': 1e6 / package, 'real_time_factor_1khz': 1e3 / package,
+                'vs_floor': package / floor, 'vs_bytes_floor': package / bytes_floor,
                 'us_per_cart_step': per_cart, 'per_cart_vs_single': per_cart / single[
                     composition]})
             lean = runs['loops'].get(f'{carts} {composition} lean')
             if lean:
                 rows[-1].update(lean_us_per_step=statistics.median(lean),
-                                lean_vs_floor=statistics.median(lean) / floor)
+                                lean_vs_bytes_floor=statistics.median(lean) / bytes_floor)
     return rows
 
 
 def print_report(rows, runs, options):
     """The table as text."""
-    print(f'{"carts":>5} {"nodes in":10} {"floor us":>9} {"us/step":>9} {"steps/s":>8} '
-          f'{"RTF@1kHz":>8} {"vs floor":>8} {"us/cart":>8} {"vs 1 cart":>9}')
+    print(f'{"carts":>5} {"nodes in":10} {"floor us":>9} {"bytes us":>9} {"us/step":>9} '
+          f'{"steps/s":>8} {"RTF@1kHz":>8} {"vs floor":>8} {"vs bytes":>8} {"us/cart":>8} '
+          f'{"vs 1 cart":>9}')
     for row in rows:
         print(f'{row["carts"]:5} {row["composition"]:10} {row["floor_us_per_step"]:9.1f} '
-              f'{row["us_per_step"]:9.1f} {row["steps_per_s"]:8.0f} '
-              f'{row["real_time_factor_1khz"]:8.2f} {row["vs_floor"]:8.2f} '
+              f'{row["bytes_floor_us_per_step"]:9.1f} {row["us_per_step"]:9.1f} '
+              f'{row["steps_per_s"]:8.0f} {row["real_time_factor_1khz"]:8.2f} '
+              f'{row["vs_floor"]:8.2f} {row["vs_bytes_floor"]:8.2f} '
               f'{row["us_per_cart_step"]:8.1f} {row["per_cart_vs_single"]:9.2f}')
+    print('(floor: bare rclpy nodes with message objects, three hops a step; bytes: bare '
+          'nodes with raw bytes in the package\'s two-hop shape)')
     for row in rows:
         if 'lean_us_per_step' in row:
             print(f'lean loop, 1 cart, {row["composition"]}: {row["lean_us_per_step"]:.1f} us a '
-                  f'step, {row["lean_vs_floor"]:.2f}x the floor (the package: '
-                  f'{row["vs_floor"]:.2f}x)')
+                  f'step, {row["lean_vs_bytes_floor"]:.2f}x the bytes floor (the package: '
+                  f'{row["vs_bytes_floor"]:.2f}x)')
     core = statistics.median(runs['math core'])
     print(f'math core: {core:.1f} us a control period (plant integration and control law)')
     for row in rows:
@@ -482,10 +512,11 @@ def main(args=None):
                         help='skip the 20 s paper runs through sim')
     parser.add_argument('--out', help='write the results as JSON here')
     parser.add_argument('--floor-node', help=argparse.SUPPRESS)
-    parser.add_argument('--work', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--floor-kind', default='bytes floor', choices=LOOP_KINDS[:3],
+                        help=argparse.SUPPRESS)
     options = parser.parse_args(args)
     if options.floor_node:
-        floor_process(options.floor_node, options.steps, options.work)
+        floor_process(options.floor_node, options.steps, options.floor_kind)
         return 0
     if 1 not in options.carts:
         options.carts.insert(0, 1)  # the fleet's per-cart cost is against one cart's

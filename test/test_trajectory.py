@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import IoLinearizationLaw, world_velocity, wrap_angle
+from tiny_decoupling.control import (
+    IoLinearizationLaw, reference_acceleration, world_velocity, wrap_angle)
 from tiny_decoupling.model import CartParameters, constraint_matrix
 from tiny_decoupling.trajectory import (
     AxleCurve, Circle, FigureEight, Line, make_reference, ReferenceSample, SHAPES, Sinusoid)
@@ -102,6 +103,36 @@ def test_acceleration_matches_finite_differences_of_the_world_velocity(shape, va
         rate = (velocity(t + H) - velocity(t - H)) / (2 * H)
         np.testing.assert_allclose(reference.sample(t).acceleration, rate, rtol=0,
                                    atol=FD_TOLERANCE)
+
+
+@pytest.mark.parametrize('shape, values, pose, d', CASES)
+def test_the_acceleration_is_recovered_from_two_twists_a_period_apart(shape, values, pose, d):
+    """
+    The controller gets twists only: its q_ddot_r from the twist now and one period earlier
+    is exact where the body twist is constant (circle, line) and first order in the period
+    elsewhere (a tenth of the period, a tenth of the error).
+    """
+    reference = build(shape, values, pose, d)
+
+    def error(t, period):
+        sample = reference.sample(t)
+        recovered = reference_acceleration(sample.pose, sample.twist,
+                                           reference.sample(t - period).twist, period)
+        return np.max(np.abs(np.subtract(recovered, sample.acceleration)))
+
+    for t in TIMES[1:]:
+        coarse, fine = error(t, 1e-3), error(t, 1e-4)
+        if shape in ('circle', 'line'):
+            assert coarse < 1e-9 and fine < 1e-9
+        else:
+            assert coarse < 0.05
+            assert fine == pytest.approx(coarse / 10, rel=0.2, abs=1e-9)
+    # With no earlier twist (the first reference) the rates are taken as zero: still exact
+    # for a constant twist.
+    if shape in ('circle', 'line'):
+        sample = reference.sample(1.9)
+        np.testing.assert_allclose(reference_acceleration(sample.pose, sample.twist, None, 0.0),
+                                   sample.acceleration, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize('shape, values', [(shape, values) for shape in SHAPES

@@ -82,8 +82,7 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
     from .cdr import (
         ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
         read_float64_array, read_stamp)
-    from .control import PaperLaw, world_velocity
-    from .controller_node import reference_acceleration
+    from .control import PaperLaw, reference_acceleration, world_velocity
     from .messages import CONTROL_QOS, planar_state
     from .model import CartIntegrator, CartParameters
     from .node_runtime import StartGate

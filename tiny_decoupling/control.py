@@ -33,6 +33,22 @@ def world_velocity(pose, twist):
     return (twist[0] * c - twist[1] * s, twist[0] * s + twist[1] * c, twist[2])
 
 
+def reference_acceleration(pose, twist, previous, dt):
+    """
+    World-frame q_ddot of a reference from its twist and the twist ``dt`` seconds earlier.
+
+    For a body twist (v_x, v_y, w) with rates (a_x, a_y, alpha):
+    q_ddot = R(theta) (a_x - w v_y, a_y + w v_x), theta_ddot = alpha.
+    """
+    if previous is None or dt <= 0.0:
+        rates = (0.0, 0.0, 0.0)
+    else:
+        rates = tuple((now - before) / dt for now, before in zip(twist, previous))
+    a_x, a_y = rates[0] - twist[2] * twist[1], rates[1] + twist[2] * twist[0]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (a_x * c - a_y * s, a_x * s + a_y * c, rates[2])
+
+
 def delay_margin(k0, k1):
     """
     The loop delay (s) the outer loop's PD tolerates: the error dynamics e_ddot = -k0 e - k1

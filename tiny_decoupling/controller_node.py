@@ -19,7 +19,7 @@ import math
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from .control import delay_margin, LAWS, world_velocity
+from .control import delay_margin, LAWS, reference_acceleration, world_velocity
 from .guards import extrapolate, InputGuard, TorqueShaper
 from .cdr import Float64PairWriter
 from .messages import PlanarReader
@@ -80,22 +80,6 @@ class ControllerConfiguration:
             law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']),
             values['max_torque'], values['max_torque_rate'], values['input_timeout'],
             values['max_reference_jump'], tuple(wheels.index(name) for name in joints))
-
-
-def reference_acceleration(pose, twist, previous, dt):
-    """
-    World-frame q_ddot of a reference from its twist and the twist ``dt`` seconds earlier.
-
-    For a body twist (v_x, v_y, w) with rates (a_x, a_y, alpha):
-    q_ddot = R(theta) (a_x - w v_y, a_y + w v_x), theta_ddot = alpha.
-    """
-    if previous is None or dt <= 0.0:
-        rates = (0.0, 0.0, 0.0)
-    else:
-        rates = tuple((now - before) / dt for now, before in zip(twist, previous))
-    a_x, a_y = rates[0] - twist[2] * twist[1], rates[1] + twist[2] * twist[0]
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return (a_x * c - a_y * s, a_x * s + a_y * c, rates[2])
 
 
 class ControllerNode(ConfiguredNode):

@@ -97,7 +97,6 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
     node.done = Future()
     parameters = spec.parameters
     typed, work = kind == 'floor', kind == 'lean'
-
     count = {'step': 0, 'torque': 0, 'clock': 0, 'odom': 0, 'reference': 0, 'answered': 0}
 
     def subscribe(msg_type, topic, callback):
@@ -235,7 +234,7 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
     else:
         command_writer, law = Float64PairWriter(), PaperLaw(cart, 1000.0, 100.0)
         command_message = (Float64MultiArray(data=[0.0, 0.0]) if typed
-                         else command_writer.pack(0.0, 0.0))
+                           else command_writer.pack(0.0, 0.0))
         torque_publisher = node.create_publisher(Float64MultiArray, 'wheel_torques',
                                                  CONTROL_QOS)
         readers = {'odom': OdometryReader().read, 'reference': OdometryReader().read}

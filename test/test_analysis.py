@@ -374,6 +374,50 @@ def test_load_run_reads_back_a_bag(tmp_path, small_run, namespace):
     assert any('no usable messages on /cart9/odom' in note for note in other.notes)
 
 
+FIELDS = ('odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w', 'reference_time',
+          'reference_x', 'reference_y', 'reference_theta', 'reference_v', 'reference_w',
+          'torque_time', 'tau_right', 'tau_left')
+
+
+def test_load_run_reads_any_frame_ids_and_array_layout(tmp_path, small_run):
+    """The in-place reader follows frame ids that change length and a filled-in layout."""
+    from std_msgs.msg import MultiArrayDimension
+
+    from tiny_decoupling.analysis import load_run
+
+    def varied():
+        for index, (topic, message, log_ns) in enumerate(lockstep_messages(small_run)):
+            if topic in ('/odom', '/reference'):
+                message.header.frame_id = 'map' + 'x' * (index % 7)
+                message.child_frame_id = 'c' * (index % 5)
+            elif topic == '/wheel_torques':
+                message.layout.dim = [MultiArrayDimension(label='wheel', size=2, stride=2)]
+                message.layout.data_offset = index % 3
+            yield topic, message, log_ns
+
+    run = load_run(write_bag(tmp_path / 'varied', varied()))
+    for name in FIELDS:
+        np.testing.assert_allclose(getattr(run, name), getattr(small_run, name), atol=1e-9,
+                                   err_msg=name)
+
+
+def test_load_run_reads_through_rclpy_what_the_cdr_reader_refuses(tmp_path, small_run,
+                                                                  monkeypatch):
+    from tiny_decoupling import analysis
+
+    bag_dir = write_bag(tmp_path / 'run', lockstep_messages(small_run))
+    in_place = analysis.load_run(bag_dir)
+
+    def refuse(*_):
+        raise ValueError('not a plain CDR message')
+    monkeypatch.setattr(analysis.OdometryReader, 'read', refuse)
+    monkeypatch.setattr(analysis, 'read_float64_array', refuse)
+    through_rclpy = analysis.load_run(bag_dir)
+    for name in FIELDS:
+        np.testing.assert_array_equal(getattr(through_rclpy, name), getattr(in_place, name),
+                                      err_msg=name)
+
+
 def test_torques_are_timed_by_log_time_when_counts_differ(tmp_path, small_run):
     from tiny_decoupling.analysis import load_run
 

@@ -9,8 +9,9 @@ A run is a rosbag2 bag with the topics (under an optional namespace such as ``/c
 - ``wheel_torques``: ``std_msgs/msg/Float64MultiArray``, ``data = [tau_right, tau_left]``.
 
 `load_run` turns it into a `RunData` of numpy arrays, `tracking_error` pairs the cart's
-samples with the reference's, and `summarize` reduces a run to a few numbers. Only
-`load_run` needs rclpy (to deserialize CDR), and it imports it when called.
+samples with the reference's, and `summarize` reduces a run to a few numbers. `load_run`
+reads the messages' CDR bytes in place (:mod:`.cdr`); only a message that reader does not
+take sends it to rclpy, which it imports then.
 """
 
 from dataclasses import dataclass, field
@@ -18,6 +19,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from .cdr import OdometryReader, read_float64_array
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 TORQUE_TYPE = 'std_msgs/msg/Float64MultiArray'
@@ -424,14 +427,41 @@ def _stamp_seconds(stamp):
     return stamp.sec + stamp.nanosec * 1e-9
 
 
-def _odometry_row(message):
-    pose = message.pose.pose
-    twist = message.twist.twist
-    q = pose.orientation
+def _odometry_row(stamp_seconds, position, orientation, v_x, w):
+    qx, qy, qz, qw = orientation
     # Yaw of the quaternion; 2 atan2(z, w) for a planar pose, tolerant of a slight tilt.
-    yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-    return (_stamp_seconds(message.header.stamp), pose.position.x, pose.position.y, yaw,
-            twist.linear.x, twist.angular.z)
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return (stamp_seconds, position[0], position[1], yaw, v_x, w)
+
+
+def _read_odometry(reader, data):
+    """
+    The row of a serialized Odometry: read in place (:mod:`.cdr`), or through rclpy for
+    anything the CDR reader does not take (another encapsulation, say).
+    """
+    try:
+        stamp_ns, position, orientation, (v_x, _, w) = reader.read(data)
+    except ValueError:
+        from nav_msgs.msg import Odometry
+        from rclpy.serialization import deserialize_message
+        message = deserialize_message(data, Odometry)
+        pose, twist = message.pose.pose, message.twist.twist
+        q = pose.orientation
+        return _odometry_row(_stamp_seconds(message.header.stamp),
+                             (pose.position.x, pose.position.y), (q.x, q.y, q.z, q.w),
+                             twist.linear.x, twist.angular.z)
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    return _odometry_row(sec + nanosec * 1e-9, position, orientation, v_x, w)
+
+
+def _read_torques(data):
+    """The data of a serialized Float64MultiArray, in place or through rclpy."""
+    try:
+        return read_float64_array(data)
+    except ValueError:
+        from rclpy.serialization import deserialize_message
+        from std_msgs.msg import Float64MultiArray
+        return tuple(deserialize_message(data, Float64MultiArray).data)
 
 
 def _torque_times(odom_log_ns, odom_time, torque_log_ns, notes):
@@ -472,10 +502,6 @@ def load_run(bag_dir, namespace=''):
     RunData
         The run.
     """
-    from nav_msgs.msg import Odometry
-    from rclpy.serialization import deserialize_message
-    from std_msgs.msg import Float64MultiArray
-
     from tiny_decoupling.bag import read_messages
 
     topics = {
@@ -486,6 +512,7 @@ def load_run(bag_dir, namespace=''):
     rows = {'odom': [], 'reference': [], 'torque': []}
     log_ns = {'odom': [], 'torque': []}
     skipped = {}
+    readers = {topic: OdometryReader() for topic in topics}
     for topic, type_name, log_time_ns, data in read_messages(bag_dir, topics=list(topics)):
         if topic not in topics:
             continue
@@ -494,13 +521,13 @@ def load_run(bag_dir, namespace=''):
             skipped[topic] = f'type {type_name}, expected {expected_type}'
             continue
         if group == 'torque':
-            values = deserialize_message(data, Float64MultiArray).data
+            values = _read_torques(data)
             if len(values) != 2:
                 skipped[topic] = f'{len(values)} values, expected [tau_right, tau_left]'
                 continue
             rows[group].append((values[0], values[1]))
         else:
-            rows[group].append(_odometry_row(deserialize_message(data, Odometry)))
+            rows[group].append(_read_odometry(readers[topic], data))
         if group in log_ns:
             log_ns[group].append(log_time_ns)
 

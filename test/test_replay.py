@@ -354,6 +354,8 @@ def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer
     """
     run = session(bag_topics(irregular_bag), bag=irregular_bag, rate=4.0, loop=True,
                   buffer_messages=buffer_messages)
+    # From memory when the bag fits the buffer; else through the reader thread.
+    assert run.replayer._source.streamed == (buffer_messages == 2)
     laps = 3
     spin_until(run.executor,
                lambda: run.recorder.message_counts['/wheel_torques'] >= laps * len(IRREGULAR_MS))

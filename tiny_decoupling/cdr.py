@@ -229,7 +229,6 @@ class JointStateWriter:
         self._struct = struct.Struct('<4siI' + ''.join(
             f'{len(part)}s' + (f'{count}d' if index else '')
             for index, part in enumerate(self._parts)))
-        self._count = count
 
     def pack(self, stamp_ns, position, velocity, effort):
         """The bytes of a joint state at ``stamp_ns``; each array has one entry per name."""

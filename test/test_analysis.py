@@ -348,6 +348,12 @@ def write_plain_mcap(path, messages, chunk_size=4096):
     return path
 
 
+# The arrays of a run a bag holds.
+FIELDS = ('odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w', 'reference_time',
+          'reference_x', 'reference_y', 'reference_theta', 'reference_v', 'reference_w',
+          'torque_time', 'tau_right', 'tau_left')
+
+
 @pytest.fixture(scope='module')
 def small_run():
     return decaying_run(duration=0.2, initial_error=0.5, time_constant=0.05)
@@ -359,9 +365,7 @@ def test_load_run_reads_back_a_bag(tmp_path, small_run, namespace):
 
     bag_dir = write_bag(tmp_path / 'run', lockstep_messages(small_run, namespace))
     run = load_run(bag_dir, namespace=namespace)
-    for name in ('odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w',
-                 'reference_time', 'reference_x', 'reference_y', 'reference_theta',
-                 'reference_v', 'reference_w', 'torque_time', 'tau_right', 'tau_left'):
+    for name in FIELDS:
         np.testing.assert_allclose(getattr(run, name), getattr(small_run, name), atol=1e-9,
                                    err_msg=name)
     expected, loaded = summarize(small_run), summarize(run)
@@ -372,11 +376,6 @@ def test_load_run_reads_back_a_bag(tmp_path, small_run, namespace):
     other = load_run(bag_dir, namespace='/cart9')
     assert not (other.has_odom or other.has_reference or other.has_torque)
     assert any('no usable messages on /cart9/odom' in note for note in other.notes)
-
-
-FIELDS = ('odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w', 'reference_time',
-          'reference_x', 'reference_y', 'reference_theta', 'reference_v', 'reference_w',
-          'torque_time', 'tau_right', 'tau_left')
 
 
 def test_load_run_reads_any_frame_ids_and_array_layout(tmp_path, small_run):

@@ -512,7 +512,8 @@ def load_run(bag_dir, namespace=''):
     rows = {'odom': [], 'reference': [], 'torque': []}
     log_ns = {'odom': [], 'torque': []}
     skipped = {}
-    readers = {topic: OdometryReader() for topic in topics}
+    readers = {topic: OdometryReader() for topic, (group, _) in topics.items()
+               if group != 'torque'}
     for topic, type_name, log_time_ns, data in read_messages(bag_dir, topics=list(topics)):
         if topic not in topics:
             continue

@@ -83,7 +83,7 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
         ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
         read_float64_array, read_stamp)
     from .control import PaperLaw, reference_acceleration, world_velocity
-    from .messages import CONTROL_QOS, planar_state
+    from .messages import CONTROL_QOS, make_odometry, planar_state
     from .model import CartIntegrator, CartParameters
     from .node_runtime import StartGate
     from .trajectory import Circle, ReferenceSample
@@ -106,15 +106,15 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
     if spec.kind == 'plant':
         odometry_writer, clock_writer = OdometryWriter('odom', 'base_link'), ClockWriter()
         joints_writer = JointStateWriter('', ['right_wheel_joint', 'left_wheel_joint'])
-        odometry = odometry_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
-        joints = joints_writer.pack(0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
-        clock = clock_writer.pack(0)
         if typed:
-            odometry = Odometry(child_frame_id='base_link')
-            odometry.header.frame_id = 'odom'
+            odometry = make_odometry('odom', 'base_link')
             joints = JointState(name=['right_wheel_joint', 'left_wheel_joint'],
                                 position=[0.0] * 2, velocity=[0.0] * 2, effort=[0.0] * 2)
             clock = Clock()
+        else:
+            odometry = odometry_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
+            joints = joints_writer.pack(0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+            clock = clock_writer.pack(0)
         integrator, plant = CartIntegrator(cart), {'state': (0.1, 1.0, 0.0, 0.0, 0.0)}
         read_reference = OdometryReader().read
         odometry_publisher = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
@@ -202,10 +202,8 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
             needs = [(odometry_publisher, 2)]
     elif spec.kind == 'reference':
         reference_writer, circle = OdometryWriter('odom', 'reference'), Circle()
-        reference = reference_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
-        if typed:
-            reference = Odometry(child_frame_id='reference')
-            reference.header.frame_id = 'odom'
+        reference = (make_odometry('odom', 'reference') if typed
+                     else reference_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3))
         reference_publisher = node.create_publisher(Odometry, 'reference', CONTROL_QOS)
 
         def publish_reference(tick, ahead):

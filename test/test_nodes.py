@@ -74,16 +74,14 @@ def test_plant_answers_torques_with_odometry(ros_context, second_context):
         assert stamp == 1_000_000
         assert twist[0] == pytest.approx(4e-3) and twist[2] == 0.0
         assert pose[0] == pytest.approx(0.1 + 0.5 * 4.0 * 1e-6)
-        # Malformed commands are dropped and their steps run with zero torque.
-        torques.publish(Float64MultiArray(data=[1.0, math.nan]))
+        # Malformed commands are dropped, counted, and the step waits for a valid torque.
+        for bad in ([1.0, math.nan], [1.0, 1.0, 1.0], [math.inf, 0.0]):
+            torques.publish(Float64MultiArray(data=bad))
+        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
         spin_both(executors, lambda: len(harness.received['odom']) == 3)
-        torques.publish(Float64MultiArray(data=[1.0, 1.0, 1.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 4)
-        torques.publish(Float64MultiArray(data=[math.inf, 0.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 5)
-        for msg in harness.received['odom'][2:]:
-            assert planar_from_odometry(msg)[2][0] == pytest.approx(4e-3)
-        assert plant.step_index == 4
+        assert plant.diagnostics.drops.counts == {'wheel_torques': 3}
+        assert planar_from_odometry(harness.received['odom'][2])[2][0] == pytest.approx(4e-3)
+        assert plant.step_index == 2
     finally:
         plant.destroy_node()
         harness.node.destroy_node()

@@ -92,6 +92,8 @@ class OdometryReader:
                 data, offset)
         except struct.error:
             raise ValueError('odometry is truncated') from None
+        if nanosec >= 1_000_000_000:
+            raise ValueError(f'odometry stamp nanosec {nanosec} is not below 1e9')
         return sec * 1_000_000_000 + nanosec, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
 
     def _layout(self, data):
@@ -115,6 +117,8 @@ def read_stamp(data):
         sec, nanosec = _STAMP[_byte_order(data)].unpack_from(data, _HEADER)
     except struct.error:
         raise ValueError('message is truncated') from None
+    if nanosec >= 1_000_000_000:
+        raise ValueError(f'stamp nanosec {nanosec} is not below 1e9')
     return sec * 1_000_000_000 + nanosec
 
 

@@ -43,6 +43,10 @@ PARAMETERS = [
               'is older than this (s)', 1e-4, 60.0),
     Parameter('max_reference_jump', 1.0, 'Realtime: refuse a reference this far (m) from '
               'where the previous one was heading; 0: no check', 0.0, 1e6),
+    Parameter('max_odometry_jump', 1.0, 'Realtime: refuse odometry this far (m) from where '
+              'the previous one was heading; 0: no check', 0.0, 1e6),
+    Parameter('max_clock_skew', 0.05, 'Realtime: refuse inputs stamped more than this (s) '
+              'ahead of this node\'s clock', 0.0, 10.0),
     Parameter('max_torque', 0.0, 'Saturation of each wheel torque command (N m); 0: none',
               0.0, 1e9),
     Parameter('max_torque_rate', 0.0, 'Rate limit of each wheel torque command (N m/s); '
@@ -65,6 +69,8 @@ class ControllerConfiguration:
     max_torque_rate: float
     input_timeout: float
     max_reference_jump: float
+    max_odometry_jump: float
+    max_clock_skew: float
     order: tuple  # command index -> 0 (right) or 1 (left)
 
     @staticmethod
@@ -79,7 +85,8 @@ class ControllerConfiguration:
         return ControllerConfiguration(
             law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']),
             values['max_torque'], values['max_torque_rate'], values['input_timeout'],
-            values['max_reference_jump'], tuple(wheels.index(name) for name in joints))
+            values['max_reference_jump'], values['max_odometry_jump'], values['max_clock_skew'],
+            tuple(wheels.index(name) for name in joints))
 
 
 class ControllerNode(ConfiguredNode):
@@ -90,8 +97,10 @@ class ControllerNode(ConfiguredNode):
         self._realtime = self.get_parameter('mode').value == 'realtime'
         self._period = self.get_parameter('control_period').value  # read-only
         config = self.configuration
-        self._odometry_guard = InputGuard('odom')
-        self._reference_guard = InputGuard('reference')
+        # Lockstep inputs are judged by what they say only: the loop waits for every answer,
+        # and the stamps are sim time, which no clock of this node reads.
+        self._odometry_guard = InputGuard('odom', ordered=self._realtime)
+        self._reference_guard = InputGuard('reference', ordered=self._realtime)
         self._readers = {'odom': PlanarReader(), 'reference': PlanarReader()}
         self._shaper = TorqueShaper()
         self.on_configuration(config)
@@ -116,8 +125,11 @@ class ControllerNode(ConfiguredNode):
         self._shaper.max_torque_rate = configuration.max_torque_rate
         self._delay_margin = delay_margin(configuration.law.k0, configuration.law.k1)
         if self._realtime:
-            self._reference_guard.max_jump = configuration.max_reference_jump
-            self._reference_guard.horizon = configuration.input_timeout
+            for guard, max_jump in ((self._odometry_guard, configuration.max_odometry_jump),
+                                    (self._reference_guard, configuration.max_reference_jump)):
+                guard.max_jump = max_jump
+                guard.horizon = configuration.input_timeout
+                guard.max_lead = configuration.max_clock_skew
 
     def _subscribe(self):
         self.create_control_subscription(Odometry, 'odom', self._on_odometry)
@@ -126,20 +138,17 @@ class ControllerNode(ConfiguredNode):
             self.create_wall_timer(self._period, self._on_timer)
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
-    def _refuse(self, what, reason):
-        self.get_logger().warning(f'dropped {what}: {reason}', throttle_duration_sec=1.0)
-
     def _parse(self, data, guard):
         try:
             stamp, pose, twist = self._readers[guard.name](data)
         except ValueError as error:
-            self._refuse(guard.name, str(error))
+            self.diagnostics.drop(guard.name, str(error))
             return None
-        if self._realtime:
-            reason = guard.check(stamp, pose, twist, self.get_clock().now().nanoseconds)
-            if reason:
-                self._refuse(guard.name, reason)
-                return None
+        reason = guard.check(stamp, pose, twist,
+                             self.get_clock().now().nanoseconds if self._realtime else None)
+        if reason:
+            self.diagnostics.drop(guard.name, reason)
+            return None
         return stamp, pose, twist
 
     def _on_odometry(self, data):
@@ -155,8 +164,10 @@ class ControllerNode(ConfiguredNode):
             return
         stamp, pose, twist = parsed
         previous_stamp, previous = self._latest_reference or (stamp, None)
-        acceleration = reference_acceleration(
-            pose, twist, previous and previous.twist, (stamp - previous_stamp) * 1e-9)
+        dt = (stamp - previous_stamp) * 1e-9
+        if not 0.0 < dt <= self.configuration.input_timeout:
+            previous = None  # no earlier twist of this motion to differentiate against
+        acceleration = reference_acceleration(pose, twist, previous and previous.twist, dt)
         sample = ReferenceSample(pose, twist, acceleration)
         self._latest_reference = (stamp, sample)
         if self._realtime:
@@ -179,7 +190,10 @@ class ControllerNode(ConfiguredNode):
         # What is older than the answered stamp will not be asked for again.
         for old in [key for key in self._references if key < stamp]:
             del self._references[old]
-        self._send(self._law_torque(reference), dt)
+        torque = self._law_torque(reference)
+        self._send(torque or (0.0, 0.0), dt)
+        if torque is not None:
+            self.diagnostics.report(Diagnostics.OK, 'tracking')
 
     def _on_timer(self):
         """Realtime: one control period with the newest inputs, or hold if they are stale."""
@@ -205,8 +219,10 @@ class ControllerNode(ConfiguredNode):
         odometry_stamp = self._odometry[0]
         reference_stamp, sample = self._latest_reference
         reference = extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)
-        self._send(self._law_torque(reference), self._period)
-        self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * self._period)
+        torque = self._law_torque(reference)
+        self._send(torque or (0.0, 0.0), self._period)
+        if torque is not None:
+            self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * self._period)
 
     def _report_tracking(self, delay):
         """
@@ -230,13 +246,15 @@ class ControllerNode(ConfiguredNode):
                                 **values)
 
     def _law_torque(self, reference):
+        """The law's torque for the newest odometry, or None (said) if it is not finite."""
         _, pose, twist = self._odometry
         torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
         if not all(map(math.isfinite, torque)):
             self.get_logger().error('the law gave a non-finite torque; sending zero',
                                     throttle_duration_sec=1.0)
-            self.diagnostics.report(Diagnostics.ERROR, 'the law gave a non-finite torque')
-            return (0.0, 0.0)
+            self.diagnostics.report(Diagnostics.ERROR, 'the law gave a non-finite torque: '
+                                    'sending zero')
+            return None
         return torque
 
     def _send(self, torque, dt):

@@ -1,55 +1,122 @@
 """
 What stands between the inputs and the wheels of a real cart: input checks and command shaping.
 
-No ROS here: the controller node feeds these with stamps in nanoseconds and plain tuples.
+One place decides what an acceptable input is: :class:`InputGuard` judges every odometry and
+reference any node takes in (the controller's inputs, the plant's reference for its
+divergence check, the chased cart of a reference), and :class:`DropCounter` is how every node
+drops what it refuses: a throttled warning per stream and a count on /diagnostics.
+
+No ROS here: the nodes feed these with stamps in nanoseconds and plain tuples.
 """
 
 import math
+import time
 
 from .control import saturate, world_velocity
 from .trajectory import ReferenceSample
 
+# What no odometry or reference of a cart can say, whatever the cart: beyond these a value is
+# a fault (a unit error, a corrupted message, a state that has blown up), not a motion.
+MAX_PLAUSIBLE_POSITION = 1e6   # m from the frame's origin
+MAX_PLAUSIBLE_SPEED = 1e3      # m/s, each linear component of the twist
+MAX_PLAUSIBLE_TURN_RATE = 1e3  # rad/s
+
+
+def implausible(pose, twist):
+    """Why a planar pose and body twist cannot describe a cart ('' if they can)."""
+    if not (abs(pose[0]) <= MAX_PLAUSIBLE_POSITION and abs(pose[1]) <= MAX_PLAUSIBLE_POSITION):
+        return (f'position ({pose[0]:.3g}, {pose[1]:.3g}) m is beyond '
+                f'{MAX_PLAUSIBLE_POSITION:g} m of the origin')
+    if not (abs(twist[0]) <= MAX_PLAUSIBLE_SPEED and abs(twist[1]) <= MAX_PLAUSIBLE_SPEED):
+        return f'speed ({twist[0]:.3g}, {twist[1]:.3g}) m/s is beyond {MAX_PLAUSIBLE_SPEED:g} m/s'
+    if not abs(twist[2]) <= MAX_PLAUSIBLE_TURN_RATE:
+        return f'turn rate {twist[2]:.3g} rad/s is beyond {MAX_PLAUSIBLE_TURN_RATE:g} rad/s'
+    return ''
+
 
 class InputGuard:
     """
-    Accept or refuse the messages of one input stream (odometry or reference) by stamp.
+    Accept or refuse the messages of one input stream (odometry or reference).
 
-    Refused, with the reason: a stamp not newer than the newest accepted one (late or out of
-    order), a stamp more than ``max_future`` s ahead of now, and, when ``max_jump`` is set,
-    a position more than ``max_jump`` m from where the newest accepted message said the
-    cart would be by then. The jump is judged only against a message at most ``horizon`` s
-    older: after a longer silence the stream starts afresh (the watchdog has held by then),
-    so that one refused message cannot lock the stream out for good.
+    Always refused: a pose or twist no cart can have (:func:`implausible`). With a clock
+    (``now_ns`` given, real time), also a stamp more than ``max_lead`` s ahead of now (more
+    than the clocks of two hosts can disagree) or more than ``horizon`` s behind it (stale),
+    and, when ``ordered``, a stamp not newer than the newest accepted one (late or out of
+    order). When ``max_jump`` is set, a position more than ``max_jump`` m from where the
+    newest accepted message said the cart would be at this stamp is refused too, for as long
+    as that message is recent: at most ``horizon`` s old by the clock (or, without one, by the
+    stamps). A stamp ahead of now therefore buys no extrapolation the jump check would not
+    see, and after a silence longer than the horizon the stream starts afresh (a watchdog has
+    held by then), so that refused messages cannot lock the stream out for good.
     """
 
-    def __init__(self, name, max_future=0.5, max_jump=0.0, horizon=0.1):
+    def __init__(self, name, max_jump=0.0, horizon=0.1, max_lead=0.05, ordered=True):
         self.name = name
-        self.max_future_ns = int(max_future * 1e9)
         self.max_jump = max_jump
         self.horizon = horizon
+        self.max_lead = max_lead
+        self.ordered = ordered
         self.latest = None  # (stamp_ns, pose, twist)
 
-    def check(self, stamp_ns, pose, twist, now_ns):
+    def check(self, stamp_ns, pose, twist, now_ns=None):
         """The reason to refuse this message, or '' to accept it (and remember it)."""
-        if stamp_ns - now_ns > self.max_future_ns:
-            return (f'{self.name} stamp is {(stamp_ns - now_ns) * 1e-9:.3f} s in the future')
+        reason = implausible(pose, twist)
+        if reason:
+            return f'{self.name} {reason}'
+        if now_ns is not None:
+            lead = (stamp_ns - now_ns) * 1e-9
+            if lead > self.max_lead:
+                return f'{self.name} stamp is {lead:.3f} s ahead of this node\'s clock'
+            if -lead > self.horizon:
+                return f'{self.name} stamp is {-lead:.3f} s old'
         if self.latest is not None:
             latest_ns, latest_pose, latest_twist = self.latest
-            if stamp_ns <= latest_ns:
+            if self.ordered and stamp_ns <= latest_ns:
                 return f'{self.name} is older than the newest one (late or out of order)'
-            dt = (stamp_ns - latest_ns) * 1e-9
-            if self.max_jump and dt <= self.horizon:
+            silence = ((stamp_ns if now_ns is None else now_ns) - latest_ns) * 1e-9
+            if self.max_jump and silence <= self.horizon:
+                dt = (stamp_ns - latest_ns) * 1e-9
                 velocity = world_velocity(latest_pose, latest_twist)
                 jump = math.hypot(pose[0] - latest_pose[0] - velocity[0] * dt,
                                   pose[1] - latest_pose[1] - velocity[1] * dt)
                 if jump > self.max_jump:
-                    return f'{self.name} jumped by {jump:.3g} m (max_reference_jump)'
+                    return (f'{self.name} jumped by {jump:.3g} m from where the last one was '
+                            'heading')
         self.latest = (stamp_ns, pose, twist)
         return ''
 
     def age(self, now_ns):
         """Seconds since the newest accepted stamp (infinite if none yet)."""
         return math.inf if self.latest is None else (now_ns - self.latest[0]) * 1e-9
+
+
+class DropCounter:
+    """
+    What a node refused, per input stream: counted, and warned about at most once a period per
+    stream (with how many more were dropped since), so a flood of bad messages on one topic
+    neither floods the log nor hides another topic's first one.
+    """
+
+    def __init__(self, warn, period=1.0):
+        self._warn = warn
+        self._period = period
+        self.counts = {}
+        self._warned = {}  # stream: (monotonic time of its last warning, count then)
+
+    def drop(self, stream, reason):
+        """Count one refused message of ``stream`` and warn if its period has passed."""
+        count = self.counts[stream] = self.counts.get(stream, 0) + 1
+        now = time.monotonic()
+        last, count_then = self._warned.get(stream, (-math.inf, 0))
+        if now - last >= self._period:
+            since = count - count_then - 1
+            more = f' ({since} more dropped since the last warning)' if since else ''
+            self._warn(f'dropped {stream}: {reason}{more}')
+            self._warned[stream] = (now, count)
+
+    def values(self):
+        """The counts as diagnostics key-values: ``dropped_<stream>``."""
+        return {f'dropped_{stream}': count for stream, count in self.counts.items()}
 
 
 def extrapolate(sample, dt):

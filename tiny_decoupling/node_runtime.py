@@ -28,6 +28,7 @@ from rclpy.qos import (
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from .guards import DropCounter
 from .model import CartParameters
 
 
@@ -234,7 +235,13 @@ class Diagnostics:
         self._publisher = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._name, self._hardware_id = node.get_fully_qualified_name(), node.get_name()
         self._level, self._message, self._values = self.OK, 'starting', {}
+        # What the node refused, per input stream; the counts go out with every status.
+        self.drops = DropCounter(node.get_logger().warning)
         node.create_wall_timer(1.0, self._publish)
+
+    def drop(self, stream, reason):
+        """Drop one message of ``stream``: counted here, warned about (throttled) in the log."""
+        self.drops.drop(stream, reason)
 
     def report(self, level, message, **values):
         """
@@ -250,7 +257,8 @@ class Diagnostics:
         status = DiagnosticStatus(
             name=self._name, hardware_id=self._hardware_id, level=self._level,
             message=self._message,
-            values=[KeyValue(key=key, value=str(value)) for key, value in self._values.items()])
+            values=[KeyValue(key=key, value=str(value)) for key, value in
+                    {**self._values, **self.drops.values()}.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self._node.get_clock().now().to_msg()
         self._publisher.publish(array)

@@ -17,11 +17,11 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .cdr import (
-    ClockWriter, JointStateWriter, OdometryReader, OdometryWriter, read_float64_array, read_stamp)
+from .cdr import ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp
 from .closed_loop import divergence
 from .control import saturate
-from .messages import CONTROL_QOS, wheel_torques
+from .guards import implausible, InputGuard
+from .messages import CONTROL_QOS, PlanarReader, wheel_torques
 from .model import CartIntegrator, CartParameters
 from .node_runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
@@ -127,10 +127,15 @@ class PlantNode(ConfiguredNode):
         self._torque = (0.0, 0.0)
         self._awaiting_torque = False
         self._torque_received_at = None  # realtime: monotonic time of the last torque
+        self._torque_refused = ''  # why the newest torque message was refused, if it was
         self._clock_step = -1          # follower: the newest step /clock has reached
         self._reference_position = None
         self._reference_subscription = None
-        self._read_reference = OdometryReader().read
+        self._read_reference = PlanarReader()
+        # A reference that jumps by more than the divergence bound is not the cart diverging.
+        self._reference_guard = InputGuard(
+            'reference', max_jump=config.max_position_error,
+            max_lead=max(0.05, 2.0 * config.control_period))
         self.done = Future()
         self.exit_code = 0
         self.stop_reason = None  # why the plant stopped a run early
@@ -195,14 +200,24 @@ class PlantNode(ConfiguredNode):
 
     def _on_torque(self, data):
         self._watch_reference()
+        realtime = self.configuration.mode == 'realtime'
         try:
             torque = saturate(wheel_torques(read_float64_array(data)),
                               self.configuration.max_torque)
         except ValueError as error:
-            self.get_logger().warning(f'dropped wheel torque: {error}; applying zero',
-                                      throttle_duration_sec=1.0)
-            torque = (0.0, 0.0)
-        if self.configuration.mode == 'realtime':
+            # Real time: the wheels get zero at once, not the last torque. Lockstep: the step
+            # waits for its torque, which a bad message is not.
+            self._torque_refused = str(error)
+            self.diagnostics.drop('wheel_torques', self._torque_refused + (
+                '; applying zero torque' if realtime else '; waiting for a valid one'))
+            if realtime:
+                self._torque = (0.0, 0.0)
+            elif self._awaiting_torque:
+                self.diagnostics.report(Diagnostics.WARN,
+                                        'wheel torques refused: waiting for a valid one')
+            return
+        self._torque_refused = ''
+        if realtime:
             self._torque = torque
             self._torque_received_at = time.monotonic()
             return
@@ -212,6 +227,7 @@ class PlantNode(ConfiguredNode):
             return
         self._awaiting_torque = False
         self._torque = torque
+        self.diagnostics.report(Diagnostics.OK, 'running')
         self._advance()
         if self.done.done():
             return
@@ -222,20 +238,43 @@ class PlantNode(ConfiguredNode):
 
     def _on_reference(self, data):
         try:
-            self._reference_position = self._read_reference(data)[1]
+            stamp, pose, twist = self._read_reference(data)
         except ValueError as error:
-            self.get_logger().warning(f'dropped reference: {error}', throttle_duration_sec=1.0)
+            self.diagnostics.drop('reference', str(error))
+            return
+        now = (self.get_clock().now().nanoseconds if self.configuration.mode == 'realtime'
+               else self.sim_time_ns)
+        reason = self._reference_guard.check(stamp, pose, twist, now)
+        if reason:
+            self.diagnostics.drop('reference', reason)
+            return
+        self._reference_position = pose[:2]
+
+    def _read_stamp(self, stream, data):
+        """The stamp of a /clock or follower odometry message, or None (dropped) if unreadable."""
+        try:
+            return read_stamp(data)
+        except ValueError as error:
+            self.diagnostics.drop(stream, str(error))
+            return None
 
     def _on_follower(self, topic, data):
-        self._followers[topic] = read_stamp(data)
+        stamp = self._read_stamp(topic, data)
+        if stamp is None:
+            return
+        if stamp > self.sim_time_ns:  # a follower steps on this plant's clock, never ahead
+            self.diagnostics.drop(topic, 'stamped ahead of the clock it follows')
+            return
+        self._followers[topic] = stamp
         if not self._awaiting_torque and not self.done.done() and self._gate.is_open:
             self._publish_step_when_followers_ready()
 
     def _on_clock(self, data):
         """Follower: step up to where /clock has got to (ticks may come bunched or skipped)."""
-        if self.done.done():
+        stamp = self._read_stamp('/clock', data)
+        if self.done.done() or stamp is None:
             return
-        self._clock_step = max(self._clock_step, read_stamp(data) // self._period_ns)
+        self._clock_step = max(self._clock_step, stamp // self._period_ns)
         if not self._awaiting_torque and self._clock_step >= self.step_index:
             self._publish_step()
 
@@ -251,11 +290,14 @@ class PlantNode(ConfiguredNode):
         self._wheel_angles[1] += period * (v_mean - half_track * w_mean) / rho
         self.step_index += 1
         steps = self.configuration.steps
-        reason = divergence(self.state, self._reference_position or self.state[:2],
-                            self.configuration.max_position_error)
+        x, y, theta, v, w = self.state
+        reason = (divergence(self.state, self._reference_position or (x, y),
+                             self.configuration.max_position_error)
+                  or implausible((x, y, theta), (v, self.configuration.cart.com_offset * w, w)))
         if reason:
             self.stop_reason = f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped'
             self.get_logger().error(self.stop_reason)
+            self.diagnostics.report(Diagnostics.ERROR, self.stop_reason)
             self.exit_code = 3
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:
@@ -265,14 +307,17 @@ class PlantNode(ConfiguredNode):
                 f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
                 f'real time, {wall / steps * 1e6:.0f} us a step); final state x={x:.4f} '
                 f'y={y:.4f} theta={theta:.4f} v={v:.4f} w={w:.4f}')
+            self.diagnostics.report(Diagnostics.OK, f'finished: ran {steps} steps')
             self.done.set_result('finished')
 
     def _start_lockstep(self):
         self._started_at = time.monotonic()
+        self.diagnostics.report(Diagnostics.OK, 'running')
         self._publish_step()
 
     def _follow_clock(self):
         self._started_at = time.monotonic()
+        self.diagnostics.report(Diagnostics.OK, 'running, following /clock')
         self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
 
     def _publish_step_when_followers_ready(self):
@@ -327,10 +372,16 @@ class PlantNode(ConfiguredNode):
                     'applying zero torque')
             self._timed_out = True
             self.diagnostics.report(Diagnostics.WARN, 'no wheel torques: zero torque applied')
-        elif self._timed_out:
-            self._timed_out = False
-            self.get_logger().info('wheel torques again')
-            self.diagnostics.report(Diagnostics.OK, 'running')
+        else:
+            if self._timed_out:
+                self._timed_out = False
+                self.get_logger().info('wheel torques again')
+            if self._torque_refused:
+                self.diagnostics.report(Diagnostics.WARN,
+                                        'wheel torques refused: zero torque applied',
+                                        reason=self._torque_refused)
+            else:
+                self.diagnostics.report(Diagnostics.OK, 'running')
         # Integrate the wall time that has passed, in control periods: a late tick catches up.
         now = time.monotonic()
         periods = min(self.MAX_CATCH_UP, max(1, round((now - self._last_tick)

@@ -19,9 +19,10 @@ from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
 from .cdr import OdometryWriter, read_stamp
+from .guards import InputGuard
 from .messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
 from .node_runtime import (
-    ConfiguredNode, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
+    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
 from .trajectory import make_reference, SHAPES
 
 PARAMETERS = [
@@ -89,10 +90,13 @@ class ReferenceNode(ConfiguredNode):
         self._frames = (get('frame_id').value, get('child_frame_id').value)
         self._message = OdometryWriter(*self._frames)
         self._read_target = PlanarReader()
+        # The chased cart's stamps are passed on as they are: judged by what they say only.
+        self._target_guard = InputGuard('target odometry', ordered=False)
         self._last_tick = None       # ns of the previous /clock tick
         self._published_ahead = None  # ns of the reference published a step ahead
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
+        self.diagnostics = Diagnostics(self)
         self._publish_path()
         recorder = 1 if get('wait_for_recorder').value else 0
         subscribers = get('reference_subscribers').value
@@ -103,6 +107,7 @@ class ReferenceNode(ConfiguredNode):
         self._publish_path()
 
     def _subscribe(self):
+        self.diagnostics.report(Diagnostics.OK, 'publishing')
         if self.configuration.trajectory is None:
             self.create_control_subscription(
                 Odometry, self.get_parameter('target_topic').value, self._on_target)
@@ -116,8 +121,11 @@ class ReferenceNode(ConfiguredNode):
         try:
             stamp, pose, twist = self._read_target(data)
         except ValueError as error:
-            self.get_logger().warning(f'dropped target odometry: {error}',
-                                      throttle_duration_sec=1.0)
+            self.diagnostics.drop('target odometry', str(error))
+            return
+        reason = self._target_guard.check(stamp, pose, twist)
+        if reason:
+            self.diagnostics.drop('target odometry', reason)
             return
         self._publisher.publish(self._message.pack(stamp, pose, twist))
 
@@ -127,7 +135,11 @@ class ReferenceNode(ConfiguredNode):
         self._publish_at(now, (now - self._started_ns) * 1e-9)
 
     def _on_clock(self, data):
-        tick = read_stamp(data)
+        try:
+            tick = read_stamp(data)
+        except ValueError as error:
+            self.diagnostics.drop('/clock', str(error))
+            return
         if tick != self._published_ahead:
             self._publish_at(tick, tick * 1e-9)
         if self._last_tick is not None and tick > self._last_tick:

@@ -2,6 +2,7 @@
 Tests of the rosbag2-compatible MCAP bag writer and reader (no ROS nodes).
 """
 
+import re
 import shutil
 
 from builtin_interfaces.msg import Time
@@ -573,3 +574,153 @@ def test_reindex_leaves_a_closed_bag_as_it_was(written):
     assert bag.read_metadata(directory) == expected
     with pytest.raises(FileNotFoundError):
         bag.reindex(directory / 'missing')
+
+
+# ----------------------------------------------------------------------------------------------
+# The files, not metadata.yaml, say what a bag holds
+
+def rewrite_metadata(directory, change):
+    """
+    Let ``change`` edit a bag's metadata.yaml (its rosbag2_bagfile_information) in place.
+    """
+    path = directory / 'metadata.yaml'
+    document = yaml.safe_load(path.read_text())
+    change(document['rosbag2_bagfile_information'])
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+
+
+def last_file_only(info):
+    """Give the span and counts of the last file as the bag's, as a rosbag2 bag was seen to."""
+    last = info['files'][-1]
+    info['starting_time'] = dict(last['starting_time'])
+    info['duration'] = dict(last['duration'])
+    info['message_count'] = last['message_count']
+    for entry in info['topics_with_message_count']:
+        entry['message_count'] = last['message_count'] // len(TOPICS)
+
+
+def over_stated(info):
+    """An hour earlier, twice as long, ten times the messages."""
+    info['starting_time']['nanoseconds_since_epoch'] -= 3600 * 10**9
+    info['duration']['nanoseconds'] *= 2
+    info['message_count'] *= 10
+    for entry in info['topics_with_message_count']:
+        entry['message_count'] *= 10
+
+
+def files_reversed(info):
+    info['relative_file_paths'].reverse()
+    info['files'].reverse()
+
+
+def first_file_unlisted(info):
+    del info['relative_file_paths'][0]
+    del info['files'][0]
+
+
+def gone_file_listed(info):
+    info['relative_file_paths'].append('split_9.mcap')
+
+
+def topic_unlisted(info):
+    del info['topics_with_message_count'][0]
+
+
+@pytest.mark.parametrize('change, said', [
+    (last_file_only, [
+        r'metadata.yaml says 40 messages from 1700000000\.040000000 s to 1700000000\.049000003 s;'
+        r' the files hold 200 messages from 1700000000\.000000000 s to 1700000000\.049000003 s',
+        'metadata.yaml counts /odom 10, /wheel_torques 10, /clock 10, /joint_states 10; '
+        'the files hold /odom 50, /wheel_torques 50, /clock 50, /joint_states 50']),
+    (over_stated, [
+        r'metadata.yaml says 2,000 messages from 1699996400\.000000000 s to '
+        r'1699996400\.098000006 s; the files hold 200 messages from 1700000000\.000000000 s',
+        'metadata.yaml counts /odom 500, ']),
+    (files_reversed, []),
+    (first_file_unlisted, ['holds split_0.mcap, which metadata.yaml does not list']),
+    (gone_file_listed, ['metadata.yaml lists split_9.mcap, not in ']),
+    (topic_unlisted, [
+        r'metadata.yaml does not list /odom \(nav_msgs/msg/Odometry, 50 messages\), which the '
+        'files hold']),
+])
+def test_every_message_of_the_files_is_read_whatever_metadata_yaml_says(tmp_path, change, said):
+    """
+    A five-file split bag read whole, in log-time order, its metadata.yaml rewritten to lie.
+    """
+    directory = tmp_path / 'split'
+    # Ten steps (40 messages) in each file: the 11th step is more than 9.5 ms after a file's
+    # first message.
+    messages = write_bag(directory, count=50, max_bagfile_duration=0.0095)
+    assert len(bag.read_metadata(directory)['files']) == 5
+    assert bag.checked_metadata(directory)[1] == []
+    rewrite_metadata(directory, change)
+    assert list(bag.read_messages(directory)) == messages
+    metadata, disagreements = bag.checked_metadata(directory)
+    assert len(disagreements) == len(said)
+    for sentence, pattern in zip(disagreements, said):
+        assert re.search(pattern, sentence), sentence
+    # What the files hold, whatever metadata.yaml said.
+    assert metadata['message_count'] == len(messages)
+    assert metadata['starting_time'] == {'nanoseconds_since_epoch': messages[0][2]}
+    assert metadata['duration'] == {'nanoseconds': messages[-1][2] - messages[0][2]}
+    assert metadata['relative_file_paths'] == [f'split_{index}.mcap' for index in range(5)]
+    assert {entry['topic_metadata']['name']: entry['message_count']
+            for entry in metadata['topics_with_message_count']} == {topic: 50 for topic in TOPICS}
+    # The rest stays metadata.yaml's.
+    assert metadata['ros_distro'] == bag.read_metadata(directory)['ros_distro']
+
+
+def test_an_unreadable_metadata_yaml_leaves_the_files_readable(written):
+    directory, messages = written
+    (directory / 'metadata.yaml').write_text('rosbag2_bagfile_information: [unclosed\n')
+    assert list(bag.read_messages(directory)) == messages
+    metadata, [disagreement] = bag.checked_metadata(directory)
+    assert 'metadata.yaml is not valid YAML' in disagreement
+    assert metadata['message_count'] == len(messages)
+    with pytest.raises(ValueError, match='not valid YAML'):
+        bag.read_metadata(directory)
+
+
+def write_legacy_bag(directory, count=5):
+    """
+    Write std_msgs/String messages with the rosbags library, the type named 'std_msgs/String'.
+
+    Returns the payloads written.
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    definition, _ = typestore.generate_msgdef('std_msgs/msg/String', ros_version=2)
+    payloads = []
+    with Writer(directory, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection(
+            '/chatter', 'std_msgs/String', msgdef=definition,
+            rihs01=typestore.hash_rihs01('std_msgs/msg/String'))
+        for index in range(count):
+            message = typestore.types['std_msgs/msg/String'](data=f'message {index}')
+            payloads.append(bytes(typestore.serialize_cdr(message, 'std_msgs/msg/String')))
+            writer.write(connection, START_NS + index * STEP_NS, payloads[-1])
+    return payloads
+
+
+def test_legacy_type_names_are_read_as_rosbag2_reads_them(tmp_path):
+    """
+    'pkg/Type' in metadata.yaml and in the MCAP schema is 'pkg/msg/Type'.
+    """
+    directory = tmp_path / 'legacy'
+    payloads = write_legacy_bag(directory)
+    assert 'type: std_msgs/String\n' in (directory / 'metadata.yaml').read_text()
+    read = list(bag.read_messages(directory))
+    assert [(m[0], m[1], m[3]) for m in read] == [
+        ('/chatter', 'std_msgs/msg/String', data) for data in payloads]
+    [entry] = bag.read_metadata(directory)['topics_with_message_count']
+    assert entry['topic_metadata']['type'] == 'std_msgs/msg/String'
+    metadata, disagreements = bag.checked_metadata(directory)
+    assert disagreements == []
+    assert metadata['topics_with_message_count'][0]['topic_metadata']['type'] == (
+        'std_msgs/msg/String')
+    # Without metadata.yaml, from the schema alone; the new names are left as they are.
+    (directory / 'metadata.yaml').unlink()
+    [entry] = bag.read_metadata(directory)['topics_with_message_count']
+    assert entry['topic_metadata']['type'] == 'std_msgs/msg/String'
+    assert bag._canonical_type_name('std_msgs/msg/String') == 'std_msgs/msg/String'
+    assert bag._canonical_type_name('example_interfaces/srv/AddTwoInts_Request') == (
+        'example_interfaces/srv/AddTwoInts_Request')

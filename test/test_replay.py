@@ -23,7 +23,8 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
+import yaml
 
 from tiny_decoupling import replay
 from tiny_decoupling.bag import BagWriter, read_messages, read_metadata
@@ -423,8 +424,12 @@ def test_transient_local_topic_is_replayed_transient_local(ros_context, paper_ba
             node.destroy_node()
 
 
-@pytest.mark.parametrize('version', [8, 9])
-def test_bag_written_by_rosbags_is_replayed_with_its_qos(session, tmp_path, version):
+@pytest.mark.parametrize('version, type_name', [
+    (8, 'std_msgs/msg/String'), (9, 'std_msgs/msg/String'),
+    # The old way of naming a type, in metadata.yaml and the MCAP schema: rosbag2 reads it.
+    (9, 'std_msgs/String')])
+def test_bag_written_by_rosbags_is_replayed_with_its_qos(session, tmp_path, version,
+                                                          type_name):
     """
     The rosbags library's writer (metadata version 8 keeps QoS as rmw integers): best effort.
     """
@@ -432,19 +437,95 @@ def test_bag_written_by_rosbags_is_replayed_with_its_qos(session, tmp_path, vers
     best_effort = Qos(QosHistory.KEEP_LAST, 1, QosReliability.BEST_EFFORT,
                       QosDurability.VOLATILE, QosTime(0, 0), QosTime(0, 0),
                       QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
+    definition, _ = typestore.generate_msgdef('std_msgs/msg/String', ros_version=2)
     directory = tmp_path / f'rosbags_v{version}'
     with Writer(directory, version=version, storage_plugin=StoragePlugin.MCAP) as writer:
-        connection = writer.add_connection('/chatter', 'std_msgs/msg/String', typestore=typestore,
-                                           offered_qos_profiles=[best_effort])
+        connection = writer.add_connection(
+            '/chatter', type_name, msgdef=definition,
+            rihs01=typestore.hash_rihs01('std_msgs/msg/String'),
+            offered_qos_profiles=[best_effort])
         for index, milliseconds in enumerate(IRREGULAR_MS):
             message = typestore.types['std_msgs/msg/String'](data=f'message {index}')
             writer.write(connection, START_NS + milliseconds * MS,
                          bytes(typestore.serialize_cdr(message, 'std_msgs/msg/String')))
+    assert f'type: {type_name}\n' in (directory / 'metadata.yaml').read_text()
     run = session({'/chatter': None}, bag=directory)
     assert run.replayer.qos_profiles['/chatter'].reliability == ReliabilityPolicy.BEST_EFFORT
+    assert run.replayer.publishers['/chatter'].msg_type is String
     recorded = run.run_to_end(len(IRREGULAR_MS))
     assert [m[3] for m in recorded] == [m[3] for m in read_messages(directory)]
+    assert [deserialize_message(m[3], String).data for m in recorded] == [
+        f'message {index}' for index in range(len(IRREGULAR_MS))]
+    assert bag_topics(run.recorder.bag_directory) == {'/chatter': 'std_msgs/msg/String'}
     assert_spacing([m[2] for m in recorded], [t * MS for t in IRREGULAR_MS],
+                   run.replayer.timing())
+
+
+def split_bag(directory, change):
+    """
+    Write a five-file split bag of torques 2 ms apart, then let ``change`` edit metadata.yaml.
+
+    Returns the payloads written, in log-time order.
+    """
+    payloads = []
+    # 20 messages (38 ms) in each file: the 21st is more than 39 ms after a file's first.
+    with BagWriter(directory, max_bagfile_duration=0.039) as bag:
+        bag.add_topic('/wheel_torques', TORQUES, [CONTROL_QOS])
+        for index in range(100):
+            payloads.append(serialize_message(Float64MultiArray(data=[float(index), 0.5])))
+            bag.write('/wheel_torques', payloads[-1], START_NS + 2 * index * MS)
+    path = directory / 'metadata.yaml'
+    document = yaml.safe_load(path.read_text())
+    info = document['rosbag2_bagfile_information']
+    assert len(info['files']) == 5
+    change(info)
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    return payloads
+
+
+def last_file_only(info):
+    """
+    Give the span and counts of the last file as the bag's, the files listed last first.
+
+    A split bag rosbag2 wrote was seen with the span of its last file in metadata.yaml.
+    """
+    last = info['files'][-1]
+    info['starting_time'], info['duration'] = last['starting_time'], last['duration']
+    info['message_count'] = last['message_count']
+    info['topics_with_message_count'][0]['message_count'] = last['message_count']
+    info['relative_file_paths'].reverse()
+    info['files'].reverse()
+
+
+def an_hour_earlier(info):
+    """A start an hour before the first message: the replay would wait an hour for it."""
+    info['starting_time']['nanoseconds_since_epoch'] -= 3600 * 10**9
+    info['duration']['nanoseconds'] += 3600 * 10**9
+
+
+@pytest.mark.parametrize('change, said', [
+    (last_file_only,
+     'metadata.yaml says 20 messages from 1700000000.160000000 s to 1700000000.198000000 s; '
+     'the files hold 100 messages from 1700000000.000000000 s to 1700000000.198000000 s'),
+    (an_hour_earlier,
+     'metadata.yaml says 100 messages from 1699996400.000000000 s to 1700000000.198000000 s; '
+     'the files hold 100 messages from 1700000000.000000000 s to 1700000000.198000000 s'),
+])
+def test_every_message_of_a_split_bag_is_replayed_whatever_metadata_yaml_says(
+        session, tmp_path, capfd, change, said):
+    """
+    The replay's window and start come from the files; what metadata.yaml says otherwise is
+    a warning naming both.
+    """
+    directory = tmp_path / 'split'
+    payloads = split_bag(directory, change)
+    run = session({'/wheel_torques': None}, bag=directory)
+    recorded = run.run_to_end(len(payloads))
+    assert run.replayer.message_counts == {'/wheel_torques': len(payloads)}
+    assert [m[3] for m in recorded] == payloads
+    assert f'{said}: replaying what the files hold' in capfd.readouterr().err
+    # At the recorded pace from the first message on: 198 ms of bag time.
+    assert_spacing([m[2] for m in recorded], [2 * index * MS for index in range(100)],
                    run.replayer.timing())
 
 

@@ -50,6 +50,7 @@ import yaml
 
 __all__ = [
     'BagWriter',
+    'checked_metadata',
     'message_definition',
     'read_messages',
     'read_metadata',
@@ -756,34 +757,55 @@ class BagWriter:
 # ----------------------------------------------------------------------------------------------
 # Reading
 
+def _split_order(path: Path) -> Tuple[int, str]:
+    """
+    Sort key of a bag's files in split order (``_0``, ``_1``, ... ``_10``), then by name.
+    """
+    match = re.search(r'_(\d+)$', path.stem)
+    return (int(match.group(1)) if match else -1, path.name)
+
+
+def _listed_files(directory: Path) -> List[Path]:
+    """
+    List the files ``metadata.yaml`` names (none without a readable one), in its order.
+    """
+    try:
+        info = _load_metadata_yaml(directory / METADATA_FILE)
+    except (OSError, ValueError):
+        return []
+    names = info.get('relative_file_paths')
+    if not isinstance(names, list):
+        return []
+    return [directory / name for name in names if isinstance(name, str) and name]
+
+
 def _mcap_files(bag) -> List[Path]:
     """
-    List the ``.mcap`` files of a bag directory (or a bare ``.mcap`` path) in order.
+    List the ``.mcap`` files of a bag directory (or a bare ``.mcap`` path) in split order.
+
+    The files are those ``metadata.yaml`` lists that are there and every ``*.mcap`` file of
+    the directory: a metadata.yaml that leaves a file out, names it in another order or names
+    one that is gone does not decide what is read.
     """
     path = Path(bag)
     if path.is_file():
         return [path]
     if not path.is_dir():
         raise FileNotFoundError(f'no bag at {path}')
-    metadata_path = path / METADATA_FILE
-    if metadata_path.is_file():
-        info = _load_metadata_yaml(metadata_path)
-        files = [path / name for name in info.get('relative_file_paths') or []]
-        present = [f for f in files if f.is_file()]
-        if present:
-            return present
-    return _found_mcap_files(path)
+    files = {}
+    for candidate in _listed_files(path) + list(path.glob('*.mcap')):
+        if candidate.is_file():
+            files.setdefault(candidate.resolve(), candidate)
+    if not files:
+        raise FileNotFoundError(f'no .mcap file in {path}')
+    return sorted(files.values(), key=_split_order)
 
 
 def _found_mcap_files(directory: Path) -> List[Path]:
     """
     List the ``*.mcap`` files in a directory in split order (``_0``, ``_1``, ... ``_10``).
     """
-    def split_index(candidate: Path) -> Tuple[int, str]:
-        match = re.search(r'_(\d+)$', candidate.stem)
-        return (int(match.group(1)) if match else -1, candidate.name)
-
-    found = sorted((f for f in directory.glob('*.mcap') if f.is_file()), key=split_index)
+    found = sorted((f for f in directory.glob('*.mcap') if f.is_file()), key=_split_order)
     if not found:
         raise FileNotFoundError(f'no .mcap file in {directory}')
     return found
@@ -791,10 +813,29 @@ def _found_mcap_files(directory: Path) -> List[Path]:
 
 def _load_metadata_yaml(path: Path) -> Dict[str, Any]:
     with open(path, encoding='utf-8') as stream:
-        document = yaml.safe_load(stream) or {}
-    if 'rosbag2_bagfile_information' not in document:
+        try:
+            document = yaml.safe_load(stream)
+        except yaml.YAMLError as error:
+            raise ValueError(f'{path} is not valid YAML: {error}'.splitlines()[0]) from None
+    information = (document.get('rosbag2_bagfile_information')
+                   if isinstance(document, Mapping) else None)
+    if not isinstance(information, Mapping):
         raise ValueError(f'{path} is not a rosbag2 metadata file')
-    return document['rosbag2_bagfile_information']
+    return information
+
+
+@functools.lru_cache(maxsize=None)
+def _canonical_type_name(type_name: str) -> str:
+    """
+    Name a message type as rosbag2 reads it: ``pkg/Type`` (the old way) is ``pkg/msg/Type``.
+
+    rosbag2_cpp's ``extract_type_identifier`` takes an empty middle module for ``msg``; every
+    other name is returned as it is.
+    """
+    parts = type_name.split('/')
+    if len(parts) == 2 and all(parts):
+        return f'{parts[0]}/msg/{parts[1]}'
+    return type_name
 
 
 def _summary(stream) -> Tuple[Optional[SeekingReader], Optional[Any]]:
@@ -814,7 +855,7 @@ def _summary(stream) -> Tuple[Optional[SeekingReader], Optional[Any]]:
 
 def _iter_indexed(reader, summary, topics) -> Iterator[Tuple[str, str, int, bytes]]:
     for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-        type_name = schema.name if schema is not None else ''
+        type_name = _canonical_type_name(schema.name) if schema is not None else ''
         yield channel.topic, type_name, message.log_time, bytes(message.data)
 
 
@@ -865,7 +906,8 @@ def _iter_stream(stream, topics) -> Iterator[Tuple[str, str, int, bytes]]:
                 schema = schemas.get(channel.schema_id)
                 heapq.heappush(pending, (
                     record.log_time, next(order), channel.topic,
-                    schema.name if schema is not None else '', bytes(record.data)))
+                    _canonical_type_name(schema.name) if schema is not None else '',
+                    bytes(record.data)))
 
     for record in _records(stream):
         if isinstance(record, (Chunk, Message)):
@@ -1009,7 +1051,7 @@ def _reconstruct_metadata(bag, files: List[Path]) -> Dict[str, Any]:
                 entry = {
                     'topic_metadata': {
                         'name': channel.topic,
-                        'type': schema.name if schema is not None else '',
+                        'type': _canonical_type_name(schema.name) if schema is not None else '',
                         'serialization_format': channel.message_encoding,
                         'offered_qos_profiles': profiles if isinstance(profiles, list) else [],
                         'type_description_hash': channel.metadata.get('topic_type_hash', ''),
@@ -1051,11 +1093,186 @@ def read_metadata(bag_dir) -> Dict[str, Any]:
 
     Without ``metadata.yaml`` (a recorder killed before closing), or for a bare ``.mcap``
     file, the same mapping is rebuilt from the MCAP files, as ``ros2 bag reindex`` would.
+    Type names are read as rosbag2 reads them (``pkg/Type`` is ``pkg/msg/Type``). What
+    metadata.yaml says is returned as it says it; :func:`checked_metadata` tells it from
+    what the files hold.
     """
     path = Path(bag_dir)
-    if path.is_dir() and (path / METADATA_FILE).is_file():
-        return _load_metadata_yaml(path / METADATA_FILE)
-    return _reconstruct_metadata(path, _mcap_files(path))
+    if not (path.is_dir() and (path / METADATA_FILE).is_file()):
+        return _reconstruct_metadata(path, _mcap_files(path))
+    information = dict(_load_metadata_yaml(path / METADATA_FILE))
+    topics = information.get('topics_with_message_count')
+    if isinstance(topics, list):
+        information['topics_with_message_count'] = [_canonical_topic(t) for t in topics]
+    return information
+
+
+def _canonical_topic(entry: Any) -> Any:
+    """
+    Return a ``topics_with_message_count`` entry with its type named as rosbag2 reads it.
+    """
+    if not isinstance(entry, Mapping) or not isinstance(entry.get('topic_metadata'), Mapping):
+        return entry
+    info = dict(entry['topic_metadata'])
+    if isinstance(info.get('type'), str):
+        info['type'] = _canonical_type_name(info['type'])
+    return dict(entry, topic_metadata=info)
+
+
+def _nanoseconds(metadata: Mapping[str, Any], key: str, field: str) -> Optional[int]:
+    """
+    Read ``metadata[key][field]`` as an integer, None if it is missing or not one.
+    """
+    value = metadata.get(key)
+    value = value.get(field) if isinstance(value, Mapping) else None
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _bag_time(nanoseconds: Optional[int]) -> str:
+    """
+    Write a bag time (ns since the epoch) as seconds, to the nanosecond.
+    """
+    if nanoseconds is None:
+        return '?'
+    seconds, rest = divmod(nanoseconds, _NANOSECONDS_PER_SECOND)
+    return f'{seconds}.{rest:09d} s'
+
+
+def _span(metadata: Mapping[str, Any]) -> Tuple[Any, Optional[int], Optional[int]]:
+    """
+    Return (message count, start, end) that a bag metadata mapping gives.
+    """
+    count = metadata.get('message_count')
+    start = _nanoseconds(metadata, 'starting_time', 'nanoseconds_since_epoch')
+    duration = _nanoseconds(metadata, 'duration', 'nanoseconds')
+    end = None if start is None or duration is None else start + duration
+    return count, start, end
+
+
+def _count(value: Any) -> str:
+    """
+    Write a message count with thousands separators (anything else as it was given).
+    """
+    if isinstance(value, int) and not isinstance(value, bool):
+        return f'{value:,}'
+    return repr(value)
+
+
+def _describe_span(count: Any, start: Optional[int], end: Optional[int]) -> str:
+    if count == 0:
+        return 'no message'
+    return f'{_count(count)} messages from {_bag_time(start)} to {_bag_time(end)}'
+
+
+def _topic_name(entry: Any) -> Optional[str]:
+    """
+    Return the topic name of a ``topics_with_message_count`` entry, None if it has none.
+    """
+    if isinstance(entry, Mapping) and isinstance(entry.get('topic_metadata'), Mapping):
+        name = entry['topic_metadata'].get('name')
+        if isinstance(name, str) and name:
+            return name
+    return None
+
+
+def _topic_entries(metadata: Mapping[str, Any]) -> Dict[str, Dict[str, Any]]:
+    """
+    Map each named topic of a metadata mapping to its first ``topics_with_message_count`` entry.
+    """
+    entries = {}
+    for entry in metadata.get('topics_with_message_count') or []:
+        name = _topic_name(entry)
+        if name is not None:
+            entries.setdefault(name, entry)
+    return entries
+
+
+def checked_metadata(bag_dir) -> Tuple[Dict[str, Any], List[str]]:
+    """
+    Return a bag's metadata as its files hold it, and where ``metadata.yaml`` says otherwise.
+
+    The starting time, duration, message counts (in all and per topic) and files are those
+    of the ``.mcap`` files that :func:`read_messages` reads; a topic's type is its schema's.
+    The rest (offered QoS, type hashes, custom data, ...) is metadata.yaml's, and topics only
+    the files hold are added as the files describe them. Without metadata.yaml, or for a bare
+    ``.mcap`` file, this is :func:`read_metadata`.
+
+    Returns
+    -------
+    metadata : dict
+        As :func:`read_metadata` returns it.
+    disagreements : list of str
+        One sentence for each thing metadata.yaml says otherwise than the files, naming both
+        (an unreadable metadata.yaml is one); empty when they agree.
+
+    """
+    path = Path(bag_dir)
+    files = _mcap_files(path)
+    found = _reconstruct_metadata(path, files)
+    if not (path.is_dir() and (path / METADATA_FILE).is_file()):
+        return found, []
+    try:
+        recorded = read_metadata(path)
+    except (OSError, ValueError) as error:
+        return found, [f'{error}; reading the files without it']
+    disagreements = []
+    listed = {f.resolve(): f for f in _listed_files(path)}
+    absent = [f for f in listed.values() if not f.is_file()]
+    if absent:
+        disagreements.append(
+            f'{METADATA_FILE} lists {", ".join(f.name for f in absent)}, not in {path}')
+    unlisted = [f for f in files if f.resolve() not in listed]
+    if unlisted:
+        disagreements.append(
+            f'{path} holds {", ".join(f.name for f in unlisted)}, which {METADATA_FILE} does '
+            'not list')
+    said, held = _span(recorded), _span(found)
+    # An empty bag has no span: rosbag2 writes what its clock gave for one.
+    if said != held and not said[0] == held[0] == 0:
+        disagreements.append(
+            f'{METADATA_FILE} says {_describe_span(*said)}; the files hold '
+            f'{_describe_span(*held)}')
+    said_topics, held_topics = _topic_entries(recorded), _topic_entries(found)
+    topics = []
+    miscounted = []
+    for entry in recorded.get('topics_with_message_count') or []:
+        name = _topic_name(entry)
+        if name is None:
+            topics.append(entry)  # no topic anybody could replay: kept as it was
+            continue
+        if said_topics[name] is not entry:
+            continue  # listed twice: the first entry stands
+        info = dict(entry['topic_metadata'])
+        in_files = held_topics.get(name)
+        count = in_files['message_count'] if in_files is not None else 0
+        if entry.get('message_count') != count:
+            miscounted.append((name, entry.get('message_count'), count))
+        held_type = in_files['topic_metadata']['type'] if in_files is not None else ''
+        if held_type and held_type != info.get('type'):
+            disagreements.append(
+                f'{METADATA_FILE} says {name} is {info.get("type")!r}; the files hold '
+                f'{held_type}')
+            info['type'] = held_type
+        topics.append(dict(entry, topic_metadata=info, message_count=count))
+    if miscounted:
+        disagreements.append(
+            f'{METADATA_FILE} counts '
+            + ', '.join(f'{name} {_count(said)}' for name, said, _ in miscounted)
+            + '; the files hold '
+            + ', '.join(f'{name} {_count(held)}' for name, _, held in miscounted))
+    missing = [entry for name, entry in held_topics.items() if name not in said_topics]
+    if missing:
+        disagreements.append(
+            f'{METADATA_FILE} does not list '
+            + ', '.join(f'{e["topic_metadata"]["name"]} ({e["topic_metadata"]["type"]}, '
+                        f'{e["message_count"]:,} messages)' for e in missing)
+            + ', which the files hold')
+        topics.extend(missing)
+    metadata = dict(recorded)
+    for key in ('starting_time', 'duration', 'message_count', 'relative_file_paths', 'files'):
+        metadata[key] = found[key]
+    metadata['topics_with_message_count'] = topics
+    return metadata, disagreements
 
 
 # ----------------------------------------------------------------------------------------------

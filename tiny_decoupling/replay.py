@@ -19,6 +19,10 @@ Replay a rosbag2 MCAP bag: republish its recorded messages as ``ros2 bag play`` 
 - Playback starts once every publisher is matched with ``wait_for_subscribers``
   subscriptions (default 0: at once, as ``ros2 bag play``). A replay cannot know who is
   listening; with 0, messages published before a subscriber has matched are lost to it.
+- Every message of the bag's files is replayed, in log-time order across them: the bag's
+  start, span, counts and topics are what the files hold (``bag.checked_metadata``), and
+  where ``metadata.yaml`` says otherwise that is a warning naming both. A type named the old
+  way (``pkg/Type``) is read as ``pkg/msg/Type``, as rosbag2 reads it.
 - The window is read ahead: a window that fits in the buffer is read before playback starts
   and kept for every lap of a loop; a longer one is read on a thread of its own into a
   bounded buffer.
@@ -43,7 +47,7 @@ from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock as ClockMessage
 import yaml
 
-from tiny_decoupling.bag import read_messages, read_metadata
+from tiny_decoupling.bag import checked_metadata, read_messages
 from tiny_decoupling.messages import time_from_ns
 from tiny_decoupling.node_runtime import ConfigurationError, run, StartGate
 from tiny_decoupling.recorder import message_class
@@ -443,7 +447,12 @@ class Replayer(Node):
         self._clock_topics = {absolute_topic(t) for t in clock_topics}
         publishes_clock = clock_frequency is not None or bool(self._clock_topics)
         try:
-            metadata = read_metadata(bag)
+            # The files, not metadata.yaml, say what the bag holds and when it starts: a
+            # metadata.yaml that under-states the span would cut the replay short, one that
+            # over-states it would delay the first message.
+            metadata, disagreements = checked_metadata(bag)
+            for disagreement in disagreements:
+                self.get_logger().warning(f'{disagreement}: replaying what the files hold')
             self._replayed = self._create_publishers(
                 metadata, topics, publishes_clock, self._clock_topics, int(qos_depth))
             start = int(metadata.get('starting_time', {}).get('nanoseconds_since_epoch', 0))

@@ -31,6 +31,7 @@ without ROS. The message definitions and type hashes come from the ``.msg`` and 
 files the message packages install under ``<prefix>/share/<package>/msg/``.
 """
 
+import errno
 import functools
 import heapq
 import itertools
@@ -43,12 +44,15 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.data_stream import RecordBuilder
+from mcap.records import (
+    Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema)
 from mcap.stream_reader import breakup_chunk, StreamReader
 from mcap.writer import CompressionType, MCAP0_MAGIC as MCAP_MAGIC, Writer
 import yaml
 
 __all__ = [
+    'BagWriteError',
     'BagWriter',
     'checked_metadata',
     'message_definition',
@@ -76,6 +80,10 @@ MINIMUM_SPLIT_SIZE = 1024
 MESSAGE_RECORD_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 # Suffix of a file being rewritten by reindex(); not matched by the '*.mcap' of a bag.
 RECOVERING_SUFFIX = '.partial'
+# Bytes of the disk a bag holds while it is written, so that a bag whose disk fills up can
+# still be ended with its metadata, and the file that holds them.
+RESERVE_SIZE = 64 * 1024
+RESERVE_FILE = '.reserve'
 
 _DELIMITER = '=' * 80 + '\n'
 # Field types in .msg text ('foo_msgs/Bar' in 'foo_msgs/Bar[] bar'), as rosbag2 parses them.
@@ -374,29 +382,97 @@ class _Topic:
         }
 
 
+class BagWriteError(OSError):
+    """
+    A bag could not be written: disk full, I/O error, read-only file system, no permission.
+
+    ``path`` is the file or directory that could not be written; ``str()`` is one line,
+    ``cannot write PATH: [Errno N] reason``, followed by what became of the bag.
+    """
+
+    def __init__(self, path, error: OSError, outcome: str = ''):
+        super().__init__(error.errno, error.strerror or str(error), str(path))
+        self.path = Path(path)
+        self.outcome = outcome
+
+    def __str__(self) -> str:
+        reason = self.strerror if self.errno is None else f'[Errno {self.errno}] {self.strerror}'
+        line = f'cannot write {self.path}: {reason}'
+        return f'{line}; {self.outcome}' if self.outcome else line
+
+
+def _write_replacing(path: Path, text: str) -> None:
+    """
+    Write a text file through a temporary one renamed over it: never half a file at ``path``.
+
+    Raises
+    ------
+    BagWriteError
+        If it cannot be written; the temporary file is gone then, ``path`` as it was.
+
+    """
+    partial = path.with_name(f'.{path.name}.partial')
+    try:
+        partial.write_text(text, encoding='utf-8')
+        partial.replace(path)
+    except OSError as error:
+        _remove_quietly(partial)
+        raise BagWriteError(path, error) from None
+
+
+def _remove_quietly(path: Path) -> None:
+    """
+    Remove a file if it is there and can be removed (a read-only file system refuses).
+    """
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
 class _FlushingStream:
     """
-    A write-only file that hands every write to the OS at once.
+    A write-only file that hands every write to the OS at once, and can be cut back.
 
     The MCAP writer writes whole records (a chunk with its message indexes at a time), so a
-    writer killed at any moment leaves every finished chunk on disk.
+    writer killed at any moment leaves every finished chunk on disk. A write that fails (disk
+    full, I/O error) raises :class:`BagWriteError`; part of it may be in the file then, and
+    :meth:`cut` drops it.
     """
 
     def __init__(self, path: Path):
-        self._file = open(path, 'xb')
+        self.path = path
+        # Unbuffered: a buffer would keep the bytes of a failed write and fail again at close.
+        self._file = open(path, 'xb', buffering=0)
         self._position = 0
 
     def write(self, data) -> int:
-        written = self._file.write(data)
-        self._file.flush()
+        view = memoryview(data).cast('B')
+        written = 0
+        try:
+            while written < len(view):
+                written += self._file.write(view[written:])
+        except OSError as error:
+            raise BagWriteError(self.path, error) from None
         self._position += written
         return written
 
     def tell(self) -> int:
         return self._position
 
+    def cut(self, position: int) -> None:
+        """
+        Drop everything after ``position`` and go on writing there.
+        """
+        try:
+            self._file.truncate(position)
+            self._file.seek(position)
+        except OSError as error:
+            raise BagWriteError(self.path, error) from None
+        self._position = position
+
     def flush(self) -> None:
-        self._file.flush()
+        pass  # every write went to the OS already
 
     def close(self) -> None:
         self._file.close()
@@ -405,16 +481,27 @@ class _FlushingStream:
 class _BagFile:
     """
     One ``.mcap`` file of a bag and what rosbag2 records about it.
+
+    Besides the counts of every message handed to the MCAP writer, it keeps those of the
+    messages on disk (the last chunk written and the file size then), which is what the file
+    holds when a write fails and the chunk in progress is lost.
     """
 
     def __init__(self, path: Path, compression: Optional[str], chunk_size: int):
         self.path = path
         self.stream = _FlushingStream(path)
-        self.writer = Writer(
-            self.stream,
-            chunk_size=chunk_size,
-            compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE)
-        self.writer.start(profile=PROFILE, library=_library())
+        try:
+            self.writer = Writer(
+                self.stream,
+                chunk_size=chunk_size,
+                compression=(
+                    CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE))
+            self.writer.start(profile=PROFILE, library=_library())
+        except BaseException:
+            self.stream.close()
+            _remove_quietly(path)  # a file without its header would make the bag unreadable
+            raise
+        self.closed = False
         self.schema_ids: Dict[str, int] = {}
         self.channel_ids: Dict[str, int] = {}
         self.message_counts: Dict[str, int] = {}
@@ -423,6 +510,15 @@ class _BagFile:
         self.last_time: Optional[int] = None
         # Bytes of the messages in the chunk in progress (uncompressed), not on disk yet.
         self._pending = 0
+        self._commit()
+
+    def _commit(self) -> None:
+        """
+        Note that everything handed to the writer so far is on disk.
+        """
+        self._committed = (
+            self.stream.tell(), dict(self.message_counts), self.message_count,
+            self.first_time, self.last_time)
 
     @property
     def size(self) -> int:
@@ -446,7 +542,7 @@ class _BagFile:
                 'offered_qos_profiles': serialize_qos_profiles(topic.offered_qos_profiles),
                 'topic_type_hash': topic.type_description_hash,
             })
-        self.message_counts[topic.name] = 0
+        self.message_counts.setdefault(topic.name, 0)
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int,
               sequence: int) -> None:
@@ -454,16 +550,17 @@ class _BagFile:
         self.writer.add_message(
             channel_id=self.channel_ids[topic], log_time=log_time, data=data,
             publish_time=publish_time, sequence=sequence)
-        if self.stream.tell() != written:
-            self._pending = 0  # the chunk, with this message, went to disk
-        else:
-            self._pending += len(data) + MESSAGE_RECORD_OVERHEAD
         self.message_counts[topic] += 1
         self.message_count += 1
         if self.first_time is None or log_time < self.first_time:
             self.first_time = log_time
         if self.last_time is None or log_time > self.last_time:
             self.last_time = log_time
+        if self.stream.tell() != written:
+            self._pending = 0  # the chunk, with this message, went to disk
+            self._commit()
+        else:
+            self._pending += len(data) + MESSAGE_RECORD_OVERHEAD
 
     def information(self, directory: Path) -> Dict[str, Any]:
         start = self.first_time if self.first_time is not None else 0
@@ -483,10 +580,61 @@ class _BagFile:
     def flush(self) -> None:
         self.writer.flush()
         self._pending = 0
+        self._commit()
 
-    def close(self) -> None:
+    def close(self, metadata: Dict[str, Any]) -> None:
+        """
+        End the file with its last metadata record and its summary.
+        """
+        self.flush()  # a summary that does not fit then costs no message
+        self.add_metadata_record(metadata)
         self.writer.finish()
+        self.closed = True
         self.stream.close()
+
+    def forget_unwritten(self) -> None:
+        """
+        Go back to what is on disk: the messages of the chunk in progress are lost.
+        """
+        (_, self.message_counts, self.message_count, self.first_time,
+         self.last_time) = self._committed
+        self.message_counts = dict(self.message_counts)
+
+    def end_where_written(self, metadata: Dict[str, Any]) -> bool:
+        """
+        End a file whose write failed after its last chunk on disk; tell whether that worked.
+
+        What a failed write left of itself is cut off. Then come, as far as there is room, a
+        ``rosbag2`` metadata record, the data end and a footer without summary (a valid MCAP
+        file that readers read through); with no room even for the footer, the file stays cut
+        short at its last chunk, as a killed writer leaves it.
+        """
+        position = self._committed[0]
+        metadata_record = RecordBuilder()
+        Metadata(name=METADATA_RECORD_NAME,
+                 metadata={SERIALIZED_METADATA_KEY: _dump_yaml(metadata)}).write(metadata_record)
+        ending = RecordBuilder()
+        DataEnd(data_section_crc=0).write(ending)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(ending)
+        ending = ending.end() + MCAP_MAGIC
+        ended = False
+        try:
+            for tail in (metadata_record.end() + ending, ending):
+                try:
+                    self.stream.cut(position)
+                    self.stream.write(tail)
+                except BagWriteError:
+                    continue
+                ended = True
+                break
+            if not ended:
+                self.stream.cut(position)
+        except BagWriteError:
+            pass  # cannot even cut: the readers stop at the first record cut short
+        finally:
+            self.closed = True
+            self.stream.close()
+        return ended
 
 
 def _library() -> str:
@@ -516,6 +664,13 @@ class BagWriter:
     and the MCAP summary, but every finished chunk of an unclosed one can still be read back
     with :func:`read_messages`.
 
+    A write that fails (disk full, I/O error) raises :class:`BagWriteError` and ends the bag
+    then and there: the chunk in progress is lost, every file ends after its last chunk on
+    disk, ``metadata.yaml`` says what they hold, and the writer is closed. While it writes, the
+    bag keeps :data:`RESERVE_SIZE` bytes of the disk in a file ``.reserve``, given back for
+    this ending; a bag whose ``metadata.yaml`` could not be written even so is repaired by
+    :func:`reindex`.
+
     Parameters
     ----------
     directory : str or Path
@@ -534,6 +689,14 @@ class BagWriter:
     max_bagfile_duration : float
         Split before a message logged more than this many seconds after the first message
         of the current file (0: never).
+
+    Raises
+    ------
+    FileExistsError
+        If ``directory`` is a non-empty directory or a file.
+    BagWriteError
+        If the directory or its first file cannot be created (a file on the way, a read-only
+        file system, no permission, no room).
 
     """
 
@@ -566,7 +729,6 @@ class BagWriter:
             if any(self.directory.iterdir()):
                 raise FileExistsError(
                     f'refusing to overwrite {self.directory}: the directory is not empty')
-        self.directory.mkdir(parents=True, exist_ok=True)
         self.compression = compression
         self.chunk_size = int(chunk_size)
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
@@ -576,7 +738,42 @@ class BagWriter:
         self._topics: Dict[str, _Topic] = {}
         self._files: List[_BagFile] = []
         self._closed = False
-        self._open_file()
+        self.failure: Optional[BagWriteError] = None
+        self._reserve = self.directory / RESERVE_FILE
+        created = not self.directory.exists()
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self._hold_reserve()
+            self._open_file()
+        except OSError as error:
+            for bag_file in self._files:
+                bag_file.stream.close()
+                _remove_quietly(bag_file.path)
+            _remove_quietly(self._reserve)
+            if created:
+                try:
+                    self.directory.rmdir()
+                except OSError:
+                    pass
+            if isinstance(error, BagWriteError):
+                raise
+            raise BagWriteError(self.directory, error) from None
+
+    def _hold_reserve(self) -> None:
+        """
+        Take RESERVE_SIZE bytes of the disk for the ending of a bag whose disk fills up.
+        """
+        with open(self._reserve, 'wb') as reserve:
+            try:
+                # Blocks taken for real, where zeros written might be kept as a hole.
+                os.posix_fallocate(reserve.fileno(), 0, RESERVE_SIZE)
+                return
+            except AttributeError:
+                pass  # not on this OS
+            except OSError as error:
+                if error.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                    raise
+            reserve.write(bytes(RESERVE_SIZE))
 
     # The topics live in the bag: each file registers all of them and counts its own messages.
     def _open_file(self) -> None:
@@ -641,7 +838,10 @@ class BagWriter:
             name, type_name, [qos_profile_to_dict(p) for p in offered_qos_profiles],
             str(type_description_hash))
         self._topics[name] = topic
-        self._files[-1].add_topic(topic)
+        try:
+            self._files[-1].add_topic(topic)
+        except BagWriteError as error:
+            raise self._fail(error) from None
 
     def write(
         self,
@@ -668,7 +868,10 @@ class BagWriter:
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
         if self._should_split(log_time):
             self.split()
-        self._files[-1].write(topic, bytes(data), log_time, publish_time, int(sequence))
+        try:
+            self._files[-1].write(topic, bytes(data), log_time, publish_time, int(sequence))
+        except BagWriteError as error:
+            raise self._fail(error) from None
         entry.message_count += 1
 
     def _should_split(self, log_time: int) -> bool:
@@ -688,19 +891,21 @@ class BagWriter:
         Close the current file (its summary written) and go on in ``<name>_<n+1>.mcap``.
         """
         self._check_open()
-        current = self._files[-1]
         try:
-            current.add_metadata_record(self._metadata())
-        finally:
-            current.close()
-        self._open_file()
+            self._files[-1].close(self._metadata())
+            self._open_file()
+        except BagWriteError as error:
+            raise self._fail(error) from None
 
     def flush(self) -> None:
         """
         End the chunk in progress and hand it to the OS, so a killed writer keeps it.
         """
         self._check_open()
-        self._files[-1].flush()
+        try:
+            self._files[-1].flush()
+        except BagWriteError as error:
+            raise self._fail(error) from None
 
     def close(self) -> None:
         """
@@ -708,16 +913,55 @@ class BagWriter:
         """
         if self._closed:
             return
-        self._closed = True
-        current = self._files[-1]
         try:
-            current.add_metadata_record(self._metadata())
-        finally:
-            current.close()
-        text = _dump_yaml({'rosbag2_bagfile_information': self._metadata()})
-        partial = self.directory / f'.{METADATA_FILE}.partial'
-        partial.write_text(text, encoding='utf-8')
-        partial.replace(self.directory / METADATA_FILE)
+            self._files[-1].close(self._metadata())
+        except BagWriteError as error:
+            raise self._fail(error) from None
+        self._closed = True
+        _remove_quietly(self._reserve)
+        try:
+            self._write_metadata_file()
+        except BagWriteError as error:
+            error.outcome = (
+                f'the .mcap files are complete; write metadata.yaml with recorder --reindex '
+                f'{self.directory}')
+            self.failure = error
+            raise
+
+    def _write_metadata_file(self) -> None:
+        _write_replacing(
+            self.directory / METADATA_FILE,
+            _dump_yaml({'rosbag2_bagfile_information': self._metadata()}))
+
+    def _fail(self, error: BagWriteError) -> BagWriteError:
+        """
+        End the bag after a failed write: each file where it is on disk, then metadata.yaml.
+
+        Returns ``error``, with what became of the bag, for the caller to raise.
+        """
+        self._closed = True
+        self.failure = error
+        _remove_quietly(self._reserve)  # room for the ending
+        current = self._files[-1]
+        ended = True
+        if not current.closed:
+            current.forget_unwritten()
+            for topic in self._topics.values():
+                topic.message_count = sum(f.message_counts.get(topic.name, 0)
+                                          for f in self._files)
+            ended = current.end_where_written(self._metadata())
+        kept = sum(f.message_count for f in self._files)
+        try:
+            self._write_metadata_file()
+        except BagWriteError:
+            error.outcome = (
+                f'{kept} messages kept in {self.directory}, metadata.yaml not written: repair '
+                f'the bag with recorder --reindex {self.directory} once there is room')
+        else:
+            error.outcome = f'{kept} messages kept in {self.directory}, ' + (
+                'metadata.yaml written' if ended
+                else 'metadata.yaml written; complete its last file with recorder --reindex')
+        return error
 
     def _check_open(self) -> None:
         if self._closed:
@@ -1339,32 +1583,40 @@ def _recover_file(path: Path, metadata: Dict[str, Any]) -> None:
                 create_time=record.create_time, log_time=record.log_time, name=record.name,
                 media_type=record.media_type, data=bytes(record.data))
 
-    with open(path, 'rb') as source, open(partial, 'wb') as target:
-        for record in _records(source):
-            if isinstance(record, Header):
-                header = record
-                continue
-            if isinstance(record, Chunk):
-                try:
-                    inner = breakup_chunk(record)
-                except _TRUNCATION_ERRORS:
-                    break
-                if writer is None:
-                    writer = start(record.compression)
-                for item in inner:
-                    copy(writer, item)
-            elif isinstance(record, (Schema, Channel, Message, Metadata, Attachment)):
-                if writer is None:
-                    before_first_chunk.append(record)
-                else:
-                    copy(writer, record)
-        if writer is None:
-            writer = start('')
-        writer.add_metadata(METADATA_RECORD_NAME, {SERIALIZED_METADATA_KEY: _dump_yaml(metadata)})
-        writer.finish()
-        target.flush()
-        os.fsync(target.fileno())
-    partial.replace(path)
+    # What cannot be written (a full disk, a read-only one) leaves no half file behind.
+    try:
+        with open(path, 'rb') as source, open(partial, 'wb') as target:
+            for record in _records(source):
+                if isinstance(record, Header):
+                    header = record
+                    continue
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record)
+                    except _TRUNCATION_ERRORS:
+                        break
+                    if writer is None:
+                        writer = start(record.compression)
+                    for item in inner:
+                        copy(writer, item)
+                elif isinstance(record, (Schema, Channel, Message, Metadata, Attachment)):
+                    if writer is None:
+                        before_first_chunk.append(record)
+                    else:
+                        copy(writer, record)
+            if writer is None:
+                writer = start('')
+            writer.add_metadata(
+                METADATA_RECORD_NAME, {SERIALIZED_METADATA_KEY: _dump_yaml(metadata)})
+            writer.finish()
+            target.flush()
+            os.fsync(target.fileno())
+        partial.replace(path)
+    except BaseException as error:
+        _remove_quietly(partial)
+        if isinstance(error, OSError) and not isinstance(error, BagWriteError):
+            raise BagWriteError(path, error) from None
+        raise
 
 
 def reindex(bag_dir) -> Dict[str, Any]:
@@ -1376,7 +1628,9 @@ def reindex(bag_dir) -> Dict[str, Any]:
     complete chunk (see :func:`read_messages`), so that readers which need the summary (the
     ``rosbags`` library, Foxglove's indexed reading) open it; then ``metadata.yaml`` is
     written from the files, replacing any there was. Run it only on a bag no writer is
-    writing any more.
+    writing any more. Every file is written aside and renamed over the old one once complete:
+    what cannot be written (a full or read-only disk) raises :class:`BagWriteError` and leaves
+    the bag as it was.
 
     Returns
     -------
@@ -1387,15 +1641,17 @@ def reindex(bag_dir) -> Dict[str, Any]:
     directory = Path(bag_dir)
     if not directory.is_dir():
         raise FileNotFoundError(f'no bag directory at {directory}')
-    for stale in directory.glob(f'*.mcap{RECOVERING_SUFFIX}'):
-        stale.unlink()
+    # What a killed writer left beside its files: rewrites cut short, its disk reserve.
+    for stale in [*directory.glob(f'*.mcap{RECOVERING_SUFFIX}'), directory / RESERVE_FILE]:
+        try:
+            stale.unlink(missing_ok=True)
+        except OSError as error:
+            raise BagWriteError(stale, error) from None
     files = _found_mcap_files(directory)
     metadata = _reconstruct_metadata(directory, files)
     for path in files:
         if not _is_complete(path):
             _recover_file(path, metadata)
-    text = _dump_yaml({'rosbag2_bagfile_information': metadata})
-    partial = directory / f'.{METADATA_FILE}.partial'
-    partial.write_text(text, encoding='utf-8')
-    partial.replace(directory / METADATA_FILE)
+    _write_replacing(
+        directory / METADATA_FILE, _dump_yaml({'rosbag2_bagfile_information': metadata}))
     return metadata

@@ -32,15 +32,17 @@ import importlib
 import inspect
 import sys
 import time
-from typing import Dict, Iterable, List, Mapping, Optional, Union
+from typing import Dict, Iterable, List, Mapping, Optional, Set, Tuple, Union
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
-from tiny_decoupling.bag import BagWriter, DEFAULT_CHUNK_SIZE, reindex
+from tiny_decoupling.bag import (
+    _split_type_name, BagWriteError, BagWriter, DEFAULT_CHUNK_SIZE, reindex)
 from tiny_decoupling.node_runtime import ConfigurationError, run
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
@@ -201,8 +203,11 @@ class Recorder(Node):
     ----------
     out_dir : str or Path
         The bag directory to create (an existing non-empty one is refused).
-    topics : dict of str to str, or iterable of str, or None
-        Topics to record, each with its type, or with None to take the type from the graph.
+    topics : dict of str to str, or iterable of str or (str, str) pairs, or None
+        Topics to record, each with the type to record it as, or with None (or alone) to
+        record it as the first type its publishers offer (a warning names any other type).
+        A topic is subscribed once a publisher of its type appears, whatever else publishes
+        on it.
         None records every topic that appears, except /rosout, /parameter_events and hidden
         topics. Names are resolved against the node's namespace and remappings.
     compression : {None, 'zstd'}
@@ -225,22 +230,34 @@ class Recorder(Node):
         super().__init__('recorder', **kwargs)
         self._record_all = topics is None
         self._requested: Dict[str, Optional[str]] = {}
-        if topics is not None:
-            items = topics.items() if isinstance(topics, Mapping) else ((t, None) for t in topics)
-            for name, type_name in items:
-                self._requested[self.resolve_topic_name(name)] = type_name
         try:
+            if topics is not None:
+                items = (topics.items() if isinstance(topics, Mapping) else (
+                    (t, None) if isinstance(t, str) else t for t in topics))
+                for name, type_name in items:
+                    self._request(self.resolve_topic_name(name), type_name)
             self._bag = BagWriter(
                 out_dir, compression=compression, chunk_size=chunk_size,
                 max_bagfile_size=max_bagfile_size, max_bagfile_duration=max_bagfile_duration)
         except (OSError, ValueError):
             super().destroy_node()
             raise
+        # The type recorded on each topic: the one asked for, else the first one offered.
+        self._types: Dict[str, str] = {
+            name: type_name for name, type_name in self._requested.items() if type_name}
+        # Other types publishers offer on a recorded topic, as last seen (each is warned
+        # about when it appears) and types whose Python interface is missing (warned once).
+        self._other_types: Dict[str, Set[str]] = {}
+        self._missing_types: Set[Tuple[str, str]] = set()
         self._subscriptions_by_topic = {}
         self._statistics: Dict[str, _TopicStatistics] = {
             name: _TopicStatistics() for name in self._requested}
-        self._skipped = set()
         self._closed = False
+        # Why recording stopped early: a write of the bag failed (disk full, I/O error). The
+        # error is not raised out of the callback, where the EventsExecutor would log it with
+        # its traceback: `done` completes instead, and on_exit raises it.
+        self.failure: Optional[BagWriteError] = None
+        self.done = Future()
         flush_period = self.declare_parameter(
             'flush_period', FLUSH_PERIOD, ParameterDescriptor(
                 description='Seconds of wall time between hand-overs of the MCAP chunk in '
@@ -310,13 +327,18 @@ class Recorder(Node):
     def close(self) -> None:
         """
         Stop recording and close the bag (``metadata.yaml`` written). Safe to call twice.
+
+        A bag that cannot be closed (its disk is full) is ended as far as it can be, and the
+        error kept in :attr:`failure`; :meth:`on_exit` raises it.
         """
         if self._closed:
             return
-        self._closed = True
-        for timer in (self._discovery_timer, self._flush_timer):
-            timer.cancel()
-        self._bag.close()
+        self._stop()
+        try:
+            self._bag.close()
+        except BagWriteError as error:
+            self.failure = error
+            return
         counts = self.message_counts
         lines = [
             f'closed bag {self._bag.directory} ({sum(counts.values())} messages on '
@@ -331,8 +353,29 @@ class Recorder(Node):
     def on_exit(self) -> None:
         """
         Close the bag when the executable stops (node_runtime.run calls this).
+
+        Raises
+        ------
+        BagWriteError
+            If the bag could not be written, now or earlier.
+
         """
         self.close()
+        if self.failure is not None:
+            raise self.failure
+
+    def _stop(self) -> None:
+        self._closed = True
+        for timer in (self._discovery_timer, self._flush_timer):
+            timer.cancel()
+
+    def _failed(self, error: BagWriteError) -> None:
+        """
+        Stop recording after a failed write (the bag has ended itself as far as it could).
+        """
+        self._stop()
+        self.failure = error
+        self.done.set_result(str(error))
 
     def destroy_node(self) -> None:
         self.close()
@@ -343,44 +386,105 @@ class Recorder(Node):
             return True
         return self._record_all and name not in EXCLUDED_TOPICS and not is_hidden(name)
 
+    def _request(self, name: str, type_name: Optional[str]) -> None:
+        """
+        Note a topic to record and the type asked for, refusing a type that cannot be recorded.
+        """
+        if type_name is not None:
+            try:
+                type_name = '/'.join(_split_type_name(type_name))
+                message_class(type_name)
+            except (LookupError, ValueError) as error:
+                raise ValueError(f'cannot record {name} as {type_name}: {error}') from None
+        asked = self._requested.get(name)
+        if asked and type_name and asked != type_name:
+            raise ValueError(f'{name} is asked for as {asked} and as {type_name}')
+        self._requested[name] = type_name or asked
+
     def _discover(self) -> None:
         """
-        Subscribe to every wanted topic that has publishers and no subscription yet.
+        Subscribe to every wanted topic once publishers of its recorded type are in the graph.
+
+        A topic whose publishers offer several types is recorded as the type asked for, or
+        else as the first type offered; publishers of other types are left out of the QoS and
+        the type hash, and each other type is warned about when it appears. A topic is never
+        given up: one whose only publishers offer another type is subscribed as soon as a
+        publisher of its type appears.
         """
         if self._closed:
             return
+        try:
+            self._discover_topics()
+        except BagWriteError as error:
+            self._failed(error)
+
+    def _discover_topics(self) -> None:
         for name, subscription in self._subscriptions_by_topic.items():
             if subscription.get_publisher_count() > 1:
                 self._statistics[name].several_publishers = True
         for name, types in self.get_topic_names_and_types():
-            if name in self._subscriptions_by_topic or name in self._skipped:
-                continue
             if not self._wanted(name):
                 continue
+            recorded = self._types.get(name)
+            if name in self._subscriptions_by_topic and (
+                    set(types) == {recorded} and not self._other_types.get(name)):
+                continue  # the usual case: subscribed, and no other type in sight
             publishers = self.get_publishers_info_by_topic(name)
-            if not publishers:
+            offered = {info.topic_type for info in publishers}
+            if recorded is None:
+                recorded = self._first_type(name, publishers)
+                if recorded is None:
+                    continue
+                self._types[name] = recorded
+            self._note_other_types(name, offered - {recorded})
+            if name in self._subscriptions_by_topic:
                 continue
-            self._subscribe(name, types, publishers)
+            matching = [info for info in publishers if info.topic_type == recorded]
+            if matching:
+                self._subscribe(name, recorded, matching)
 
-    def _skip(self, name: str, reason: str) -> None:
-        self._skipped.add(name)
-        self.get_logger().error(f'not recording {name}: {reason}')
+    def _first_type(self, name: str, publishers) -> Optional[str]:
+        """
+        Choose the type to record a topic as, from its first publishers whose type is installed.
 
-    def _subscribe(self, name: str, types, publishers) -> None:
-        expected = self._requested.get(name)
-        offered = sorted({info.topic_type for info in publishers})
-        if len(offered) != 1:
-            self._skip(name, f'publishers offer several types {offered}')
-            return
-        type_name = offered[0]
-        if expected is not None and expected != type_name:
-            self._skip(name, f'publishers offer {type_name}, not the requested {expected}')
-            return
-        try:
-            msg_type = message_class(type_name)
-        except LookupError as error:
-            self._skip(name, str(error))
-            return
+        When several types come at once, the one most publishers offer (then by name).
+        """
+        offers: Dict[str, int] = {}
+        for info in publishers:
+            offers[info.topic_type] = offers.get(info.topic_type, 0) + 1
+        installed = []
+        for type_name in sorted(offers):
+            try:
+                message_class(type_name)
+            except LookupError as error:
+                if (name, type_name) not in self._missing_types:
+                    self._missing_types.add((name, type_name))
+                    self.get_logger().warning(f'not recording {name} as {type_name}: {error}')
+                continue
+            installed.append(type_name)
+        if not installed:
+            return None
+        return max(installed, key=lambda type_name: (offers[type_name], -installed.index(
+            type_name)))
+
+    def _note_other_types(self, name: str, others: Set[str]) -> None:
+        """
+        Warn about each type other than the recorded one that publishers of a topic now offer.
+        """
+        recorded = self._types[name]
+        why = ('the type asked for' if self._requested.get(name)
+               else f'the first type seen; name the type with --topics {name}:TYPE')
+        for type_name in sorted(others - self._other_types.get(name, set())):
+            self.get_logger().warning(
+                f'a publisher of {name} offers {type_name}: recording only the publishers '
+                f'of {recorded} ({why})')
+        self._other_types[name] = others
+
+    def _subscribe(self, name: str, type_name: str, publishers) -> None:
+        """
+        Subscribe to a topic as ``type_name``; ``publishers`` are those offering that type.
+        """
+        msg_type = message_class(type_name)
         hashes = {str(info.topic_type_hash) for info in publishers}
         self._bag.add_topic(
             name, type_name, [info.qos_profile for info in publishers],
@@ -404,14 +508,22 @@ class Recorder(Node):
         sequence = info.get('publication_sequence_number')
         statistics = self._statistics[topic]
         statistics.gaps.add(sequence)
-        self._bag.write(
-            topic, data, log_time, info.get('source_timestamp') or None,
-            sequence=(sequence or 0) & SEQUENCE_MASK)
+        try:
+            self._bag.write(
+                topic, data, log_time, info.get('source_timestamp') or None,
+                sequence=(sequence or 0) & SEQUENCE_MASK)
+        except BagWriteError as error:
+            self._failed(error)
+            return
         statistics.recorded += 1
 
     def _flush(self) -> None:
-        if not self._closed:
+        if self._closed:
+            return
+        try:
             self._bag.flush()
+        except BagWriteError as error:
+            self._failed(error)
 
 
 def parse_arguments(argv) -> argparse.Namespace:
@@ -421,8 +533,9 @@ def parse_arguments(argv) -> argparse.Namespace:
                     'repair a bag whose recorder was killed.')
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument(
-        '--topics', nargs='+', metavar='TOPIC',
-        help='topics to record (types are taken from the graph)')
+        '--topics', nargs='+', metavar='TOPIC[:TYPE]', type=topic_argument,
+        help='topics to record, each as the type given (e.g. /odom:nav_msgs/msg/Odometry) '
+             'or, without one, as the first type its publishers offer')
     which.add_argument(
         '--all', action='store_true',
         help='record every topic that appears, except /rosout and /parameter_events')
@@ -447,6 +560,17 @@ def parse_arguments(argv) -> argparse.Namespace:
     return options
 
 
+def topic_argument(text: str) -> Tuple[str, Optional[str]]:
+    """
+    Split a ``--topics`` item, ``TOPIC`` or ``TOPIC:TYPE``, into (topic, type or None).
+    """
+    name, colon, type_name = text.partition(':')
+    if not name or (colon and not type_name):
+        raise argparse.ArgumentTypeError(
+            f'{text!r} is not TOPIC or TOPIC:TYPE (e.g. /odom:nav_msgs/msg/Odometry)')
+    return name, type_name or None
+
+
 def reindex_main(bag_dir) -> int:
     """
     Repair a killed recorder's bag and say what it holds; return the exit code.
@@ -456,6 +580,9 @@ def reindex_main(bag_dir) -> int:
     except (FileNotFoundError, NotADirectoryError) as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f'recorder: {error}; the bag is as it was', file=sys.stderr)
+        return 1
     print(f'reindexed {bag_dir}: {info["message_count"]} messages in '
           f'{len(info["relative_file_paths"])} files, metadata.yaml written')
     for entry in info['topics_with_message_count']:
@@ -478,10 +605,14 @@ def main(args=None) -> int:
                 options.out, None if options.all else options.topics,
                 compression=None if options.compression == 'none' else options.compression,
                 max_bagfile_size=options.max_size, max_bagfile_duration=options.max_duration)
-        except (FileExistsError, ValueError) as error:
+        except (OSError, ValueError) as error:
             raise ConfigurationError(str(error)) from None
 
-    return run(make_recorder, argv)
+    try:
+        return run(make_recorder, argv)
+    except BagWriteError as error:
+        print(f'recorder: {error}', file=sys.stderr)
+        return 1
 
 
 if __name__ == '__main__':

@@ -64,6 +64,8 @@ class Experiment:
         self.realtime = realtime
         self.in_process = in_process
         self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
+        # A bag that cannot be written (disk full) ends the run, with the recorder's one line.
+        self.recorder.done.add_done_callback(lambda _: self._fail(str(self.recorder.failure)))
         self.processes = {}  # kind: (Popen, log file)
         self.nodes = {}      # kind: node, when composed
         self.finished = Future()
@@ -190,6 +192,8 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
             for node in [*experiment.nodes.values(), experiment.recorder]:
                 node.destroy_node()
         context.try_shutdown()
+    if experiment.recorder.failure is not None:
+        raise RunFailed(str(experiment.recorder.failure))
     if isinstance(outcome, RunFailed):
         raise outcome
     run = load_run(out_dir / 'bag')

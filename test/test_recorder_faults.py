@@ -1,0 +1,486 @@
+"""
+The recorder against what a stranger or the machine does to it.
+
+Publishers of another type on a recorded topic, and a disk that fills up or cannot be written:
+in process with a file that fails as a full disk does, and with the `recorder` and `sim`
+executables on a real 3 MiB tmpfs.
+"""
+
+import errno
+import os
+from pathlib import Path
+import struct
+import subprocess
+import sys
+
+from nav_msgs.msg import Odometry
+import pytest
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rosbags.rosbag2 import Reader
+from std_msgs.msg import String, UInt8MultiArray
+from tiny_decoupling import bag
+from tiny_decoupling.recorder import Recorder, topic_argument
+import yaml
+
+from conftest import _fresh_context, make_test_executor, spin_until
+
+ODOMETRY = 'nav_msgs/msg/Odometry'
+STRING = 'std_msgs/msg/String'
+BLOB = 'std_msgs/msg/UInt8MultiArray'
+REPOSITORY = Path(__file__).resolve().parents[1]
+TIMEOUT = 60.0
+
+
+def odometry(index):
+    message = Odometry()
+    message.header.frame_id = 'odom'
+    message.pose.pose.position.x = float(index)
+    return message
+
+
+def recorded_topics(directory):
+    """Map each topic of a bag's metadata to its entry."""
+    return {entry['topic_metadata']['name']: entry
+            for entry in bag.read_metadata(directory)['topics_with_message_count']}
+
+
+# ----------------------------------------------------------------------------------------------
+# Several types on one topic
+
+@pytest.fixture
+def third_context():
+    """
+    A context for a publisher of another type: DDS refuses two types on one topic in one
+    participant.
+    """
+    yield from _fresh_context()
+
+
+@pytest.mark.parametrize('order', ['stray first', 'real first', 'stray gone before'])
+def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
+        ros_context, second_context, third_context, tmp_path, order):
+    """
+    /odom asked for as Odometry: a String publisher on /odom, before, beside or instead of the
+    real one, changes nothing in what is recorded, its QoS or its type hash.
+    """
+    recorder = Recorder(tmp_path / 'bag', {'/odom': ODOMETRY}, context=ros_context)
+    executor = make_test_executor(ros_context)
+    executor.add_node(recorder)
+    stray_node = rclpy.create_node('stray', context=second_context)
+    real_node = rclpy.create_node('odometry', context=third_context)
+    # The stray is reliable, the real publisher best-effort: a subscription adapted to both
+    # would be best-effort too, but its offered profiles and hash would name the stray.
+    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    try:
+        if order != 'real first':
+            stray = stray_node.create_publisher(String, '/odom', 10)
+            spin_until(executor, lambda: any(
+                STRING in types for name, types in recorder.get_topic_names_and_types()
+                if name == '/odom'))
+            # A discovery poll with only the stray in the graph: nothing to subscribe to.
+            recorder._discover()
+            assert recorder.matched_publishers() == {'/odom': 0}
+            assert not list(recorder.subscriptions)
+            if order == 'stray gone before':
+                stray_node.destroy_publisher(stray)
+        real = real_node.create_publisher(Odometry, '/odom', best_effort)
+        if order == 'real first':
+            stray_node.create_publisher(String, '/odom', 10)
+        spin_until(executor, lambda: recorder.matched_publishers()['/odom'] == 1
+                   and real.get_subscription_count() == 1)
+        for index in range(5):
+            real.publish(odometry(index))
+        spin_until(executor, lambda: recorder.message_counts['/odom'] == 5)
+        [subscription] = recorder.subscriptions
+        assert subscription.msg_type is Odometry
+        assert subscription.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+        recorder.close()
+    finally:
+        recorder.destroy_node()
+        stray_node.destroy_node()
+        real_node.destroy_node()
+    read = list(bag.read_messages(tmp_path / 'bag'))
+    assert [m[1] for m in read] == [ODOMETRY] * 5
+    assert [deserialize_message(m[3], Odometry).pose.pose.position.x for m in read] == [
+        0.0, 1.0, 2.0, 3.0, 4.0]
+    metadata = recorded_topics(tmp_path / 'bag')['/odom']['topic_metadata']
+    assert metadata['type'] == ODOMETRY
+    assert metadata['type_description_hash'] == bag.type_hash(ODOMETRY)
+    assert [p['reliability'] for p in metadata['offered_qos_profiles']] == ['best_effort']
+
+
+@pytest.mark.parametrize('topics', [None, ['/odom']], ids=['all', 'no type'])
+def test_without_a_type_the_first_one_seen_is_recorded_and_others_warned_about(
+        ros_context, second_context, third_context, tmp_path, capfd, topics):
+    recorder = Recorder(tmp_path / 'bag', topics, context=ros_context)
+    executor = make_test_executor(ros_context)
+    executor.add_node(recorder)
+    node = rclpy.create_node('first', context=second_context)
+    other_node = rclpy.create_node('second', context=third_context)
+    try:
+        first = node.create_publisher(String, '/odom', 10)
+        spin_until(executor, lambda: recorder.matched_publishers().get('/odom') == 1
+                   and first.get_subscription_count() == 1)
+        second = other_node.create_publisher(Odometry, '/odom', 10)
+        errors = []
+
+        def warned():
+            errors.append(capfd.readouterr().err)
+            return 'a publisher of /odom offers nav_msgs/msg/Odometry' in ''.join(errors)
+
+        spin_until(executor, warned)
+        first.publish(String(data='first'))
+        second.publish(odometry(1))
+        spin_until(executor, lambda: recorder.message_counts['/odom'] == 1)
+        assert recorder.matched_publishers()['/odom'] == 1
+        recorder.close()
+    finally:
+        recorder.destroy_node()
+        node.destroy_node()
+        other_node.destroy_node()
+    [(topic, type_name, _, data)] = bag.read_messages(tmp_path / 'bag')
+    assert (topic, type_name) == ('/odom', STRING)
+    assert deserialize_message(data, String).data == 'first'
+
+
+def test_a_type_that_cannot_be_recorded_is_refused_by_name(ros_context, tmp_path):
+    with pytest.raises(ValueError, match='cannot record /odom as nope_msgs/msg/Nothing'):
+        Recorder(tmp_path / 'a', {'/odom': 'nope_msgs/msg/Nothing'}, context=ros_context)
+    with pytest.raises(ValueError, match='/odom is asked for as nav_msgs/msg/Odometry and as'):
+        Recorder(tmp_path / 'b', [('/odom', ODOMETRY), ('/odom', STRING)],
+                 context=ros_context)
+    # The old way of naming a type is the same type.
+    recorder = Recorder(tmp_path / 'c', [('/odom', 'nav_msgs/Odometry'), '/odom'],
+                        context=ros_context)
+    recorder.destroy_node()
+    assert not (tmp_path / 'a').exists() and not (tmp_path / 'b').exists()
+
+
+@pytest.mark.parametrize('text, parsed', [
+    ('/odom', ('/odom', None)),
+    ('odom:nav_msgs/msg/Odometry', ('odom', ODOMETRY)),
+])
+def test_topics_are_given_with_or_without_a_type(text, parsed):
+    assert topic_argument(text) == parsed
+
+
+def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path):
+    finished = run_recorder('--topics', '/odom:nope_msgs/msg/Nothing', '--out',
+                            str(tmp_path / 'bag'))
+    assert finished.returncode == 2
+    assert finished.stderr.splitlines() == [
+        'error: cannot record /odom as nope_msgs/msg/Nothing: the Python interface of '
+        'nope_msgs/msg/Nothing is not installed'], finished.stderr
+    assert not (tmp_path / 'bag').exists()
+    # A malformed item is a usage error, as argparse reports them.
+    finished = run_recorder('--topics', '/odom:', '--out', str(tmp_path / 'bag'))
+    assert finished.returncode == 2
+    assert finished.stderr.splitlines()[-1] == (
+        "recorder: error: argument --topics: '/odom:' is not TOPIC or TOPIC:TYPE "
+        "(e.g. /odom:nav_msgs/msg/Odometry)")
+
+
+# ----------------------------------------------------------------------------------------------
+# A disk that fails: in process
+
+class FailingFile:
+    """
+    The file under a bag file, failing as a full disk does: a write past ``room`` bytes puts
+    what fits and raises ENOSPC. With ``once`` the disk has room again after that failure (as
+    when the bag gives its reserve back), else it stays full.
+    """
+
+    def __init__(self, file, room, once):
+        self._file = file
+        self.room = room
+        self._once = once
+        self.failures = 0
+
+    def write(self, data):
+        if len(data) > self.room and (self.failures == 0 or not self._once):
+            self.failures += 1
+            self._file.write(data[:self.room])
+            self.room = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if not self.failures or not self._once:
+            self.room -= len(data)
+        return self._file.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+
+def fill(directory, room, once, when, **options):
+    """
+    Write 4 KiB messages into a bag whose disk has ``room`` bytes after the first chunk;
+    return (messages written before the error, the error).
+    """
+    writer = bag.BagWriter(directory, chunk_size=16 * 1024, **options)
+    writer.add_topic('/blob', BLOB, [{}])
+    written = 0
+    payload = bytearray(4096)
+
+    def write():
+        nonlocal written
+        struct.pack_into('<I', payload, 0, written)
+        writer.write('/blob', bytes(payload), 1_000_000 * (written + 1))
+        written += 1
+
+    for _ in range(6):
+        write()  # the first chunk is on disk by now
+    current = writer._files[-1].stream
+    disk = current._file = FailingFile(current._file, room, once)
+    with pytest.raises(bag.BagWriteError) as raised:
+        while written < 1000:
+            if when == 'flush' and written % 3 == 0:
+                writer.flush()
+            if when == 'close' and written == 10:
+                writer.flush()
+                disk.room = 100  # the messages are on disk, the metadata and summary not
+                writer.close()
+            write()
+    assert disk.failures >= 1
+    assert writer.closed
+    with pytest.raises(ValueError, match='is closed'):
+        writer.write('/blob', b'', 0)
+    writer.close()  # nothing more to do
+    return written, raised.value
+
+
+def indices(messages):
+    return [struct.unpack_from('<I', data)[0] for _, _, _, data in messages]
+
+
+@pytest.mark.parametrize('when', ['write', 'flush', 'close'])
+@pytest.mark.parametrize('once', [True, False], ids=['room after', 'still full'])
+def test_a_full_disk_ends_the_bag_where_it_is_on_disk(tmp_path, when, once):
+    directory = tmp_path / 'bag'
+    written, error = fill(directory, 40 * 1024, once, when)
+    assert error.errno == errno.ENOSPC
+    assert str(error).startswith(
+        f'cannot write {directory / "bag_0.mcap"}: [Errno 28] No space left on device; ')
+    assert '\n' not in str(error)
+    read = list(bag.read_messages(directory))
+    # Everything of the chunks on disk, in order; what the failed chunk held is lost.
+    assert indices(read) == list(range(len(read)))
+    assert written - 16 * 1024 // 4096 - 1 <= len(read) <= written
+    if when == 'close':
+        assert len(read) == written  # the close flushes first: nothing lost
+    metadata = bag.read_metadata(directory)
+    assert metadata['message_count'] == len(read)
+    assert recorded_topics(directory)['/blob']['message_count'] == len(read)
+    assert metadata['files'][0]['message_count'] == len(read)
+    assert f'{len(read)} messages kept in {directory}, metadata.yaml written' in str(error)
+    assert sorted(p.name for p in directory.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
+    # Ended by a footer when the disk had room for it; else cut short at its last chunk.
+    ends_well = (directory / 'bag_0.mcap').read_bytes().endswith(bag.MCAP_MAGIC)
+    assert ends_well == once
+    if once:
+        with Reader(directory) as reader:
+            assert reader.message_count == len(read)
+            assert len(list(reader.messages())) == len(read)
+    assert bag.reindex(directory)['message_count'] == len(read)
+    with Reader(directory) as reader:
+        assert indices((None, None, None, data) for _, _, data in reader.messages()) == (
+            list(range(len(read))))
+
+
+def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
+    directory = tmp_path / 'bag'
+    writer = bag.BagWriter(directory, chunk_size=16 * 1024, max_bagfile_size=64 * 1024)
+    writer.add_topic('/blob', BLOB, [{}])
+    for index in range(40):
+        writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
+    assert len(writer.paths) > 1
+
+    def no_room(path, *arguments):
+        raise bag.BagWriteError(path, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)))
+
+    monkeypatch.setattr(bag, '_BagFile', no_room)
+    with pytest.raises(bag.BagWriteError, match='No space left on device'):
+        for index in range(40, 400):
+            writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
+    monkeypatch.undo()
+    read = list(bag.read_messages(directory))
+    assert indices(read) == list(range(len(read)))
+    metadata = bag.read_metadata(directory)
+    assert metadata['message_count'] == len(read) > 40
+    assert metadata['relative_file_paths'] == [p.name for p in writer.paths]
+    with Reader(directory) as reader:
+        assert reader.message_count == len(read)
+
+
+def test_metadata_that_cannot_be_written_leaves_no_half_file(tmp_path):
+    directory = tmp_path / 'bag'
+    writer = bag.BagWriter(directory)
+    writer.add_topic('/blob', BLOB, [{}])
+    writer.write('/blob', bytes(10), 1)
+    # A directory where metadata.yaml's temporary file would go: the rename cannot happen.
+    (directory / '.metadata.yaml.partial').mkdir()
+    with pytest.raises(bag.BagWriteError, match='metadata.yaml: .*recorder --reindex'):
+        writer.close()
+    assert not (directory / 'metadata.yaml').exists()
+    (directory / '.metadata.yaml.partial').rmdir()
+    assert bag.reindex(directory)['message_count'] == 1
+
+
+# ----------------------------------------------------------------------------------------------
+# A disk that fails: the executables on a real one
+
+def run_recorder(*arguments, timeout=TIMEOUT):
+    return subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.recorder', *arguments], cwd=REPOSITORY,
+        env=executable_environment(), capture_output=True, text=True, timeout=timeout)
+
+
+def executable_environment():
+    environment = dict(os.environ)
+    environment['PYTHONPATH'] = os.pathsep.join(
+        [str(REPOSITORY)] + [p for p in environment.get('PYTHONPATH', '').split(os.pathsep) if p])
+    return environment
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MiB tmpfs in tmp_path (root only), unmounted at the end."""
+    mount_point = tmp_path / 'small'
+    mount_point.mkdir()
+    mounted = subprocess.run(
+        ['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(mount_point)],
+        capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f'cannot mount a tmpfs here: {mounted.stderr.strip()}')
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(['umount', '-l', str(mount_point)], check=True)
+
+
+def remount(mount_point, options):
+    subprocess.run(['mount', '-o', f'remount,{options}', str(mount_point)], check=True)
+
+
+def failure_lines(stderr):
+    return [line for line in stderr.splitlines() if 'cannot write' in line]
+
+
+def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(
+        ros_context, small_disk):
+    out = small_disk / 'bag'
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', f'/blob:{BLOB}',
+         '--out', str(out)],
+        cwd=REPOSITORY, env=executable_environment(), stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
+    node = rclpy.create_node('flood', context=ros_context)
+    publisher = node.create_publisher(UInt8MultiArray, '/blob', QoSProfile(depth=100))
+    sent = []
+
+    def publish():
+        if publisher.get_subscription_count() > 0:
+            for _ in range(5):  # 80 KiB every 10 ms: 3 MiB in well under a second
+                data = struct.pack('<I', len(sent)) + bytes(16 * 1024 - 4)
+                publisher.publish(UInt8MultiArray(data=data))
+                sent.append(len(sent))
+
+    node.create_timer(0.01, publish)
+    executor = make_test_executor(ros_context, 'single')
+    executor.add_node(node)
+    try:
+        spin_until(executor, lambda: process.poll() is not None, timeout=TIMEOUT)
+        _, stderr = process.communicate(timeout=TIMEOUT)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        node.destroy_node()
+    assert process.returncode == 1, stderr
+    assert 'Traceback' not in stderr
+    [line] = failure_lines(stderr)
+    assert line.startswith(
+        f'recorder: cannot write {out / "bag_0.mcap"}: [Errno 28] No space left on device; ')
+    assert 'metadata.yaml written' in line
+    with Reader(out) as reader:
+        count = reader.message_count
+        received = [struct.unpack_from('<I', deserialize_message(
+            data, UInt8MultiArray).data)[0] for _, _, data in reader.messages()]
+    assert len(received) == count > 100
+    assert received == sorted(received) and set(received) <= set(sent)
+    assert f'{count} messages kept' in line
+    print(f'3 MiB tmpfs: {len(sent)} messages sent, {count} in the bag '
+          f'({(out / "bag_0.mcap").stat().st_size} bytes), rosbags read {len(received)}')
+
+    # On the disk still full, repairing fails without leaving anything half-written.
+    before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
+    finished = run_recorder('--reindex', str(out))
+    assert finished.returncode == 1
+    assert 'Traceback' not in finished.stderr
+    [line] = failure_lines(finished.stderr)
+    assert 'No space left on device' in line and 'the bag is as it was' in line
+    assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
+    # With room again it completes the file with its summary.
+    remount(small_disk, 'size=6m')
+    finished = run_recorder('--reindex', str(out))
+    assert finished.returncode == 0, finished.stderr
+    with Reader(out) as reader:
+        assert reader.message_count == count
+
+
+def test_recorder_refuses_an_out_it_cannot_write_in_one_line(small_disk):
+    (small_disk / 'file').write_text('')
+    (small_disk / 'bag').mkdir()
+    for out, reason in [(small_disk / 'file' / 'bag', '[Errno 20] Not a directory'),
+                        (small_disk / 'new', '[Errno 30] Read-only file system'),
+                        (small_disk / 'bag', '[Errno 30] Read-only file system')]:
+        if out.name == 'new':
+            remount(small_disk, 'ro')
+        finished = run_recorder('--topics', '/odom', '--out', str(out))
+        assert finished.returncode == 2, finished.stderr
+        assert 'Traceback' not in finished.stderr
+        assert finished.stderr.strip().splitlines() == [
+            f'error: cannot write {out}: {reason}'], finished.stderr
+
+
+def test_reindex_on_a_read_only_disk_changes_nothing(small_disk):
+    out = small_disk / 'bag'
+    writer = bag.BagWriter(out, chunk_size=1024)
+    writer.add_topic('/blob', BLOB, [{}])
+    for index in range(20):
+        writer.write('/blob', bytes(100), index)
+    writer.flush()
+    # A killed writer: no summary, no metadata.yaml, its reserve left behind.
+    writer._files[-1].stream.close()
+    before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
+    remount(small_disk, 'ro')
+    finished = run_recorder('--reindex', str(out))
+    assert finished.returncode == 1
+    assert 'Traceback' not in finished.stderr
+    [line] = failure_lines(finished.stderr)
+    assert 'Read-only file system' in line
+    assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
+    remount(small_disk, 'rw')
+    finished = run_recorder('--reindex', str(out))
+    assert finished.returncode == 0, finished.stderr
+    assert sorted(p.name for p in out.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
+
+
+def test_sim_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(small_disk):
+    out = small_disk / 'run'
+    finished = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+         str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', '60', '--out', str(out)],
+        cwd=REPOSITORY, env=executable_environment(), capture_output=True, text=True,
+        timeout=300)
+    assert finished.returncode == 1, finished.stderr
+    assert 'Traceback' not in finished.stderr
+    [line] = failure_lines(finished.stderr)
+    assert line.startswith(f'sim: run failed: cannot write {out / "bag" / "bag_0.mcap"}: '
+                           '[Errno 28] No space left on device; ')
+    with Reader(out / 'bag') as reader:
+        count = reader.message_count
+        assert len(list(reader.messages())) == count > 1000
+    information = yaml.safe_load((out / 'bag' / 'metadata.yaml').read_text())
+    assert information['rosbag2_bagfile_information']['message_count'] == count
+    print(f'sim on a 3 MiB tmpfs: {count} messages in the bag')

@@ -30,6 +30,8 @@ def _structs(layout):
 
 
 _STAMP = _structs('iI')
+# The latest time a builtin_interfaces/Time holds (int32 seconds), in nanoseconds.
+MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1
 _UINT32 = _structs('I')
 # pose.pose, pose.covariance skipped, twist.twist.
 _POSE_TWIST = _structs('7d288x6d')
@@ -92,8 +94,8 @@ class OdometryReader:
                 data, offset)
         except struct.error:
             raise ValueError('odometry is truncated') from None
-        if nanosec >= 1_000_000_000:
-            raise ValueError(f'odometry stamp nanosec {nanosec} is not below 1e9')
+        if sec < 0 or nanosec >= 1_000_000_000:
+            raise ValueError(f'odometry stamp ({sec} s, {nanosec} ns) is not a time')
         return sec * 1_000_000_000 + nanosec, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
 
     def _layout(self, data):
@@ -117,8 +119,8 @@ def read_stamp(data):
         sec, nanosec = _STAMP[_byte_order(data)].unpack_from(data, _HEADER)
     except struct.error:
         raise ValueError('message is truncated') from None
-    if nanosec >= 1_000_000_000:
-        raise ValueError(f'stamp nanosec {nanosec} is not below 1e9')
+    if sec < 0 or nanosec >= 1_000_000_000:
+        raise ValueError(f'stamp ({sec} s, {nanosec} ns) is not a time')
     return sec * 1_000_000_000 + nanosec
 
 

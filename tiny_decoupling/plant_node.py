@@ -144,6 +144,7 @@ class PlantNode(ConfiguredNode):
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
         self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
+        self._read_follower = {topic: PlanarReader() for topic in self._followers}
         self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointStateWriter('', list(get('joints').value))
         self._clock_message = ClockWriter()
@@ -250,17 +251,15 @@ class PlantNode(ConfiguredNode):
             return
         self._reference_position = pose[:2]
 
-    def _read_stamp(self, stream, data):
-        """The stamp of a /clock or follower odometry message, or None (dropped) if unreadable."""
-        try:
-            return read_stamp(data)
-        except ValueError as error:
-            self.diagnostics.drop(stream, str(error))
-            return None
-
     def _on_follower(self, topic, data):
-        stamp = self._read_stamp(topic, data)
-        if stamp is None:
+        try:
+            stamp, pose, twist = self._read_follower[topic](data)
+        except ValueError as error:
+            self.diagnostics.drop(topic, str(error))
+            return
+        reason = implausible(pose, twist)
+        if reason:
+            self.diagnostics.drop(topic, reason)
             return
         if stamp > self.sim_time_ns:  # a follower steps on this plant's clock, never ahead
             self.diagnostics.drop(topic, 'stamped ahead of the clock it follows')
@@ -271,8 +270,12 @@ class PlantNode(ConfiguredNode):
 
     def _on_clock(self, data):
         """Follower: step up to where /clock has got to (ticks may come bunched or skipped)."""
-        stamp = self._read_stamp('/clock', data)
-        if self.done.done() or stamp is None:
+        try:
+            stamp = read_stamp(data)
+        except ValueError as error:
+            self.diagnostics.drop('/clock', str(error))
+            return
+        if self.done.done():
             return
         self._clock_step = max(self._clock_step, stamp // self._period_ns)
         if not self._awaiting_torque and self._clock_step >= self.step_index:

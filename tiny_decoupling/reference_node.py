@@ -18,7 +18,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
-from .cdr import OdometryWriter, read_stamp
+from .cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
 from .guards import InputGuard
 from .messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
 from .node_runtime import (
@@ -142,8 +142,8 @@ class ReferenceNode(ConfiguredNode):
             return
         if tick != self._published_ahead:
             self._publish_at(tick, tick * 1e-9)
-        if self._last_tick is not None and tick > self._last_tick:
-            ahead = 2 * tick - self._last_tick
+        ahead = None if self._last_tick is None else 2 * tick - self._last_tick
+        if ahead is not None and tick < ahead <= MAX_STAMP_NS:
             self._publish_at(ahead, ahead * 1e-9)
             self._published_ahead = ahead
         self._last_tick = tick

@@ -1,0 +1,497 @@
+"""
+Every subscription of every node, in each mode, fed what a stranger on the graph can send.
+
+For each subscription the cases are made from a valid serialized message of its type: every
+truncated prefix, every byte set to 0xff and flipped, every 4-byte word set to a huge length,
+every double set to NaN, an infinity or an absurd finite value, stamps out of range, other
+byte orders and random bytes (with and without a CDR header). Each case goes straight into the
+node's subscription callback (what the executor would call), so a case costs microseconds and
+an exception is a crash. After each case the node must answer a valid input exactly as it
+would have without the case, and nothing it published may be non-finite or beyond its limits.
+"""
+
+import math
+import random
+import struct
+import time
+
+from nav_msgs.msg import Odometry
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from tiny_decoupling.cdr import (
+    ClockWriter, Float64PairWriter, OdometryWriter, read_float64_array, read_stamp)
+from tiny_decoupling.control import LAWS, saturate, world_velocity
+from tiny_decoupling.controller_node import ControllerNode
+from tiny_decoupling.guards import implausible
+from tiny_decoupling.messages import fill_odometry, make_odometry, PlanarReader, time_from_ns
+from tiny_decoupling.model import CartParameters
+from tiny_decoupling.plant_node import PlantNode
+from tiny_decoupling.reference_node import ReferenceNode
+from tiny_decoupling.trajectory import Circle, ReferenceSample
+
+MS = 1_000_000
+MAX_TORQUE = 200.0  # N m, the limit of every controller and plant under fuzz
+CASE_COUNTS = {}    # test id: cases run, printed by each test
+
+
+# ---------------------------------------------------------------- the cases
+
+def _set(data, offset, packed):
+    return data[:offset] + packed + data[offset + len(packed):]
+
+
+def cases(valid, doubles=(), refused=lambda offset, value: None, stamped=True, seed=0):
+    """
+    (name, bytes, refused) of malformed and absurd variants of the serialized message
+    ``valid``: ``refused`` is True for a case that must be dropped, False for one that must
+    be taken, None where either is right (a flipped bit may leave a valid message).
+
+    ``doubles`` are the offsets of the float64 fields worth setting to non-finite and absurd
+    values, ``refused(offset, value)`` says whether such a value must be dropped; ``stamped``
+    says the message starts with a builtin_interfaces/Time.
+    """
+    valid = bytes(valid)
+    for length in range(len(valid)):
+        yield f'truncated to {length} bytes', valid[:length], True
+    for offset in range(len(valid)):
+        yield f'byte {offset} = 0xff', _set(valid, offset, b'\xff'), None
+        yield f'byte {offset} flipped', _set(valid, offset, bytes([valid[offset] ^ 0x80])), None
+    for offset in range(4, len(valid) - 3, 4):
+        for huge in (0xFFFFFFFF, 0x7FFFFFFF, len(valid)):
+            yield (f'word {offset} = {huge:#x}', _set(valid, offset, struct.pack('<I', huge)),
+                   None)
+    for offset in doubles:
+        for value in (math.nan, math.inf, -math.inf, 1e100, -1e300, 1e7, 5e3):
+            yield (f'double {offset} = {value}', _set(valid, offset, struct.pack('<d', value)),
+                   refused(offset, value))
+    if stamped:
+        for sec, nanosec in ((-1, 0), (0, 10**9), (0, 2**32 - 1), (-2**31, 0)):
+            yield (f'stamp ({sec}, {nanosec})',
+                   _set(valid, 4, struct.pack('<iI', sec, nanosec)), True)
+        yield 'stamp (2**31 - 1, 999999999)', _set(
+            valid, 4, struct.pack('<iI', 2**31 - 1, 999_999_999)), None
+    yield 'big-endian header', _set(valid, 0, b'\x00\x00'), None
+    yield 'unknown encapsulation', _set(valid, 0, b'\x00\x07'), True
+    yield 'not CDR', _set(valid, 0, b'\x07\x01'), True
+    yield 'doubled', valid + valid, None
+    yield 'empty', b'', True
+    rng = random.Random(seed)
+    for index in range(100):
+        yield f'random {index}', rng.randbytes(rng.randrange(0, 2 * len(valid) + 16)), None
+    for index in range(100):
+        yield (f'random after a header {index}',
+               valid[:4] + rng.randbytes(rng.randrange(0, 2 * len(valid))), None)
+
+
+def odometry(stamp, pose, twist, frame_id='odom', child_frame_id='base_link'):
+    """Serialized Odometry with a planar pose and body twist."""
+    return OdometryWriter(frame_id, child_frame_id).pack(stamp, pose, twist)
+
+
+def odometry_doubles(data):
+    """
+    Offsets of every double of a serialized Odometry with these frame ids, and the judge of
+    a value put there: what a planar cart's odometry says (x, y, the quaternion, v_x, v_y, w)
+    must be finite and plausible, the rest (z, roll and pitch rates, covariances) is unread.
+    """
+    start = len(data) - 8 * (7 + 36 + 6 + 36)
+    position, quaternion = (start, start + 8), range(start + 24, start + 56, 8)
+    twist = start + 8 * 43
+    speeds, turn_rate = (twist, twist + 8), twist + 40
+
+    def refused(offset, value):
+        if offset in quaternion:
+            return True  # no longer of unit length
+        if offset in position:  # a plausible one far off is a jump in real time
+            return True if not abs(value) <= 1e6 else None
+        if offset in speeds or offset == turn_rate:
+            return not abs(value) <= 1e3
+        return None if offset == start + 16 else False
+
+    return range(start, len(data), 8), refused
+
+
+def odometry_cases(valid):
+    """The cases of an odometry message, and of one with other frame ids and covariances."""
+    yield from cases(valid, *odometry_doubles(valid))
+    stamp, pose, twist = PlanarReader()(valid)
+    msg = fill_odometry(make_odometry('map_frame_of_another_length', 'x'), time_from_ns(stamp),
+                        pose, twist)
+    msg.pose.covariance = [0.01] * 36
+    other = serialize_message(msg)
+    yield 'other frame ids', other, False
+    yield from ((f'other frame ids, {name}', data, refused) for name, data, refused in
+                cases(other, *odometry_doubles(other), seed=1))
+
+
+def torque_cases(valid):
+    """The cases of a torque command: the package's own form and one with a layout."""
+    def refused(offset, value):
+        return not math.isfinite(value)  # a finite torque is taken, and saturated
+
+    yield from cases(valid, (20, 28), refused, stamped=False)
+    msg = Float64MultiArray(data=[1.0, -1.0])
+    msg.layout.dim = [MultiArrayDimension(label='wheels', size=2, stride=2)]
+    laid_out = serialize_message(msg)
+    yield 'laid out', laid_out, False
+    yield from ((f'laid out, {name}', data, refused) for name, data, refused in
+                cases(laid_out, (len(laid_out) - 16, len(laid_out) - 8), refused, stamped=False,
+                      seed=2))
+    yield 'three entries', serialize_message(Float64MultiArray(data=[1.0, 1.0, 1.0])), True
+    yield 'no entries', serialize_message(Float64MultiArray(data=[])), True
+
+
+def clock_cases(valid):
+    yield from cases(valid)
+
+
+# ---------------------------------------------------------------- the nodes under fuzz
+
+class Capture:
+    """Every message a node publishes, by topic, instead of sending it."""
+
+    def __init__(self, node):
+        self.messages = []
+        for publisher in node.publishers:
+            publisher.publish = (lambda data, topic=publisher.topic_name:
+                                 self.messages.append((topic, data)))
+
+    def since(self, index):
+        return self.messages[index:]
+
+
+def check_published(messages, max_torque=MAX_TORQUE):
+    """Nothing published is non-finite, implausible or beyond the torque limit."""
+    for topic, data in messages:
+        if topic.endswith('wheel_torques'):
+            torque = read_float64_array(data)
+            assert len(torque) == 2 and all(map(math.isfinite, torque)), torque
+            assert all(abs(value) <= max_torque for value in torque), torque
+        elif topic.endswith(('odom', 'reference')):
+            _, pose, twist = PlanarReader()(data)
+            assert not implausible(pose, twist), (topic, pose, twist)
+        elif topic.endswith('joint_states'):
+            msg = deserialize_message(data, JointState)
+            values = [*msg.position, *msg.velocity, *msg.effort]
+            assert all(map(math.isfinite, values)), values
+            assert all(abs(value) <= max_torque for value in msg.effort)
+        elif topic == '/clock':
+            assert read_stamp(data) >= 0
+
+
+def callbacks(node):
+    return {subscription.topic_name: subscription.callback for subscription in node.subscriptions}
+
+
+def fuzz(node, capture, topic, make_cases, valid, valid_round, request, clock=None):
+    """
+    Feed every case ``make_cases(valid)`` to ``topic``'s callback; after each, ``valid_round``
+    must hold.
+
+    With ``clock`` (a function giving the node's time in ns), the cases of a node that judges
+    stamps by its clock are stamped afresh as they go in, unless the case is about the stamp.
+    """
+    valid_round()
+    original = valid[4:12]
+    count = 0
+    drops = node.diagnostics.drops.counts
+    for name, data, refused in make_cases(valid):
+        if clock is not None and len(data) >= 12:
+            if data[4:12] == original:
+                sec, nanosec = divmod(clock(), 10**9)
+                data = data[:4] + struct.pack('<iI', sec, nanosec) + data[12:]
+        callback = callbacks(node)[topic]
+        start, dropped = len(capture.messages), sum(drops.values())
+        try:
+            callback(data)
+        except Exception as error:  # an exception here would end the node's executor
+            pytest.fail(f'{topic}, {name}: the callback raised {error!r}')
+        check_published(capture.since(start))
+        if refused is not None:
+            assert sum(drops.values()) - dropped == int(refused), (
+                f'{topic}, {name}: {"taken" if refused else "dropped"}')
+        try:
+            valid_round()
+        except AssertionError as error:
+            raise AssertionError(f'{topic}, after {name}: {error}') from None
+        count += 1
+    CASE_COUNTS[request.node.name] = count
+    print(f'{request.node.name}: {count} cases')
+    return count
+
+
+CART = CartParameters()
+
+
+def expected_torque(law, pose, twist, reference_pose, reference_twist, max_torque=MAX_TORQUE):
+    sample = ReferenceSample(reference_pose, reference_twist, (0.0, 0.0, 0.0))
+    return saturate(law.torque(pose, world_velocity(pose, twist), sample), max_torque)
+
+
+# ---------------------------------------------------------------- controller
+
+CONTROLLER_OVERRIDES = {'max_torque': MAX_TORQUE, 'max_clock_skew': 0.0}
+
+
+class ControllerDriver:
+    """A controller node and valid rounds of its inputs: the answer must be the law's."""
+
+    POSE, TWIST = (0.1, 1.0, 0.0), (0.5, 0.1, 0.1)
+    TARGET, TARGET_TWIST = (0.0, 0.0, 0.0), (2.5, 1.0, 1.0)
+
+    def __init__(self, context, mode):
+        self.realtime = mode == 'realtime'
+        self.node = ControllerNode(context=context, parameter_overrides=[
+            Parameter(name, value=value) for name, value in
+            dict(CONTROLLER_OVERRIDES, mode=mode).items()])
+        self.node._subscribe()
+        self.law = LAWS['paper'](CART, 1000.0, 100.0, False)
+        self.stamp = 10**12
+        self.capture = Capture(self.node)
+
+    def now(self):
+        return self.node.get_clock().now().nanoseconds if self.realtime else self.stamp
+
+    def base(self, topic):
+        """
+        A valid message of ``topic`` for the cases to be made from: stamped now in real time
+        (newer than any accepted yet), with the last answered stamp in lockstep (so that a
+        case taken for a valid message asks for no second answer).
+        """
+        stamp = self.now()
+        if topic == '/odom':
+            return odometry(stamp, self.POSE, self.TWIST)
+        return odometry(stamp, self.TARGET, self.TARGET_TWIST, child_frame_id='reference')
+
+    def round(self):
+        """One valid (reference, odometry) pair: exactly one command, the law's torque."""
+        expected = expected_torque(self.law, self.POSE, self.TWIST, self.TARGET,
+                                   self.TARGET_TWIST)
+        deadline = time.monotonic() + 1.0
+        while True:
+            self.stamp = max(self.stamp + 1, self.now()) if self.realtime else self.stamp + MS
+            start = len(self.capture.messages)
+            subscriptions = callbacks(self.node)
+            subscriptions['/reference'](odometry(self.stamp, self.TARGET, self.TARGET_TWIST,
+                                                 child_frame_id='reference'))
+            subscriptions['/odom'](odometry(self.stamp, self.POSE, self.TWIST))
+            if self.realtime:
+                self.node._on_timer()
+            answers = [read_float64_array(data) for topic, data in self.capture.since(start)
+                       if topic == '/wheel_torques']
+            # In real time an accepted case that was far off makes the next valid input a
+            # jump: it is refused until input_timeout has passed, and the stream starts
+            # afresh. That takes real time; nothing else may.
+            if answers == [pytest.approx(expected, rel=1e-12)] or not self.realtime:
+                break
+            assert time.monotonic() < deadline, answers
+        assert answers == [pytest.approx(expected, rel=1e-12)], (answers, expected)
+
+
+@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
+@pytest.mark.parametrize('topic', ['/odom', '/reference'])
+def test_controller_survives_any_input(ros_context, request, mode, topic):
+    driver = ControllerDriver(ros_context, mode)
+    try:
+        fuzz(driver.node, driver.capture, topic, odometry_cases, driver.base(topic),
+             driver.round, request, driver.now if driver.realtime else None)
+    finally:
+        driver.node.destroy_node()
+
+
+@pytest.mark.parametrize('max_torque', [0.0, MAX_TORQUE])
+def test_an_absurd_odometry_never_reaches_the_wheels(ros_context, max_torque):
+    """One x = 1e100 once gave -2.5e102 N m with no torque limit: now it is refused."""
+    node = ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('max_torque', value=max_torque)])
+    node._subscribe()
+    capture = Capture(node)
+    on = callbacks(node)
+    for stamp, x in ((MS, 0.1), (2 * MS, 1e100), (3 * MS, 1e6 + 1), (4 * MS, -3e7)):
+        on['/reference'](odometry(stamp, (0.0, 0.0, 0.0), (2.5, 1.0, 1.0)))
+        on['/odom'](odometry(stamp, (x, 1.0, 0.0), (0.0, 0.0, 0.0)))
+    torques = [read_float64_array(data) for topic, data in capture.messages
+               if topic == '/wheel_torques']
+    assert len(torques) == 1 and all(abs(value) < 1e3 for value in torques[0]), torques
+    assert node.diagnostics.drops.counts == {'odom': 3}
+    node.destroy_node()
+
+
+# ---------------------------------------------------------------- plant
+
+# A physical cart (I > m d^2), so that the valid steps' braking torques brake.
+PLANT_OVERRIDES = {'max_torque': MAX_TORQUE, 'initial_pose': [0.1, 1.0, 0.0], 'inertia': 15.0}
+
+
+class PlantDriver:
+    """A plant node stepped with valid torques (and clock or follower odometry)."""
+
+    def __init__(self, context, mode, **overrides):
+        self.mode = mode
+        self.node = PlantNode(context=context, parameter_overrides=[
+            Parameter(name, value=value) for name, value in
+            dict(PLANT_OVERRIDES, mode=mode, **overrides).items()])
+        self.capture = Capture(self.node)
+        self.follower = not self.node._owns_clock
+        # Its peers are taken as matched: the start gate opens at its first poll.
+        self.node._gate._requirements = []
+        self.node._gate._poll()
+        self.clock = ClockWriter()
+
+    def braking_torque(self):
+        """The torque that stops the cart's v and w within a period (whatever cases moved it)."""
+        cart, period = self.node.configuration.cart, self.node.configuration.control_period
+        _, _, _, v, w = self.node.state
+        total = -v * cart.wheel_radius * cart.mass / period
+        difference = (-w * cart.wheel_radius * (cart.inertia - cart.mass * cart.com_offset**2)
+                      / (cart.half_track * period))
+        return saturate((0.5 * (total + difference), 0.5 * (total - difference)), MAX_TORQUE)
+
+    def step(self):
+        """One valid step: the step's torque (and its clock) give the next step's odometry."""
+        node, on = self.node, callbacks(self.node)
+        index = node.step_index
+        start = len(self.capture.messages)
+        torque = self.braking_torque()
+        if self.mode == 'realtime':
+            on['/wheel_torques'](Float64PairWriter().pack(*torque))
+            assert node._torque == torque
+            node._last_tick = time.monotonic() - node.configuration.control_period
+            node._realtime_tick()
+            assert node.step_index > index
+        else:
+            for topic in node._followers:
+                on[topic](odometry(node.sim_time_ns, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            if self.follower:
+                on['/clock'](self.clock.pack(node.sim_time_ns))
+            on['/wheel_torques'](Float64PairWriter().pack(*torque))
+            if self.follower:
+                on['/clock'](self.clock.pack(node.sim_time_ns))
+            assert node.step_index == index + 1
+            published = [topic for topic, _ in self.capture.since(start)]
+            assert node.get_namespace().rstrip('/') + '/odom' in published, published
+        if '/reference' in on:
+            x, y = node.state[:2]
+            stamp = (node.get_clock().now().nanoseconds if self.mode == 'realtime'
+                     else node.sim_time_ns)
+            on['/reference'](odometry(stamp, (x + 0.1, y, 0.0), (node.state[3], 0.0, 0.0)))
+        assert not node.done.done(), node.stop_reason
+
+    def base(self, topic):
+        node = self.node
+        if topic == '/wheel_torques':
+            return Float64PairWriter().pack(0.5, -0.5)
+        if topic == '/clock':
+            return self.clock.pack(node.sim_time_ns + node._period_ns)
+        x, y = node.state[:2]
+        stamp = (node.get_clock().now().nanoseconds if self.mode == 'realtime'
+                 else node.sim_time_ns)
+        return odometry(stamp, (x + 0.1, y, 0.0), (0.0, 0.0, 0.0))
+
+
+PLANTS = {
+    'lockstep clock owner': ('lockstep', {'follower_topics': ['/cart1/odom']},
+                             ['/wheel_torques', '/reference', '/cart1/odom']),
+    'lockstep follower': ('lockstep', {'publish_clock': False},
+                          ['/wheel_torques', '/reference', '/clock']),
+    'realtime': ('realtime', {}, ['/wheel_torques', '/reference']),
+}
+
+
+@pytest.mark.parametrize('plant, topic', [(plant, topic) for plant, (_, _, topics)
+                                          in PLANTS.items() for topic in topics])
+def test_plant_survives_any_input(ros_context, request, plant, topic):
+    mode, overrides, _ = PLANTS[plant]
+    driver = PlantDriver(ros_context, mode, **overrides)
+    make = {'/wheel_torques': torque_cases, '/clock': clock_cases}.get(topic, odometry_cases)
+    try:
+        driver.step()  # the first torque subscribes the plant to reference
+        # The plant judges a reference's stamp by its own clock, sim time in lockstep: a case
+        # is stamped between the valid steps' references.
+        clock = ((lambda: driver.node.get_clock().now().nanoseconds) if mode == 'realtime'
+                 else (lambda: driver.node.sim_time_ns + driver.node._period_ns // 2))
+        fuzz(driver.node, driver.capture, topic, make, driver.base(topic), driver.step, request,
+             clock if topic == '/reference' else None)
+        assert sum(driver.node.diagnostics.drops.counts.values())
+    finally:
+        driver.node.destroy_node()
+
+
+def test_a_refused_torque_stream_is_a_warning_and_zero_torque(ros_context):
+    driver = PlantDriver(ros_context, 'realtime')
+    node, on = driver.node, callbacks(driver.node)
+    driver.step()
+    for _ in range(3):
+        on['/wheel_torques'](Float64PairWriter().pack(math.nan, 1.0))
+        node._realtime_tick()
+        assert node._torque == (0.0, 0.0)
+        assert node.diagnostics._level == node.diagnostics.WARN
+        assert 'refused' in node.diagnostics._message
+    driver.step()
+    assert node.diagnostics._message == 'running'
+    node.destroy_node()
+
+
+# ---------------------------------------------------------------- reference
+
+class ReferenceDriver:
+    def __init__(self, context, **overrides):
+        self.node = ReferenceNode(context=context, parameter_overrides=[
+            Parameter(name, value=value) for name, value in overrides.items()])
+        self.capture = Capture(self.node)
+        self.node._subscribe()
+        self.tick = 0
+        self.circle = Circle()
+        self.published = {}
+
+    def clock_round(self):
+        """
+        A tick of /clock: the reference of that time has been published (with the tick, or a
+        step ahead of it), and every reference published is the circle's at its stamp.
+        """
+        self.tick += MS
+        start = len(self.capture.messages)
+        callbacks(self.node)['/clock'](ClockWriter().pack(self.tick))
+        published = {PlanarReader()(data)[0]: PlanarReader()(data)[1]
+                     for topic, data in self.capture.since(start) if topic == '/reference'}
+        for stamp, pose in published.items():
+            assert pose == pytest.approx(self.circle.sample(stamp * 1e-9).pose, abs=1e-9)
+        self.published.update(published)
+        assert self.tick in self.published, sorted(published)
+
+    def chase_round(self):
+        """A target odometry is passed on as the reference, stamp and all."""
+        self.tick += MS
+        start = len(self.capture.messages)
+        target = odometry(self.tick, (1.0, 2.0, 0.5), (1.0, 0.0, 0.2), child_frame_id='t')
+        callbacks(self.node)['/target/odom'](target)
+        published = [PlanarReader()(data) for topic, data in self.capture.since(start)
+                     if topic == '/reference']
+        stamp, pose, twist = PlanarReader()(target)
+        assert [entry[0] for entry in published] == [stamp]
+        assert published[0][1] == pytest.approx(pose, abs=1e-12)
+        assert published[0][2] == pytest.approx(twist, abs=1e-12)
+
+
+def test_reference_survives_any_clock(ros_context, request):
+    driver = ReferenceDriver(ros_context)
+    try:
+        fuzz(driver.node, driver.capture, '/clock', clock_cases, ClockWriter().pack(MS),
+             driver.clock_round, request)
+        assert driver.node.diagnostics.drops.counts['/clock']
+    finally:
+        driver.node.destroy_node()
+
+
+def test_chase_reference_survives_any_target(ros_context, request):
+    driver = ReferenceDriver(ros_context, shape='chase')
+    try:
+        fuzz(driver.node, driver.capture, '/target/odom', odometry_cases,
+             odometry(MS, (1.0, 2.0, 0.5), (1.0, 0.0, 0.2)), driver.chase_round, request)
+        assert driver.node.diagnostics.drops.counts['target odometry']
+    finally:
+        driver.node.destroy_node()

@@ -24,7 +24,9 @@ directory's own name), laid out as rosbag2 on Jazzy writes them:
 
 A writer killed before :meth:`BagWriter.close` leaves its last file without a summary and the
 bag without ``metadata.yaml``. :func:`read_messages` and :func:`read_metadata` read such a bag
-up to its last complete chunk; :func:`reindex` repairs it for every other reader.
+up to its last complete chunk; :func:`reindex` repairs it for every other reader. A writer
+whose write fails (a full disk) ends its files where they are on disk, without summary, and
+writes ``metadata.yaml`` (:class:`BagWriteError`).
 
 This module imports no ROS package, so plotting and analysis tools can use it on a machine
 without ROS. The message definitions and type hashes come from the ``.msg`` and ``.json``

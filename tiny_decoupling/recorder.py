@@ -3,10 +3,12 @@ Record ROS 2 topics to a rosbag2-compatible MCAP bag without rosbag2.
 
 The recorder behaves like ``ros2 bag record`` on Jazzy, as far as this package needs it:
 
-- It subscribes to a topic once a publisher of it is in the graph (the graph is polled on a
-  steady-clock timer), with the QoS rosbag2 adapts to the offers: reliable unless every
+- It subscribes to a topic once a publisher of its type is in the graph (the graph is polled
+  on a steady-clock timer), with the QoS rosbag2 adapts to the offers: reliable unless every
   publisher is best-effort, transient-local if every publisher is, and a deep queue so a
-  burst is not dropped.
+  burst is not dropped. The type is the one asked for (``--topics /odom:nav_msgs/msg/Odometry``)
+  or else the first one offered; publishers of other types on the topic are warned about and
+  left out of the QoS and the type hash, and never make the recorder give the topic up.
 - Messages are taken raw and written as received (CDR); the log time is the node clock at
   receipt, so ``use_sim_time`` gives sim-time stamps like ``--use-sim-time``, the publish
   time the publisher's source timestamp, as rosbag2 Jazzy writes them.
@@ -16,6 +18,9 @@ The recorder behaves like ``ros2 bag record`` on Jazzy, as far as this package n
 - The chunk in progress goes to the OS when it is full and at least every ``flush_period``
   seconds, so a recorder killed with SIGKILL loses at most that much; ``recorder --reindex``
   then repairs the bag (see docs/recording.md).
+
+A write that fails (disk full, I/O error) stops the recording: the bag ends where it is on
+disk, with ``metadata.yaml``, and the executable says so in one line and exits with 1.
 
 A subscription whose queue overflows drops messages silently: rclpy reports nothing, and
 the DDS "message lost" event stays silent for it (measured with Fast DDS). The recorder

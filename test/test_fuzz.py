@@ -17,6 +17,7 @@ import time
 
 from nav_msgs.msg import Odometry
 import pytest
+import rclpy
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
@@ -495,3 +496,57 @@ def test_chase_reference_survives_any_target(ros_context, request):
         assert driver.node.diagnostics.drops.counts['target odometry']
     finally:
         driver.node.destroy_node()
+
+
+# ---------------------------------------------------------------- over DDS, the whole loop
+
+def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
+    """
+    A stranger on the graph sends 3 bytes on /clock and a NaN reference in the middle of a
+    lockstep run: the run ends exactly where the math core's closed loop does.
+    """
+    from conftest import make_test_executor
+    from rosgraph_msgs.msg import Clock
+
+    from tiny_decoupling.closed_loop import run_closed_loop
+    from tiny_decoupling.control import PaperLaw
+    from tiny_decoupling.messages import CONTROL_QOS
+
+    duration = 1.0
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('duration', value=duration)])
+    reference = ReferenceNode(context=ros_context)
+    controller = ControllerNode(context=ros_context)
+    stranger = rclpy.create_node('stranger', context=ros_context)
+    clock = stranger.create_publisher(Clock, '/clock', CONTROL_QOS)
+    nan_reference = stranger.create_publisher(Odometry, 'reference', CONTROL_QOS)
+    sent = []
+
+    def on_joint_state(data):
+        # Once half the run is over and both are matched (the reference node with /clock,
+        # controller and plant with reference), once.
+        tick = read_stamp(data)
+        if (tick >= 500 * MS and not sent and clock.get_subscription_count() >= 1
+                and nan_reference.get_subscription_count() >= 2):
+            clock.publish(b'\x00\x01\x00')
+            nan_reference.publish(odometry(tick + MS, (math.nan, 0.0, 0.0), (2.5, 1.0, 1.0)))
+            sent.append(tick)
+
+    stranger.create_subscription(JointState, 'joint_states', on_joint_state, CONTROL_QOS,
+                                 raw=True)
+    executor = make_test_executor(ros_context)
+    nodes = (plant, reference, controller, stranger)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
+        assert plant.done.result() == 'finished' and sent
+        assert reference.diagnostics.drops.counts == {'/clock': 1}
+        assert controller.diagnostics.drops.counts == {'reference': 1}
+        assert plant.diagnostics.drops.counts == {'reference': 1}
+        expected = run_closed_loop(CART, PaperLaw(CART, 1000.0, 100.0, False), Circle(),
+                                   (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
+        assert plant.state == pytest.approx(tuple(expected.state[-1]), rel=1e-9, abs=1e-12)
+    finally:
+        for node in nodes:
+            node.destroy_node()

@@ -368,3 +368,31 @@ def test_plant_limits_the_torque_it_applies(ros_context, second_context):
     finally:
         plant.destroy_node()
         harness.node.destroy_node()
+
+
+def test_lockstep_diagnostics_say_what_the_nodes_do(ros_context):
+    """In lockstep, as in real time, /diagnostics says running and tracking, not 'starting'."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('duration', value=0.5)])
+    reference = ReferenceNode(context=ros_context)
+    controller = ControllerNode(context=ros_context)
+    listener = rclpy.create_node('listener', context=ros_context)
+    statuses = []
+    listener.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda msg: statuses.extend((status.name, status.message) for status in msg.status), 100)
+    executor = make_test_executor(ros_context)
+    nodes = (plant, reference, controller, listener)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
+        assert plant.done.result() == 'finished'
+        # What each says now (it says it again every second, for late listeners).
+        spin_until(executor, lambda: {('/plant', 'finished: ran 500 steps'),
+                                      ('/controller', 'tracking'),
+                                      ('/reference', 'publishing')} <= set(statuses))
+    finally:
+        for node in nodes:
+            node.destroy_node()

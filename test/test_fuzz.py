@@ -550,3 +550,63 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(ros_context, second_context,
+                                                                     tmp_path):
+    """
+    A recorder writes what it receives as it is: malformed messages are recorded byte for
+    byte (a bag is a record of the wire), nothing ends it, and its bag closes and reads back.
+    """
+    from conftest import make_test_executor, spin_until
+    from rclpy._rclpy_pybind11 import RCLError
+    from rosgraph_msgs.msg import Clock
+
+    from tiny_decoupling.bag import read_messages
+    from tiny_decoupling.messages import CONTROL_QOS
+    from tiny_decoupling.recorder import Recorder
+
+    topics = {'/odom': (Odometry, odometry_cases, odometry(MS, (0.1, 1.0, 0.0), (1, 0, 0))),
+              '/wheel_torques': (Float64MultiArray, torque_cases,
+                                 Float64PairWriter().pack(1.0, -1.0)),
+              '/clock': (Clock, clock_cases, ClockWriter().pack(MS))}
+    stranger = rclpy.create_node('stranger', context=second_context)
+    publishers = {topic: stranger.create_publisher(msg_type, topic, CONTROL_QOS)
+                  for topic, (msg_type, _, _) in topics.items()}
+    recorder = Recorder(tmp_path / 'bag', {
+        '/odom': 'nav_msgs/msg/Odometry', '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
+        '/clock': 'rosgraph_msgs/msg/Clock'}, context=ros_context)
+    executors = [make_test_executor(ros_context), make_test_executor(second_context, 'single')]
+    executors[0].add_node(recorder)
+    executors[1].add_node(stranger)
+
+    def spin(condition):
+        def step():
+            executors[1].spin_once(timeout_sec=0.0)
+            return condition()
+        spin_until(executors[0], step)
+
+    sent = {topic: [] for topic in topics}
+    try:
+        spin(lambda: all(count == 1 for count in recorder.matched_publishers().values()))
+        for topic, (_, make_cases, valid) in topics.items():
+            # Every 13th case, the valid message last; what the middleware refuses to send
+            # (Fast DDS: payloads too short for a CDR header) never reaches anyone.
+            chosen = [data for index, (_, data, _) in enumerate(make_cases(valid))
+                      if index % 13 == 0] + [valid]
+            for data in chosen:
+                try:
+                    publishers[topic].publish(data)
+                except RCLError:
+                    continue
+                sent[topic].append(data)
+                spin(lambda: recorder.message_counts[topic] == len(sent[topic]))
+        recorder.close()
+        recorded = {topic: [] for topic in topics}
+        for topic, _, _, data in read_messages(tmp_path / 'bag'):
+            recorded[topic].append(bytes(data))
+        assert recorded == sent
+        assert sum(map(len, sent.values())) > 500
+    finally:
+        recorder.destroy_node()
+        stranger.destroy_node()

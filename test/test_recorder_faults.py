@@ -326,6 +326,53 @@ def test_metadata_that_cannot_be_written_leaves_no_half_file(tmp_path):
     assert bag.reindex(directory)['message_count'] == 1
 
 
+@pytest.mark.parametrize('when', ['receiving', 'closing'])
+def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executor(
+        ros_context, second_context, tmp_path, when):
+    recorder = Recorder(tmp_path / 'bag', {'/blob': BLOB}, chunk_size=16 * 1024,
+                        context=ros_context)
+    executor = make_test_executor(ros_context)
+    executor.add_node(recorder)
+    node = rclpy.create_node('blobs', context=second_context)
+    publisher = node.create_publisher(UInt8MultiArray, '/blob', QoSProfile(depth=100))
+    sent = 0
+
+    def publish(count):
+        nonlocal sent
+        for _ in range(count):
+            publisher.publish(UInt8MultiArray(data=struct.pack('<I', sent) + bytes(4092)))
+            sent += 1
+
+    try:
+        spin_until(executor, lambda: recorder.matched_publishers()['/blob'] == 1
+                   and publisher.get_subscription_count() == 1)
+        publish(10)
+        spin_until(executor, lambda: recorder.message_counts['/blob'] == 10)
+        stream = recorder._bag._files[-1].stream
+        stream._file = FailingFile(stream._file, 30 * 1024 if when == 'receiving' else 0, True)
+        if when == 'receiving':
+            # The executor spins on: the error ends the recording, not the process.
+            while not recorder.done.done():
+                publish(5)
+                spin_until(executor, lambda: recorder.done.done()
+                           or recorder.message_counts['/blob'] == sent)
+            assert recorder.failure is not None
+        with pytest.raises(bag.BagWriteError) as raised:
+            recorder.on_exit()
+        assert raised.value is recorder.failure
+        assert raised.value.errno == errno.ENOSPC
+        assert 'metadata.yaml written' in str(raised.value)
+        received = recorder.message_counts['/blob']
+    finally:
+        recorder.destroy_node()
+        node.destroy_node()
+    read = [struct.unpack_from('<I', deserialize_message(data, UInt8MultiArray).data)[0]
+            for _, _, _, data in bag.read_messages(tmp_path / 'bag')]
+    # What the failed chunk held is lost: at most 4 of these messages.
+    assert read == list(range(len(read))) and received - 4 <= len(read) <= received
+    assert bag.read_metadata(tmp_path / 'bag')['message_count'] == len(read)
+
+
 # ----------------------------------------------------------------------------------------------
 # A disk that fails: the executables on a real one
 

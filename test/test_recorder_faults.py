@@ -465,7 +465,7 @@ def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(
     assert finished.returncode == 1
     assert 'Traceback' not in finished.stderr
     [line] = failure_lines(finished.stderr)
-    assert 'No space left on device' in line and 'the bag is as it was' in line
+    assert 'No space left on device' in line and 'no file is left half-written' in line
     assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
     # With room again it completes the file with its summary.
     remount(small_disk, 'size=6m')

@@ -586,7 +586,7 @@ def reindex_main(bag_dir) -> int:
         print(f'error: {error}', file=sys.stderr)
         return 2
     except OSError as error:
-        print(f'recorder: {error}; the bag is as it was', file=sys.stderr)
+        print(f'recorder: {error}; no file is left half-written', file=sys.stderr)
         return 1
     print(f'reindexed {bag_dir}: {info["message_count"]} messages in '
           f'{len(info["relative_file_paths"])} files, metadata.yaml written')

@@ -17,7 +17,8 @@ Python costs the loop from what the package's own checks and features cost. Also
 the math core alone (one control period of plant integration and control law, no ROS), and
 the paper's 20 s run through ``sim``, recorded, in processes and composed.
 Medians of ``--repeat`` runs, interleaved; on a shared 2-core machine quote the ratios.
-Asserts nothing.
+Asserts nothing. SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped, nothing is
+written, exit code 0; they end by themselves if bench is killed outright.
 """
 
 import argparse
@@ -33,6 +34,7 @@ import tempfile
 import time
 
 from .composition import command, create_node, NodeSpec, run_nodes, stop_processes
+from .lifetime import child_environment, end_with_parent, StopSignals
 
 PAPER = 'paper.yaml'
 LOOP_KINDS = ('floor', 'bytes floor', 'lean', 'package')
@@ -269,10 +271,12 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
 def floor_process(spec_json, steps, kind):
     """The body of one floor (or lean) process; a clock owner prints its microseconds a step."""
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
     from .node_runtime import make_executor
     spec = NodeSpec.from_json(spec_json)
-    rclpy.init()
+    end_with_parent()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = floor_node(spec, steps, kind=kind)
     executor = make_executor()
     executor.add_node(node)
@@ -337,12 +341,13 @@ def in_processes(kind, carts, steps, environment):
 def composed(kind, carts, steps):
     """Microseconds a step of a run composed in this process on one EventsExecutor."""
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
     from .node_runtime import make_executor
     params = config_path(PAPER)
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     context = rclpy.Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     nodes = []
     executor = make_executor(context)
     try:
@@ -394,11 +399,18 @@ def paper_run(composition, environment):
     with tempfile.TemporaryDirectory() as out:
         arguments = [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
                      config_path(PAPER), '--duration', '20', '--out', out]
-        result = subprocess.run(arguments + ['--in-process'] * (composition == 'composed'),
-                                env=environment, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True, timeout=900)
-        if result.returncode != 0:
-            return None, result.stderr.strip().splitlines()[-1]
+        log = open(Path(out, 'sim.log'), 'w+')
+        process = subprocess.Popen(arguments + ['--in-process'] * (composition == 'composed'),
+                                   env=environment, stdout=subprocess.DEVNULL, stderr=log)
+        try:
+            process.wait(timeout=900)
+            log.seek(0)
+            errors = log.read()
+        finally:
+            # Interrupted, sim too is asked to stop: it stops its nodes and closes its bag.
+            stop_processes([(process, log)], signal.SIGTERM, timeout=30)
+        if process.returncode != 0:
+            return None, errors.strip().splitlines()[-1]
         summary = json.loads(Path(out, 'summary.json').read_text())
     return summary['real_time_factor'], summary['final_position_error_m']
 
@@ -511,6 +523,8 @@ def main(args=None):
     parser.add_argument('--floor-kind', default='bytes floor', choices=LOOP_KINDS[:3],
                         help=argparse.SUPPRESS)
     options = parser.parse_args(args)
+    # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
+    signals = StopSignals(interrupt=True)
     if options.floor_node:
         floor_process(options.floor_node, options.steps, options.floor_kind)
         return 0
@@ -518,8 +532,12 @@ def main(args=None):
         options.carts.insert(0, 1)  # the fleet's per-cart cost is against one cart's
     domain = str(220 + os.getpid() % 10)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain)
-    environment = dict(os.environ)
-    runs = measure(options, environment)
+    environment = child_environment()
+    try:
+        runs = measure(options, environment)
+    except KeyboardInterrupt:
+        print(f'bench: stopped by {signals.requested}; nothing written', file=sys.stderr)
+        return 0
     rows = table(runs, options.carts)
     print_report(rows, runs, options)
     if options.out:

@@ -11,7 +11,8 @@ processes, and reduces each run to a few numbers.
 
 ``compare [--out DIR] [--duration S] [--quick]`` writes ``DIR/comparison.md`` (a Markdown
 table), ``DIR/comparison.json`` and ``DIR/comparison_error.png`` (position error against
-time, one line per run) and prints the table.
+time, one line per run) and prints the table. SIGINT, SIGTERM or SIGHUP stop it once the
+runs under way are done (the others are dropped): nothing is written, exit code 0.
 """
 
 import argparse
@@ -21,6 +22,7 @@ import json
 import math
 import os
 from pathlib import Path
+import signal
 import sys
 import time
 
@@ -29,6 +31,7 @@ import numpy as np
 from tiny_decoupling.analysis import settling_time
 from tiny_decoupling.closed_loop import run_closed_loop
 from tiny_decoupling.control import LAWS
+from tiny_decoupling.lifetime import end_with_parent, STOP_SIGNALS, StopSignals
 from tiny_decoupling.model import CartParameters
 from tiny_decoupling.trajectory import make_reference
 
@@ -379,6 +382,16 @@ def _run(arguments):
     return run_configuration(*arguments)
 
 
+def _start_worker(parent):
+    """
+    Set up a worker process: the parent alone answers the stop signals (Ctrl-C reaches the
+    whole process group), and the worker dies with it; it has nothing to close.
+    """
+    for number in STOP_SIGNALS:
+        signal.signal(number, signal.SIG_IGN)
+    end_with_parent(parent, signal.SIGKILL)
+
+
 def default_jobs():
     """Count the CPUs this process may use: the default number of processes."""
     try:
@@ -409,8 +422,13 @@ def run_comparison(configurations, settings=Settings(), jobs=None):
     tasks = [(configuration, settings) for configuration in configurations]
     if jobs == 1 or len(tasks) < 2:
         return [_run(task) for task in tasks]
-    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), initializer=_start_worker,
+                               initargs=(os.getpid(),))
+    try:
         return list(pool.map(_run, tasks))
+    finally:
+        # Interrupted, the runs not started are dropped; those under way end first.
+        pool.shutdown(cancel_futures=True)
 
 
 def _number(value, unit_width=3):
@@ -735,6 +753,8 @@ def main(args=None):
     parser.add_argument('--jobs', type=int, default=None,
                         help='processes to run in (default: the CPUs available)')
     options = parser.parse_args(args)
+    # A stop signal raises KeyboardInterrupt (see run_comparison for the workers).
+    signals = StopSignals(interrupt=True)
     duration = options.duration
     if duration is None:
         duration = QUICK_DURATION if options.quick else Settings.duration
@@ -747,7 +767,11 @@ def main(args=None):
     settings = Settings(duration=duration)
     jobs = options.jobs or default_jobs()
     started = time.perf_counter()
-    outcomes = run_comparison(default_configurations(), settings, jobs)
+    try:
+        outcomes = run_comparison(default_configurations(), settings, jobs)
+    except KeyboardInterrupt:
+        print(f'compare: stopped by {signals.requested}; nothing written', file=sys.stderr)
+        return 0
     wall_time = time.perf_counter() - started
     paths, text = write_comparison(outcomes, settings, options.out, wall_time, jobs)
     print(text, end='')

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import json
 import subprocess
 import sys
+import time
 
 import yaml
 
@@ -108,17 +109,24 @@ def command(spec, params_file):
     return arguments
 
 
-def stop_processes(processes, signum, timeout):
+def stop_processes(processes, signum, timeout, spin=None):
     """
     Send ``signum`` to each running process of ``processes`` ((Popen, log file) pairs), wait
-    up to ``timeout`` seconds for each, kill those that hang, and close the logs.
+    up to ``timeout`` seconds for them all, kill those that hang, and close the logs.
+
+    ``spin``, if given, is called over and over while waiting (an executor's ``spin_once``
+    with a short timeout: a recorder that takes the processes' last messages).
     """
+    processes = list(processes)
     for process, _ in processes:
         if process.poll() is None:
             process.send_signal(signum)
+    deadline = time.monotonic() + timeout
     for process, log in processes:
+        while spin is not None and process.poll() is None and time.monotonic() < deadline:
+            spin()
         try:
-            process.wait(timeout=timeout)
+            process.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()

@@ -10,14 +10,15 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 from dataclasses import dataclass
 import faulthandler
 import os
-import signal
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
@@ -29,6 +30,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from .guards import DropCounter
+from .lifetime import end_with_parent, StopSignals
 from .model import CartParameters
 
 
@@ -316,9 +318,30 @@ def make_executor(context=None):
 
 
 TEARDOWN_TIMEOUT = 20.0  # s an executable may take to let go of its node and its context
+# s a stopping node waits, at most, for its reliable subscribers to have what it published.
+LAST_MESSAGES_TIMEOUT = 0.5
 
 
-def _arm_teardown_watchdog():
+def deliver_last_messages(node):
+    """
+    Wait, up to LAST_MESSAGES_TIMEOUT in all, until every subscriber of the node's reliable
+    publishers has acknowledged what they published.
+
+    The middleware sends from a thread of its own, and a publisher destroyed drops what it
+    has not sent: a plant's last steps, the controller's zero torque. Fast DDS acknowledges
+    across processes on its writer heartbeat, so the wait often lasts the whole timeout.
+    """
+    deadline = time.monotonic() + LAST_MESSAGES_TIMEOUT
+    # Node's own list of every publisher: a subclass may give ``publishers`` a meaning of its
+    # own (the replayer's topic map).
+    for publisher in list(Node.publishers.fget(node)):
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            break
+        publisher.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9)))
+
+
+def arm_teardown_watchdog():
     """End the process in TEARDOWN_TIMEOUT s unless cancelled; False if there is no stderr."""
     try:
         faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True, file=sys.__stderr__)
@@ -329,24 +352,27 @@ def _arm_teardown_watchdog():
 
 def run(node_class, args=None):
     """
-    Run one node as an executable until it is done, SIGINT or SIGTERM; return the exit code.
+    Run one node as an executable until it is done, SIGINT, SIGTERM or SIGHUP; return the
+    exit code.
 
     A node may expose ``done``, an rclpy Future it completes when its work is over (a plant
     that has run its ``duration``), and ``on_exit()``, called while the context is still up
     (a controller's last zero torque, a recorder closing its bag). A configuration error
-    prints one line naming the parameter and exits with 2.
+    prints one line naming the parameter and exits with 2. A stop signal ends the run with
+    exit code 0; a further one while it closes is ignored (see :mod:`.lifetime`), and the
+    process ends with its parent if that parent said so.
     """
     # The signals are handled here rather than by rclpy, so that the context outlives them
     # and a node can still publish its last word.
+    signals = StopSignals()
+    end_with_parent()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = Future()
 
-    def request_stop(signum, frame):
-        if not stop.done():
-            stop.set_result(signal.Signals(signum).name)
+    def poll_signals():
+        if signals.requested is not None and not stop.done():
+            stop.set_result(signals.requested)
 
-    previous = {number: signal.signal(number, request_stop)
-                for number in (signal.SIGINT, signal.SIGTERM)}
     node = executor = None
     try:
         try:
@@ -355,8 +381,9 @@ def run(node_class, args=None):
             print(f'error: {error}', file=sys.stderr)
             return 2
         # Python runs signal handlers only between bytecodes of the main thread, and the
-        # executor waits in C++: a no-op timer lets a pending handler run within 0.1 s.
-        node.create_timer(0.1, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # executor waits in C++: this timer lets a pending handler run within 0.1 s, and
+        # passes on what it asked for.
+        node.create_timer(0.1, poll_signals, clock=Clock(clock_type=ClockType.STEADY_TIME))
         done = getattr(node, 'done', None)
         if done is not None:
             done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
@@ -367,6 +394,7 @@ def run(node_class, args=None):
             executor.spin_until_future_complete(stop, timeout_sec=3600.0)
         if hasattr(node, 'on_exit'):
             node.on_exit()
+        deliver_last_messages(node)
     except ExternalShutdownException:
         pass
     finally:
@@ -375,7 +403,7 @@ def run(node_class, args=None):
         # Rarely it spins anyway, in rclpy's C++ (Node.destroy_node waiting for the node to be
         # out of use, holding the GIL): a watchdog outside Python ends the process then, with
         # exit code 1 and the stack on stderr, rather than leave it busy for good.
-        watched = _arm_teardown_watchdog()
+        watched = arm_teardown_watchdog()
         if executor is not None:
             executor.remove_node(node)
             executor.shutdown(timeout_sec=5.0)
@@ -384,6 +412,4 @@ def run(node_class, args=None):
         rclpy.try_shutdown()
         if watched:
             faulthandler.cancel_dump_traceback_later()
-        for number, handler in previous.items():
-            signal.signal(number, handler)
     return getattr(node, 'exit_code', 0)

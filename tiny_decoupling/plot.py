@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 import numpy as np
 
 from tiny_decoupling.analysis import fit_circle, settling_time, summarize, tracking_error
+from tiny_decoupling.lifetime import StopSignals
 
 LOGGER = logging.getLogger(__name__)
 
@@ -310,7 +311,17 @@ def main(args=None):
                         help='also print the run summary as JSON')
     options = parser.parse_args(args)
     logging.basicConfig(level=logging.INFO, format='%(message)s', stream=sys.stderr)
+    # A stop signal raises KeyboardInterrupt: plot stops where it is, with exit code 0.
+    signals = StopSignals(interrupt=True)
+    try:
+        return _plot(options)
+    except KeyboardInterrupt:
+        print(f'plot: stopped by {signals.requested}', file=sys.stderr)
+        return 0
 
+
+def _plot(options):
+    """Draw the figures that ``options`` ask for; return the exit code."""
     from mcap.exceptions import McapError
 
     from tiny_decoupling.analysis import load_run

@@ -22,7 +22,9 @@ its own report) and after the last, and the rates the subscriber sustained while
 messages. Nothing is asserted on time: these are numbers to compare on one machine.
 
 Everything runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in a ROS domain of the
-benchmark's own; every context is shut down and every wait has a deadline.
+benchmark's own; every context is shut down and every wait has a deadline. SIGINT, SIGTERM or
+SIGHUP stop it: its processes are stopped, nothing is written, exit code 0; they end by
+themselves if it is killed outright.
 """
 
 import argparse
@@ -39,6 +41,8 @@ import sys
 import tempfile
 import threading
 import time
+
+from tiny_decoupling.lifetime import child_environment, end_with_parent, StopSignals
 
 SCENARIOS = {
     'odometry': 'nav_msgs/msg/Odometry',
@@ -70,7 +74,7 @@ def _environment(domain_id):
     """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ['ROS_DOMAIN_ID'] = str(domain_id)
-    environment = dict(os.environ)
+    environment = child_environment()
     source = str(Path(__file__).resolve().parents[1])
     paths = [p for p in environment.get('PYTHONPATH', '').split(os.pathsep) if p]
     if (Path(source) / 'tiny_decoupling').is_dir() and source not in paths:
@@ -116,10 +120,12 @@ def publish(scenario, topic, duration, rate=PACED_RATE):
     import rclpy
     from rclpy.duration import Duration
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
     from tiny_decoupling.recorder import message_class
 
+    end_with_parent()
     context = rclpy.Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = rclpy.create_node('bench_publisher', context=context)
@@ -213,6 +219,8 @@ class _Publisher:
     def stop(self):
         if self.process.poll() is None:
             try:
+                if self.result is None:  # a run cut short: no point flooding on
+                    self.process.send_signal(signal.SIGTERM)
                 self.process.stdin.close()
                 self.process.wait(timeout=ACK_TIMEOUT + 5.0)
             except (OSError, subprocess.TimeoutExpired):
@@ -284,12 +292,13 @@ def _run_in_process(mode, scenario, topic, duration, environment, work_dir, rate
     One run with the floor or the Recorder node as the subscriber in this process.
     """
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
     from tiny_decoupling.node_runtime import make_executor
     from tiny_decoupling.recorder import message_class, Recorder
 
     context = rclpy.Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = executor = publisher = None
     bag_dir = Path(work_dir) / f'{mode}_{scenario}'
     try:
@@ -439,10 +448,22 @@ def lockstep(params_file, duration, environment, work_dir):
 
     out = Path(work_dir) / 'lockstep'
     started = time.monotonic()
-    finished = subprocess.run(
+    process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(params_file),
          '--duration', repr(duration), '--out', str(out)],
-        capture_output=True, text=True, env=environment, timeout=SIM_TIMEOUT)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=environment)
+    try:
+        stdout, stderr = process.communicate(timeout=SIM_TIMEOUT)
+    except (KeyboardInterrupt, subprocess.TimeoutExpired):
+        # Asked to stop, sim stops its nodes and closes its bag (SIGKILL would leave both).
+        process.terminate()
+        try:
+            process.communicate(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.communicate()
+        raise
+    finished = subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
     wall = time.monotonic() - started
     expected = int(round(duration / 0.001))
     result = {'exit_code': finished.returncode, 'wall_s': wall, 'expected_steps': expected}
@@ -648,17 +669,20 @@ def main(args=None):
     Command line of ``recorder_bench``.
     """
     options = parse_arguments(sys.argv[1:] if args is None else args)
-    if options.publish:
-        return publish(
-            options.publish, options.topic, options.duration, options.paced_rate)
+    # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
+    signals = StopSignals(interrupt=True)
     try:
+        if options.publish:
+            return publish(
+                options.publish, options.topic, options.duration, options.paced_rate)
         run_benchmark(options)
     except RuntimeError as error:
         print(f'recorder_bench: {error}', file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print('recorder_bench: interrupted', file=sys.stderr)
-        return 130
+        print(f'recorder_bench: stopped by {signals.requested}; nothing written',
+              file=sys.stderr)
+        return 0
     return 0
 
 

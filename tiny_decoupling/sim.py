@@ -8,9 +8,15 @@ the figures, and ``logs/`` with each node's output. The nodes run as separate pr
 with --in-process composed with the recorder in this process on one executor. The recorder
 runs in this process and the nodes start only once it is matched to each of their topics,
 so nothing is lost.
+
+SIGINT, SIGTERM or SIGHUP, to sim alone or to its whole process group (Ctrl-C), stop the run:
+sim stops its nodes, closes the bag and writes the summary of what was run, without figures,
+and exits with 0; a further signal while it stops is ignored. Its nodes end by themselves if
+sim is killed outright (the parent-death signal, see :mod:`.lifetime`).
 """
 
 import argparse
+import faulthandler
 import json
 import math
 import os
@@ -22,11 +28,13 @@ import sys
 import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.clock import Clock, ClockType
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from .composition import command, create_node, node_parameters, run_nodes, stop_processes
-from .node_runtime import ConfigurationError, make_executor
+from .lifetime import child_environment, end_with_parent, StopSignals
+from .node_runtime import arm_teardown_watchdog, ConfigurationError, make_executor
 from .recorder import QUEUE_DEPTH, Recorder
 
 TOPICS = {
@@ -90,11 +98,28 @@ class Experiment:
                 executor.add_node(self.nodes[spec.kind])
                 continue
             log = open(logs / f'{spec.kind}.log', 'w')
+            # The nodes stay in sim's process group (Ctrl-C reaches them too) and end with it.
             self.processes[spec.kind] = (subprocess.Popen(
                 command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL), log)
+                stdin=subprocess.DEVNULL, env=child_environment()), log)
         self.started = time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
+
+    def stop_on(self, signals):
+        """End the run as interrupted once ``signals`` (a StopSignals) has had a signal."""
+        self._signals = signals
+        # Python runs a signal's handler only between bytecodes, and the executor waits in
+        # C++: the timer lets it run, and passes on what it asked for, within 0.1 s.
+        self.recorder.create_timer(0.1, self._poll_signals,
+                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _poll_signals(self):
+        """Settle the run as interrupted if a stop signal came; True if one did."""
+        signals = getattr(self, '_signals', None)
+        if signals is None or signals.requested is None:
+            return False
+        self._settle('interrupted')
+        return True
 
     def _plant_exit_code(self):
         """The plant's exit code once it has stopped, else None."""
@@ -105,6 +130,9 @@ class Experiment:
 
     def _poll(self):
         """Show progress; finish when the plant is done and every step is recorded."""
+        # A signal to sim's process group also stops the nodes: that is no failure of theirs.
+        if self._poll_signals():
+            return
         counts = self.recorder.message_counts
         self._show_progress(counts.get('/clock', 0))
         for name, (process, _) in self.processes.items():
@@ -151,12 +179,23 @@ class Experiment:
         if not self.finished.done():
             self.finished.set_result(outcome)
 
-    def stop(self):
-        """End every node (processes: SIGINT, then SIGKILL if it hangs) and close the bag."""
+    def stop(self, executor=None):
+        """
+        End every node (processes: SIGINT, then SIGKILL if it hangs) and close the bag;
+        ``executor`` is spun meanwhile, so that the recorder takes the nodes' last words.
+        """
         for node in self.nodes.values():
             if hasattr(node, 'on_exit'):
                 node.on_exit()
-        stop_processes(self.processes.values(), signal.SIGINT, timeout=10)
+        stop_processes(self.processes.values(), signal.SIGINT, timeout=10, spin=None if (
+            executor is None) else lambda: executor.spin_once(timeout_sec=0.05))
+        if executor is not None:
+            # What the nodes sent before they ended may still wait in the recorder's queues:
+            # take it until nothing more comes.
+            never, deadline, counts = Future(), time.monotonic() + 5.0, None
+            while counts != self.recorder.message_counts and time.monotonic() < deadline:
+                counts = dict(self.recorder.message_counts)
+                executor.spin_until_future_complete(never, timeout_sec=0.2)
         self.recorder.close()
         if self._interactive:
             print(file=sys.stderr)
@@ -170,13 +209,18 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / 'bag').exists():
         shutil.rmtree(out_dir / 'bag')
+    # The signals are sim's own, not rclpy's: the context outlives them, so that the nodes
+    # are stopped and the bag is closed.
+    signals = StopSignals()
+    end_with_parent()
     context = rclpy.Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     experiment = executor = None
     try:
         experiment = Experiment(params_file, duration, out_dir, context, realtime, in_process)
         executor = make_executor(context)
         executor.add_node(experiment.recorder)
+        experiment.stop_on(signals)
         experiment.start(executor)
         while not experiment.finished.done():
             # EventsExecutor processes nothing when this is called without a timeout.
@@ -184,7 +228,10 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
         outcome = experiment.finished.result()
     finally:
         if experiment is not None:
-            experiment.stop()
+            experiment.stop(executor)
+        # The bag is closed: what is left is letting go of rclpy, which can hang (see
+        # node_runtime.run); the watchdog ends sim then.
+        watched = arm_teardown_watchdog()
         if executor is not None:
             # Let go of the nodes before destroying them (see node_runtime.run).
             executor.shutdown(timeout_sec=5.0)
@@ -192,6 +239,8 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
             for node in [*experiment.nodes.values(), experiment.recorder]:
                 node.destroy_node()
         context.try_shutdown()
+        if watched:
+            faulthandler.cancel_dump_traceback_later()
     if experiment.recorder.failure is not None:
         raise RunFailed(str(experiment.recorder.failure))
     if isinstance(outcome, RunFailed):
@@ -201,10 +250,16 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
     summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period, realtime))
     summary['diverged'] = experiment.divergence is not None
     summary['divergence_reason'] = experiment.divergence
-    if not (summary['diverged'] or realtime) and summary['steps'] < experiment.steps:
+    # The signal that stopped the run before its end, if one did; how each node ended.
+    summary['interrupted'] = signals.requested if outcome == 'interrupted' else None
+    summary['node_exit_codes'] = {name: process.returncode
+                                  for name, (process, _) in experiment.processes.items()}
+    if summary['interrupted'] is None and not (summary['diverged'] or realtime) and (
+            summary['steps'] < experiment.steps):
         raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
-    figures = make_figures(run, out_dir)
+    # Figures take seconds: a run asked to stop goes without them.
+    figures = [] if summary['interrupted'] else make_figures(run, out_dir)
     return summary, figures
 
 
@@ -272,12 +327,14 @@ def main(args=None):
     except RunFailed as error:
         print(f'sim: run failed: {error}', file=sys.stderr)
         return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        print('sim: interrupted', file=sys.stderr)
-        return 130
     print(json.dumps(summary, indent=2))
     for path in figures:
         print(f'wrote {path}')
+    if summary['interrupted']:
+        print(f'sim: stopped by {summary["interrupted"]} after {summary["steps"]} of '
+              f'{summary["expected_steps"]} steps; the bag is closed, summary.json is of the '
+              'steps run, no figures', file=sys.stderr)
+        return 0
     if summary['diverged']:
         print(f'sim: run stopped: {summary["divergence_reason"]}', file=sys.stderr)
         return 1

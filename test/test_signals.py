@@ -1,0 +1,290 @@
+"""
+Signals, everywhere the same: SIGINT, SIGTERM and SIGHUP end every executable cleanly.
+
+Each executable runs in a session of its own (start_new_session), so that a signal to its
+process group reaches it and every process it started, as Ctrl-C or a closing terminal does,
+and so that what is left of it afterwards can be looked for in /proc by its group. A second
+signal is sent while it closes: it is ignored, and says so.
+"""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+from nav_msgs.msg import Odometry
+import pytest
+import rclpy
+from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.rosbag2 import Reader
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling.bag import BagWriter, read_messages
+from tiny_decoupling.messages import CONTROL_QOS
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = str(REPO / 'config' / 'paper.yaml')
+IGNORED = 'ignored: stopping already'
+STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
+# Messages the witness sends the recorder before it is signalled.
+ODOMETRY_SENT = 20
+
+
+def live_processes():
+    """(pid, parent pid, process group) of every process that has not ended (no zombies)."""
+    found = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path('/proc', entry, 'stat').read_text()
+        except OSError:
+            continue  # ended while we looked
+        # The command name, in parentheses, may hold spaces: the fields follow its last ')'.
+        state, parent, group = stat[stat.rindex(')') + 2:].split()[:3]
+        if state not in 'ZX':
+            found.append((int(entry), int(parent), int(group)))
+    return found
+
+
+def group_members(group):
+    """PIDs of the live processes of process group ``group``."""
+    return [pid for pid, _, member_of in live_processes() if member_of == group]
+
+
+def children(pid):
+    """PIDs of the live children of ``pid``."""
+    return [child for child, parent, _ in live_processes() if parent == pid]
+
+
+def start(tmp_path, module, *arguments):
+    """``python -m tiny_decoupling.<module>`` in a session of its own; output to a log."""
+    log = tmp_path / f'{module}.log'
+    with open(log, 'w') as stream:
+        process = subprocess.Popen([sys.executable, '-m', f'tiny_decoupling.{module}',
+                                    *arguments], stdout=stream, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+    process.log = log
+    return process
+
+
+def wait_until(condition, process, timeout=60.0, executor=None):
+    """Spin (or poll) until ``condition()``; fail if ``process`` ends or time runs out."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert process.poll() is None, f'ended early: {process.log.read_text()[-2000:]}'
+        assert time.monotonic() < deadline, 'condition not met in time'
+        if executor is not None:
+            executor.spin_once(timeout_sec=0.02)
+        else:
+            time.sleep(0.01)  # polling /proc: nothing to spin
+
+
+def ended_cleanly(process, timeout=60.0):
+    """Wait for ``process``; assert exit code 0, no traceback and nothing of it left."""
+    try:
+        process.wait(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    output = process.log.read_text()
+    assert process.returncode == 0, output[-3000:]
+    assert 'Traceback' not in output, output[-3000:]
+    assert group_members(process.pid) == [], f'left behind: {group_members(process.pid)}'
+    return output
+
+
+def send(process, signum, by_group):
+    """Send ``signum`` to ``process`` alone or to its whole process group."""
+    if by_group:
+        os.killpg(process.pid, signum)
+    else:
+        os.kill(process.pid, signum)
+
+
+@pytest.fixture
+def witness(ros_context):
+    """A node of the test's own, and a plain executor that spins it."""
+    node = rclpy.create_node('witness', context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    yield node, executor
+    executor.shutdown()
+    node.destroy_node()
+
+
+def bag_size(directory):
+    """Bytes in the .mcap files of a bag directory so far."""
+    return sum(path.stat().st_size for path in Path(directory).glob('*.mcap'))
+
+
+def write_bag(directory):
+    """A small bag for replay to loop over: 20 torque arrays, 10 ms apart."""
+    with BagWriter(directory) as bag:
+        bag.add_topic('/signals/torques', 'std_msgs/msg/Float64MultiArray', [CONTROL_QOS])
+        for index in range(20):
+            bag.write('/signals/torques', serialize_message(
+                Float64MultiArray(data=[float(index), 0.0])), 10**9 + index * 10**7)
+    return directory
+
+
+# The first signal, and the one sent while the executable closes (None: none). SIGHUP goes
+# to the process group, as a closing terminal sends it; the others to the process alone.
+SIGNALS = {
+    'INT': (signal.SIGINT, None),
+    'TERM then INT': (signal.SIGTERM, signal.SIGINT),
+    'HUP then TERM': (signal.SIGHUP, signal.SIGTERM),
+}
+
+
+@pytest.mark.parametrize('signals', SIGNALS.values(), ids=SIGNALS)
+@pytest.mark.parametrize('executable', [
+    'plant_node', 'reference_node', 'controller_node', 'recorder', 'replay'])
+def test_signals_end_every_executable_cleanly(witness, tmp_path, executable, signals):
+    node, executor = witness
+    first, second = signals
+    arguments = {
+        'plant_node': ['--ros-args', '-p', 'mode:=realtime'],
+        'reference_node': ['--ros-args', '-p', 'mode:=realtime'],
+        'controller_node': [],
+        'recorder': ['--topics', '/odom', '--out', str(tmp_path / 'bag'), '--ros-args', '-p',
+                     'flush_period:=0.1'],
+        'replay': [str(write_bag(tmp_path / 'replayed')), '--loop'],
+    }[executable]
+    torques = []
+    # Being subscribed to, the controller opens its start gate; the others are up once
+    # their topics are in the graph.
+    node.create_subscription(Float64MultiArray, 'wheel_torques',
+                             lambda msg: torques.append(tuple(msg.data)), CONTROL_QOS)
+    odometry = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
+    process = start(tmp_path, executable, *arguments)
+    up = {'plant_node': lambda: node.count_publishers('/joint_states') > 0,
+          'reference_node': lambda: node.count_publishers('/reference') > 0,
+          'controller_node': lambda: node.count_subscribers('/reference') > 0,
+          'recorder': lambda: odometry.get_subscription_count() > 0,
+          'replay': lambda: node.count_publishers('/signals/torques') > 0}[executable]
+    try:
+        wait_until(up, process, executor=executor)
+        if executable == 'recorder':
+            size = bag_size(tmp_path / 'bag')
+            for index in range(ODOMETRY_SENT):
+                message = Odometry()
+                message.pose.pose.position.x = float(index)
+                odometry.publish(message)
+            assert odometry.wait_for_all_acked(Duration(seconds=10.0))
+            # Taken, not only received: the bag grows at the next flush (0.1 s).
+            wait_until(lambda: bag_size(tmp_path / 'bag') > size, process, executor=executor)
+        send(process, first, by_group=first == signal.SIGHUP)
+        if second is not None:
+            send(process, second, by_group=first == signal.SIGHUP)
+        output = ended_cleanly(process, timeout=30)
+        if executable == 'controller_node':
+            # Its last word is zero torque.
+            deadline = time.monotonic() + 5.0
+            while not torques and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            assert torques and torques[-1] == (0.0, 0.0)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    if second is not None:
+        assert IGNORED in output
+    if executable == 'recorder':
+        assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
+        with Reader(tmp_path / 'bag') as bag:
+            assert {c.topic: c.msgcount for c in bag.connections} == {'/odom': ODOMETRY_SENT}
+
+
+def start_sim(tmp_path):
+    """sim on the paper's config for far longer than a test, once it is stepping."""
+    sim = start(tmp_path, 'sim', '--params-file', PAPER, '--duration', '600', '--out',
+                str(tmp_path / 'run'))
+    bag = tmp_path / 'run' / 'bag' / 'bag_0.mcap'
+    # Mid-run: hundreds of steps in the bag (its chunks are written once a second), each
+    # node a process of its own. Watched from outside: a subscriber of the test's own to
+    # /clock, say, would count in the plant's start gate and could start it too early.
+    wait_until(lambda: bag.is_file() and bag.stat().st_size > 100_000
+               and len(children(sim.pid)) == 3, sim)
+    return sim, children(sim.pid)
+
+
+def assert_closed_partial_run(out, signal_names):
+    """The bag of an interrupted run: closed, read by rosbags, every step topic in step."""
+    assert (out / 'bag' / 'metadata.yaml').is_file()
+    with Reader(out / 'bag') as bag:
+        counts = {c.topic: c.msgcount for c in bag.connections}
+        total = bag.message_count
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['interrupted'] in signal_names
+    assert summary['node_exit_codes'] == {'reference': 0, 'controller': 0, 'plant': 0}
+    steps = summary['steps']
+    assert 0 < steps < summary['expected_steps']
+    # Each step is a /clock, an odometry, a reference and a torque, give or take the steps
+    # under way as the nodes stopped (each on a signal of its own when the group has one);
+    # what they sent before is all there.
+    for topic in STEP_TOPICS:
+        assert abs(counts[topic] - steps) <= 3, (topic, counts)
+    return counts, total, summary
+
+
+def test_sim_signalled_alone_stops_its_nodes_and_closes_the_bag(tmp_path):
+    """SIGTERM to sim's PID mid-run, as a supervisor sends it; SIGINT while it stops."""
+    sim, nodes = start_sim(tmp_path)
+    os.kill(sim.pid, signal.SIGTERM)
+    started = time.monotonic()
+    # The second signal once sim is stopping its nodes: the first of them has ended.
+    wait_until(lambda: len(children(sim.pid)) < 3, sim, timeout=30)
+    os.kill(sim.pid, signal.SIGINT)
+    output = ended_cleanly(sim)
+    took = time.monotonic() - started
+    assert IGNORED in output
+    assert not any(pid in nodes for pid, _, _ in live_processes())
+    counts, total, summary = assert_closed_partial_run(tmp_path / 'run', ['SIGTERM'])
+    torques = [deserialize_message(data, Float64MultiArray).data for _, _, _, data in
+               read_messages(tmp_path / 'run' / 'bag', topics=['/wheel_torques'])]
+    assert tuple(torques[-1]) == (0.0, 0.0)
+    for log in (tmp_path / 'run' / 'logs').iterdir():
+        assert 'Traceback' not in log.read_text(), log
+    print(f'sim SIGTERM by PID after {summary["steps"]} steps: exit {sim.returncode} in '
+          f'{took:.1f} s, {total} messages in the bag ({counts}), nodes left: 0')
+
+
+@pytest.mark.parametrize('first, second', [(signal.SIGINT, signal.SIGINT),
+                                           (signal.SIGHUP, signal.SIGTERM)],
+                         ids=['Ctrl-C twice', 'HUP then TERM'])
+def test_sim_signalled_with_its_group_closes_the_bag(tmp_path, first, second):
+    """Ctrl-C (or a closing terminal) reaches sim and its nodes at once."""
+    sim, nodes = start_sim(tmp_path)
+    os.killpg(sim.pid, first)
+    if first == second:
+        # The same signal twice in a row may be merged: the second once a node has ended.
+        wait_until(lambda: len(children(sim.pid)) < 3, sim, timeout=30)
+    os.killpg(sim.pid, second)
+    output = ended_cleanly(sim)
+    assert IGNORED in output
+    # Two signals at once may be taken in either order.
+    assert_closed_partial_run(tmp_path / 'run', [first.name, second.name])
+    for log in (tmp_path / 'run' / 'logs').iterdir():
+        assert 'Traceback' not in log.read_text(), log
+
+
+def test_sim_killed_leaves_no_node(tmp_path):
+    """SIGKILL cannot be handled: the nodes end by themselves, on the parent-death signal."""
+    sim, nodes = start_sim(tmp_path)
+    os.kill(sim.pid, signal.SIGKILL)
+    sim.wait(timeout=10)
+    started = time.monotonic()
+    deadline = started + 10.0
+    while any(pid in nodes for pid, _, _ in live_processes()):
+        assert time.monotonic() < deadline, 'the nodes outlived sim'
+        time.sleep(0.01)  # polling /proc
+    print(f'nodes gone {time.monotonic() - started:.2f} s after sim was killed')
+    for log in (tmp_path / 'run' / 'logs').iterdir():
+        assert 'Traceback' not in log.read_text(), log

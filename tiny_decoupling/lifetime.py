@@ -1,0 +1,104 @@
+"""
+How an executable ends: alike on SIGINT, SIGTERM and SIGHUP, and never after its parent.
+
+The first of the three stop signals asks the executable to stop and close what it holds (a
+bag gets its ``metadata.yaml``, the controller says zero torque); a later one, while it
+closes, is ignored with a line on stderr, so that Ctrl-C twice or a supervisor's SIGTERM
+after a terminal's SIGHUP cannot cut the close short. ``node_runtime``'s teardown watchdog
+bounds how long the close may take.
+
+A process that starts processes of the package names itself in their environment
+(:func:`child_environment`); each of them asks Linux for a SIGTERM when that parent dies
+(:func:`end_with_parent`, the parent-death signal), so that a parent killed outright (SIGKILL,
+the OOM killer) leaves no node behind. The kernel sends it when the *thread* that started the
+child ends: start children from the main thread.
+"""
+
+import atexit
+import ctypes
+import os
+import signal
+import sys
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# The environment variable that gives a child its parent's PID.
+PARENT_VARIABLE = 'TINY_DECOUPLING_PARENT_PID'
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+class StopSignals:
+    """
+    The stop signals, handled from now on for the rest of the process.
+
+    ``requested`` is the name of the first one received (None until then); a loop polls it.
+    With ``interrupt`` the first one raises KeyboardInterrupt instead, as SIGINT does by
+    default, for programs whose ``finally`` blocks do the cleaning up. Either way a later
+    one is ignored. The handlers are not given back, and from the exit on the signals are
+    ignored outright: Python's finalization would put back the default action, and a signal
+    in its last moments would end the process with the signal's exit status, its close done.
+    """
+
+    def __init__(self, interrupt=False):
+        self.requested = None
+        self._interrupt = interrupt
+        for number in STOP_SIGNALS:
+            signal.signal(number, self._handle)
+        atexit.register(self.ignore)
+
+    @staticmethod
+    def ignore():
+        """Ignore the stop signals from now on (the kernel drops them)."""
+        for number in STOP_SIGNALS:
+            signal.signal(number, signal.SIG_IGN)
+
+    def _handle(self, signum, frame):
+        # Only a flag is set here: the handler runs between any two bytecodes of the main
+        # thread, which may hold a lock (an rclpy Future's) that a handler taking it would
+        # wait for forever.
+        name = signal.Signals(signum).name
+        if self.requested is not None:
+            _say(f'{name} ignored: stopping already ({self.requested})\n')
+            return
+        self.requested = name
+        if self._interrupt:
+            raise KeyboardInterrupt(name)
+
+
+def _say(text):
+    # os.write, not print: a handler that prints while the main thread is printing raises
+    # "reentrant call"; and after a SIGHUP the terminal may be gone.
+    try:
+        os.write(sys.__stderr__.fileno(), text.encode())
+    except (AttributeError, OSError, ValueError):
+        pass
+
+
+def child_environment(environment=None):
+    """``environment`` (default: this process's) naming this process as the parent."""
+    return dict(os.environ if environment is None else environment,
+                **{PARENT_VARIABLE: str(os.getpid())})
+
+
+def end_with_parent(parent=None, signum=signal.SIGTERM):
+    """
+    Have Linux send ``signum`` to this process when its parent dies.
+
+    ``parent`` is the parent's PID; None takes it from :data:`PARENT_VARIABLE` (removed from
+    the environment, which this process's own children do not inherit) and does nothing
+    without it. Call it once the stop signals are handled: a parent gone before the request
+    was made sends no signal, so that case is checked, and answered with ``signum`` at once.
+    """
+    if parent is None:
+        try:
+            parent = int(os.environ.pop(PARENT_VARIABLE))
+        except (KeyError, ValueError):
+            return
+    if not sys.platform.startswith('linux'):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0) != 0:
+        _say(f'cannot ask for a signal at the parent\'s death: '
+             f'{os.strerror(ctypes.get_errno())}\n')
+        return
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signum)

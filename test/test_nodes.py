@@ -200,7 +200,7 @@ def test_bad_parameter_change_is_refused_and_the_old_value_stays(ros_context):
 
 
 CART_RULES = [
-    ('mass', 0.0, 'mass must be in'),
+    ('mass', 0, 'mass out of range'),  # an integer: taken as the double it means, 0.0
     ('mass', math.nan, 'mass out of range'),
     ('inertia', -1.0, 'inertia out of range'),
     ('wheel_radius', 0.0, 'wheel_radius out of range'),
@@ -213,8 +213,6 @@ CART_RULES = [
 @pytest.mark.parametrize('node_class', [PlantNode, ControllerNode])
 @pytest.mark.parametrize('name, value, words', CART_RULES)
 def test_cart_model_rules_refuse_at_start(ros_context, node_class, name, value, words):
-    if isinstance(value, float) and value == 0.0 and name == 'mass':
-        value = 0  # an integer: checked by the package, not by rclpy's range
     with pytest.raises(ConfigurationError, match=words):
         node_class(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
 

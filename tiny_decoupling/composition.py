@@ -10,7 +10,9 @@ would type them) and the node objects of a composed run on one executor.
 """
 
 from dataclasses import dataclass, field
+import difflib
 import json
+import re
 import subprocess
 import sys
 import time
@@ -80,19 +82,116 @@ def run_nodes(carts=1, duration=None, **parameters):
     return nodes
 
 
+# The names of the package's nodes, as they appear in the sections of a params file.
+NODE_NAMES = ('plant', 'reference', 'controller', 'recorder', 'replay')
+
+
+class ParamsFileError(ValueError):
+    """A params file that cannot be read; the message is one line that names the file."""
+
+
+def read_params_file(params_file):
+    """
+    The sections of a ROS 2 params file as rcl reads them: [(node key, {name: value})].
+
+    A node key is the node name the file gives, with the namespaces of nested mappings joined
+    and a leading ``/`` (``plant``, ``cart1: {plant: ...}`` and ``/cart1/plant`` are
+    ``/plant``, ``/cart1/plant`` and ``/cart1/plant``); nested parameters are dotted names
+    (``group: {gain: 1}`` is ``group.gain``). The sections are in file order, the order in
+    which rclpy applies them. Raises ParamsFileError for a file that cannot be opened, is not
+    YAML, or is not a mapping of node names to ``ros__parameters`` mappings (an empty file has
+    no sections).
+    """
+    try:
+        with open(params_file) as stream:
+            document = yaml.safe_load(stream)
+    except OSError as error:
+        raise ParamsFileError(f'params file {params_file}: {error.strerror}') from None
+    except yaml.YAMLError as error:
+        mark = getattr(error, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        problem = getattr(error, 'problem', None) or str(error).splitlines()[0]
+        raise ParamsFileError(
+            f'params file {params_file}: invalid YAML{where}: {problem}') from None
+    if document is None:
+        return []
+    if not isinstance(document, dict):
+        raise ParamsFileError(
+            f'params file {params_file}: not a mapping of node names to ros__parameters '
+            f'(it is {_kind(document)})')
+    sections = []
+
+    def walk(namespace, mapping):
+        for key, value in mapping.items():
+            if key == 'ros__parameters':
+                if not isinstance(value, dict):
+                    raise ParamsFileError(
+                        f'params file {params_file}: ros__parameters of '
+                        f'{namespace or "/"!r} is not a mapping of names to values')
+                sections.append((namespace or '/', _dotted(value)))
+            elif isinstance(value, dict):
+                walk(namespace + '/' + str(key).strip('/'), value)
+            else:
+                raise ParamsFileError(
+                    f'params file {params_file}: {key!r} '
+                    f'({f"under {namespace}" if namespace else "at the top level"}) '
+                    f'is {_kind(value)} outside any ros__parameters')
+    walk('', document)
+    return sections
+
+
+def _kind(value):
+    """What a YAML value is, in words."""
+    if value is None:
+        return 'empty'
+    return {bool: 'a boolean', int: 'a number', float: 'a number', str: 'a string',
+            list: 'a list'}.get(type(value), 'a ' + type(value).__name__)
+
+
+def _dotted(parameters, prefix=''):
+    """Nested parameter mappings as rcl names them: {'group.gain': 1} for {group: {gain: 1}}."""
+    flat = {}
+    for name, value in parameters.items():
+        if isinstance(value, dict):
+            flat.update(_dotted(value, f'{prefix}{name}.'))
+        else:
+            flat[f'{prefix}{name}'] = value
+    return flat
+
+
+def section_matches(key, node_name):
+    """
+    Whether the params file section ``key`` applies to the node ``node_name`` (fully
+    qualified), as rclpy decides: ``*`` stands for one name of the path, ``**`` for any
+    number of them (none too).
+    """
+    pattern = ''.join({'**': '(/[^/]+)*', '*': '/[^/]+'}.get(token, '/' + re.escape(token))
+                      for token in key.strip('/').split('/'))
+    return re.fullmatch(pattern, node_name) is not None
+
+
+def closest_name(name, names):
+    """The one of ``names`` that ``name`` most likely misspells, or None."""
+    matches = difflib.get_close_matches(name, sorted(names), n=1)
+    return matches[0] if matches else None
+
+
 def node_parameters(params_file, node_name):
     """
-    The ros__parameters for ``node_name`` (fully qualified or bare) in a ROS 2 params file.
+    The ros__parameters for ``node_name`` (fully qualified, or bare for the root namespace)
+    in a ROS 2 params file: every section that applies to the node, merged in file order, as
+    rclpy merges them. Raises ParamsFileError for a file that cannot be read.
 
-    Keys are merged as rcl merges them, the more specific last: ``/**``, ``/**/<name>``,
-    ``<name>``, ``/<name>`` and the fully qualified name.
+    One addition to rclpy's rules: the section of the node of that name in the root
+    namespace (``plant:``) applies in any namespace too, so that one cart's file configures
+    every cart of a fleet (bench's fleets run from config/paper.yaml).
     """
-    with open(params_file) as stream:
-        document = yaml.safe_load(stream) or {}
-    base = node_name.rsplit('/', 1)[-1]
+    node_name = node_name if node_name.startswith('/') else '/' + node_name
+    root_name = '/' + node_name.rsplit('/', 1)[-1]
     merged = {}
-    for key in ('/**', f'/**/{base}', base, '/' + base, node_name):
-        merged.update((document.get(key) or {}).get('ros__parameters', {}))
+    for key, parameters in read_params_file(params_file):
+        if key == root_name or section_matches(key, node_name):
+            merged.update(parameters)
     return merged
 
 

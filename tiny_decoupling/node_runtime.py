@@ -10,7 +10,9 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 from dataclasses import dataclass
 import faulthandler
 import os
+import re
 import sys
+import tempfile
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -22,13 +24,17 @@ from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
+from rclpy.utilities import remove_ros_args
 
+from .composition import (
+    closest_name, NODE_NAMES, ParamsFileError, read_params_file, section_matches)
 from .guards import DropCounter
 from .lifetime import end_with_parent, StopSignals
 from .model import CartParameters
@@ -126,6 +132,13 @@ class ConfiguredNode(Node):
         super().__init__(node_name, **kwargs)
         self._parameter_table = {spec.name: spec for spec in parameters}
         self._build = build
+        # rclpy reads `-p k0:=1000` and `ros2 param set /controller k0 1000` as integers, and
+        # a double declared with dynamic typing would become one: take them as the doubles
+        # they mean, at start (the overrides) and at run time (before rclpy sets them).
+        self._parameter_overrides.update(
+            (parameter.name, parameter)
+            for parameter in self._as_declared_types(self._parameter_overrides.values()))
+        self.add_pre_set_parameters_callback(self._as_declared_types)
         try:
             for spec in parameters:
                 # An empty list says nothing of its type: declare those as string arrays.
@@ -140,6 +153,17 @@ class ConfiguredNode(Node):
         self.add_on_set_parameters_callback(self._validate_change)
         self.add_post_set_parameters_callback(self._apply_change)
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+
+    def _as_declared_types(self, parameters):
+        """``parameters``, each integer given to a float parameter made a double."""
+        converted = []
+        for parameter in parameters:
+            spec = self._parameter_table.get(parameter.name)
+            if (spec is not None and isinstance(spec.default, float)
+                    and parameter.type_ == RclpyParameter.Type.INTEGER):
+                parameter = RclpyParameter(parameter.name, value=float(parameter.value))
+            converted.append(parameter)
+        return converted
 
     def parameter_value(self, name):
         """The value of a declared parameter (its default if it is an empty list left unset)."""
@@ -317,6 +341,122 @@ def make_executor(context=None):
     return EventsExecutor(context=context)
 
 
+def _ros_arguments(argv):
+    """The ROS arguments of ``argv``: those after each ``--ros-args``, up to a ``--``."""
+    arguments, inside = [], False
+    for argument in argv:
+        if argument == '--ros-args':
+            inside = True
+        elif argument == '--':
+            inside = False
+        elif inside:
+            arguments.append(argument)
+    return arguments
+
+
+def _rcl_reason(error):
+    """The one-line reason of rcl's refusal of ROS arguments, without its source locations."""
+    text = re.sub(r', at \S+:\d+', '', str(error))
+    text = text.removeprefix('Failed to parse ROS arguments: ')
+    said_twice = re.fullmatch(r"Couldn't parse params file: '--params-file (.*)'\. Error: (.*)",
+                              text)
+    return f'params file {said_twice[1]}: {said_twice[2]}' if said_twice else text
+
+
+def parse_ros_arguments(argv):
+    """
+    Check the ROS arguments of ``argv``; return the other arguments and the params files.
+
+    rcl refuses a bad ROS argument with an RCLError that rclpy.init raises as a traceback
+    (after logging a line of its own), and some of its reasons say little ("error not set" for
+    ``-p mass:=``). This checks the params files and ``-p`` rules first, then lets rcl parse
+    the rest; raises ConfigurationError with one line that names the argument or the file.
+    """
+    ros = _ros_arguments(argv)
+    params_files = []
+    for flag, rule in zip(ros, ros[1:] + [None]):
+        if flag in ('-p', '--param'):
+            if rule is None:
+                raise ConfigurationError(f'{flag} needs NAME:=VALUE after it')
+            name, assign, value = rule.partition(':=')
+            if not (name and assign):
+                raise ConfigurationError(f'{flag} {rule}: not NAME:=VALUE')
+            if not value:
+                raise ConfigurationError(
+                    f"{flag} {rule}: no value after ':=' (an empty string is {name}:='')")
+        elif flag == '--params-file':
+            if rule is None:
+                raise ConfigurationError('--params-file needs a file after it')
+            try:
+                read_params_file(rule)
+            except ParamsFileError as error:
+                raise ConfigurationError(str(error)) from None
+            params_files.append(rule)
+    try:
+        others = remove_ros_args(args=argv)
+    except _rclpy.RCLInvalidROSArgsError as error:
+        raise ConfigurationError(_rcl_reason(error)) from None
+    return others, params_files
+
+
+def undeclared_parameters(node):
+    """
+    The parameter names given to ``node`` (params files, ``-p``, ``parameter_overrides``)
+    that it does not declare, which rclpy ignores without a word.
+    """
+    return sorted(name for name in node._parameter_overrides if not node.has_parameter(name))
+
+
+def configuration_warnings(node, params_files):
+    """
+    One line for each thing given to ``node`` that it ignores: a parameter it does not
+    declare, and a section of ``params_files`` that names no node of the package.
+
+    A params file is often shared by every node of a system, so a section for another node of
+    the package (``reference`` while this is ``plant``, ``/cart2/plant`` while this is
+    ``/cart1/plant``) is no mistake, nor is a wildcard. A section with this node's name in
+    another namespace is warned about when no section names this node itself (``plant`` for
+    a node started with ``-r __ns:=/cart1``).
+    """
+    name, full_name = node.get_name(), node.get_fully_qualified_name()
+    warnings = []
+    for parameter in undeclared_parameters(node):
+        warning = f'unknown parameter {parameter!r} for {full_name} (not declared; ignored)'
+        match = closest_name(parameter, node.list_parameters([], 0).names)
+        warnings.append(warning + (f'; did you mean {match!r}?' if match else ''))
+    sections = [(path, key) for path in params_files for key, _ in read_params_file(path)]
+    named = any(section_matches(key, full_name) and '*' not in key for _, key in sections)
+    for path, key in sections:
+        base = key.rsplit('/', 1)[-1]
+        if section_matches(key, full_name) or '*' in base:
+            continue
+        if base == name:
+            if not named:
+                warnings.append(f'params file {path}: section {key!r} is not for this node, '
+                                f'{full_name} (ignored)')
+        elif base not in NODE_NAMES:
+            match = closest_name(base, {*NODE_NAMES, name})
+            warnings.append(f'params file {path}: section {key!r} names no node of '
+                            'tiny_decoupling (ignored)'
+                            + (f'; did you mean {match!r}?' if match else ''))
+    return warnings
+
+
+def ensure_log_directory():
+    """
+    Give rcl a log directory when the environment names none.
+
+    rcl logs under $ROS_LOG_DIR, else $ROS_HOME/log, else $HOME/.ros/log, and refuses to
+    start without any of the three (``env -i``, a bare service unit): ROS_HOME is then the
+    user's ~/.ros, with the home directory found as Python finds it without $HOME.
+    """
+    if any(os.environ.get(name) for name in ('ROS_LOG_DIR', 'ROS_HOME', 'HOME')):
+        return
+    home = os.path.expanduser('~')
+    os.environ['ROS_HOME'] = os.path.join(home if home != '~' else tempfile.gettempdir(),
+                                          '.ros')
+
+
 TEARDOWN_TIMEOUT = 20.0  # s an executable may take to let go of its node and its context
 # s a stopping node waits, at most, for its reliable subscribers to have what it published.
 LAST_MESSAGES_TIMEOUT = 0.5
@@ -362,6 +502,12 @@ def run(node_class, args=None):
     exit code 0; a further one while it closes is ignored (see :mod:`.lifetime`), and the
     process ends with its parent if that parent said so.
     """
+    ensure_log_directory()
+    try:
+        _, params_files = parse_ros_arguments(sys.argv if args is None else args)
+    except ConfigurationError as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
     # The signals are handled here rather than by rclpy, so that the context outlives them
     # and a node can still publish its last word.
     signals = StopSignals()
@@ -380,6 +526,8 @@ def run(node_class, args=None):
         except ConfigurationError as error:
             print(f'error: {error}', file=sys.stderr)
             return 2
+        for warning in configuration_warnings(node, params_files):
+            node.get_logger().warning(warning)
         # Python runs signal handlers only between bytecodes of the main thread, and the
         # executor waits in C++: this timer lets a pending handler run within 0.1 s, and
         # passes on what it asked for.

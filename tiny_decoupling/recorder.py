@@ -44,11 +44,10 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rclpy.utilities import remove_ros_args
 
 from tiny_decoupling.bag import (
     _split_type_name, BagWriteError, BagWriter, DEFAULT_CHUNK_SIZE, reindex)
-from tiny_decoupling.node_runtime import ConfigurationError, run
+from tiny_decoupling.node_runtime import ConfigurationError, parse_ros_arguments, run
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
 EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})
@@ -600,7 +599,12 @@ def main(args=None) -> int:
     Run the recorder until SIGINT or SIGTERM, then close the bag (or reindex a bag).
     """
     argv = sys.argv if args is None else args
-    options = parse_arguments(remove_ros_args(args=argv)[1:])
+    try:
+        others, _ = parse_ros_arguments(argv)
+    except ConfigurationError as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
+    options = parse_arguments(others[1:])
     if options.reindex is not None:
         return reindex_main(options.reindex)
 

@@ -43,13 +43,13 @@ from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.task import Future
-from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock as ClockMessage
 import yaml
 
 from tiny_decoupling.bag import checked_metadata, read_messages
 from tiny_decoupling.messages import time_from_ns
-from tiny_decoupling.node_runtime import ConfigurationError, run, StartGate
+from tiny_decoupling.node_runtime import (
+    ConfigurationError, parse_ros_arguments, run, StartGate)
 from tiny_decoupling.recorder import message_class
 
 # rosbag2 play offers keep-last with rmw_qos_profile_default's depth on every topic.
@@ -784,7 +784,12 @@ def main(args=None) -> int:
     Replay a bag until its end (or, with --loop, SIGINT or SIGTERM).
     """
     argv = sys.argv if args is None else args
-    options = parse_arguments(remove_ros_args(args=argv)[1:])
+    try:
+        others, _ = parse_ros_arguments(argv)
+    except ConfigurationError as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
+    options = parse_arguments(others[1:])
 
     def make_replayer():
         try:

@@ -19,12 +19,12 @@ import argparse
 import faulthandler
 import json
 import math
-import os
 from pathlib import Path
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import rclpy
@@ -32,10 +32,17 @@ from rclpy.clock import Clock, ClockType
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from .composition import command, create_node, node_parameters, run_nodes, stop_processes
+from .composition import (
+    closest_name, command, create_node, node_parameters, read_params_file, run_nodes,
+    section_matches, stop_processes)
+from .controller_node import PARAMETERS as CONTROLLER_PARAMETERS
 from .lifetime import child_environment, end_with_parent, StopSignals
-from .node_runtime import arm_teardown_watchdog, ConfigurationError, make_executor
+from .node_runtime import (
+    arm_teardown_watchdog, ConfigurationError, ensure_log_directory, make_executor,
+    parse_ros_arguments)
+from .plant_node import PARAMETERS as PLANT_PARAMETERS
 from .recorder import QUEUE_DEPTH, Recorder
+from .reference_node import PARAMETERS as REFERENCE_PARAMETERS
 
 TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
@@ -49,6 +56,10 @@ TOPICS = {
 PLANT_DIVERGED = 3
 # Topics with one message per control step.
 STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
+# The parameters each node of a run declares (and rclpy's own).
+DECLARED = {kind: {spec.name for spec in table} | {'use_sim_time'} for kind, table in (
+    ('plant', PLANT_PARAMETERS), ('reference', REFERENCE_PARAMETERS),
+    ('controller', CONTROLLER_PARAMETERS))}
 
 
 class RunFailed(Exception):
@@ -65,8 +76,7 @@ class Experiment:
         self.params_file = str(params_file)
         self.duration = duration
         self.out_dir = Path(out_dir)
-        plant = node_parameters(params_file, 'plant')
-        self.period = float(plant.get('control_period', 0.001))
+        self.period = control_period(params_file)
         self.steps = int(round(duration / self.period))
         self.context = context
         self.realtime = realtime
@@ -201,6 +211,67 @@ class Experiment:
             print(file=sys.stderr)
 
 
+def control_period(params_file):
+    """The plant's control_period in ``params_file``, or its default; ValueError names it."""
+    spec = next(spec for spec in PLANT_PARAMETERS if spec.name == 'control_period')
+    return spec.coerce(node_parameters(params_file, '/plant').get(spec.name, spec.default))
+
+
+def check_configuration(params_file, duration, out_dir):
+    """
+    Refuse a run that could not start or end, before any node starts: raise
+    ConfigurationError with one line that names the file, the option or the parameter.
+    Return the warnings of what the run would ignore: params file sections that apply to none
+    of its nodes, and parameters a node does not declare.
+    """
+    # The file as the nodes' rcl will read it: sim gives its values to them with -p.
+    parse_ros_arguments(['sim', '--ros-args', '--params-file', str(params_file)])
+    if not (duration > 0 and math.isfinite(duration)):
+        raise ConfigurationError('--duration must be a positive number of seconds')
+    try:
+        period = control_period(params_file)
+    except ValueError as error:
+        raise ConfigurationError(f'params file {params_file}: plant: {error}') from None
+    if duration < period:
+        # Its plant would stop before its first step, and the run wait for it for ever.
+        raise ConfigurationError(
+            f'--duration {duration:g} s is shorter than one control period of the plant '
+            f'({period:g} s): the run would have no step')
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigurationError(f'--out {out_dir}: is a file, not a directory')
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out_dir).close()
+    except OSError as error:
+        raise ConfigurationError(
+            f'--out {out_dir}: cannot write there: {error.strerror}') from None
+    return configuration_warnings(params_file)
+
+
+def configuration_warnings(params_file):
+    """
+    One line for each section of ``params_file`` that applies to no node of the run, and each
+    parameter it gives a node that the node does not declare.
+    """
+    nodes = {spec.name: spec.kind for spec in run_nodes(1)}
+    warnings = []
+    for key, _ in read_params_file(params_file):
+        if not any(section_matches(key, name) for name in nodes):
+            match = closest_name(key.rsplit('/', 1)[-1], nodes.values())
+            warnings.append(
+                f'params file {params_file}: section {key!r} applies to none of the nodes of '
+                f'the run ({", ".join(nodes)}; ignored)'
+                + (f'; did you mean {match!r}?' if match else ''))
+    for name, kind in nodes.items():
+        for parameter in sorted(set(node_parameters(params_file, name)) - DECLARED[kind]):
+            match = closest_name(parameter, DECLARED[kind])
+            warnings.append(
+                f'params file {params_file}: unknown parameter {parameter!r} for {name} '
+                '(not declared; ignored)' + (f'; did you mean {match!r}?' if match else ''))
+    return warnings
+
+
 def run_experiment(params_file, duration, out_dir, realtime=False, in_process=False):
     """Run, record, summarise and plot one experiment; returns the summary dict."""
     from .analysis import load_run, summarize
@@ -315,12 +386,14 @@ def main(args=None):
                         help='compose the three nodes with the recorder in this process, on one '
                         'executor, instead of one process each')
     options = parser.parse_args(args)
-    if not os.path.isfile(options.params_file):
-        print(f'sim: no such params file: {options.params_file}', file=sys.stderr)
+    try:
+        warnings = check_configuration(options.params_file, options.duration, options.out)
+    except ConfigurationError as error:
+        print(f'sim: {error}', file=sys.stderr)
         return 2
-    if not (options.duration > 0 and math.isfinite(options.duration)):
-        print('sim: --duration must be a positive number of seconds', file=sys.stderr)
-        return 2
+    for warning in warnings:
+        print(f'sim: warning: {warning}', file=sys.stderr)
+    ensure_log_directory()
     try:
         summary, figures = run_experiment(options.params_file, options.duration, options.out,
                                           options.realtime, options.in_process)

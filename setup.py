@@ -1,6 +1,8 @@
 """Build script of the tiny_decoupling ament_python package."""
 
 from pathlib import Path
+import shlex
+import sys
 
 from setuptools import find_packages, setup
 
@@ -21,6 +23,19 @@ EXECUTABLES = {
 }
 
 
+def shebang():
+    """
+    The first line of a launcher: run it with the Python that installs it, as pip's and
+    colcon's console scripts do, so that it finds the package without an activated venv.
+
+    Linux reads at most 127 bytes of a ``#!`` line and splits it at a space; for a longer
+    path or one with a space, sh starts the Python (the form pip writes then).
+    """
+    if len(sys.executable) < 127 and ' ' not in sys.executable:
+        return f'#!{sys.executable}\n'
+    return f"#!/bin/sh\n'''exec' {shlex.quote(sys.executable)} \"$0\" \"$@\"\n' '''\n"
+
+
 def executable_wrappers():
     """
     Write one small launcher per executable for installs that bypass setup.cfg.
@@ -35,7 +50,7 @@ def executable_wrappers():
     for name, module in EXECUTABLES.items():
         path = out / name
         path.write_text(
-            '#!/usr/bin/env python3\n'
+            shebang() +
             'import sys\n'
             f'from {package_name}.{module} import main\n'
             'sys.exit(main())\n')

@@ -95,3 +95,14 @@ def test_pip_install_puts_launchers_where_ros2_run_looks(tmp_path):
                                '-p', 'law:=magic')
     assert result.returncode == 2, result.stderr
     assert 'law must be one of' in result.stderr and 'Traceback' not in result.stderr
+    # From a plain shell (`env -i`: no venv on PATH, no HOME for rcl's log directory), the
+    # launcher runs on the Python that installed it. PYTHONPATH only because this prefix is
+    # not that Python's own, as the .venv of make is.
+    launcher = prefix / 'lib' / 'tiny_decoupling' / 'plant_node'
+    assert launcher.read_text().startswith(f'#!{sys.executable}\n')
+    result = subprocess.run(
+        [str(launcher), '--ros-args', '-p', 'mass:=-1.0'], capture_output=True, text=True,
+        timeout=60, env={'PATH': '/usr/bin:/bin', 'PYTHONPATH': environment['PYTHONPATH']})
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith('error: ') and 'mass' in lines[0]

@@ -56,7 +56,8 @@ class Parameter:
         """The ParameterDescriptor that ROS tools show and rclpy enforces."""
         descriptor = ParameterDescriptor(
             name=self.name, description=self.description, read_only=self.read_only,
-            # A float parameter also takes an integer (`-p duration:=20`); check() does the rest.
+            # Dynamic typing lets any value reach coerce(), whose reason names the parameter;
+            # an integer for a float (`-p duration:=20`) is made a double by ConfiguredNode.
             dynamic_typing=isinstance(self.default, float))
         if self.choices:
             descriptor.additional_constraints = 'one of: ' + ', '.join(self.choices)

@@ -312,6 +312,22 @@ def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
         assert reader.message_count == len(read)
 
 
+def test_the_disk_reserve_holds_room_for_the_ending_of_many_topics(tmp_path):
+    directory = tmp_path / 'bag'
+    writer = bag.BagWriter(directory)
+    reserve = directory / bag.RESERVE_FILE
+    assert reserve.stat().st_size == bag.RESERVE_SIZE
+    for index in range(80):
+        writer.add_topic(f'/topic_{index}', BLOB, [{}])
+    held = reserve.stat()
+    writer.close()
+    metadata = (directory / 'metadata.yaml').stat().st_size
+    # The ending is the metadata twice: the last metadata record and metadata.yaml.
+    assert held.st_size >= 2 * metadata > bag.RESERVE_SIZE
+    assert held.st_blocks * 512 >= held.st_size  # taken for real, not a hole
+    assert not reserve.exists()
+
+
 def test_metadata_that_cannot_be_written_leaves_no_half_file(tmp_path):
     directory = tmp_path / 'bag'
     writer = bag.BagWriter(directory)

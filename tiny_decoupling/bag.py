@@ -82,10 +82,16 @@ MINIMUM_SPLIT_SIZE = 1024
 MESSAGE_RECORD_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 # Suffix of a file being rewritten by reindex(); not matched by the '*.mcap' of a bag.
 RECOVERING_SUFFIX = '.partial'
-# Bytes of the disk a bag holds while it is written, so that a bag whose disk fills up can
-# still be ended with its metadata, and the file that holds them.
+# Bytes of the disk a bag holds while it is written, at least, so that a bag whose disk fills
+# up can still be ended with its metadata (more when the metadata is larger), and the file
+# that holds them.
 RESERVE_SIZE = 64 * 1024
 RESERVE_FILE = '.reserve'
+# Bytes of a metadata.yaml with no topic and one file at most, of each further file's entries
+# in it (its path twice, its times and count at their largest), and that largest count.
+_METADATA_FILE_SIZE = 2048
+_METADATA_FILE_ENTRY_SIZE = 256
+_LARGEST_COUNT = 2 ** 64 - 1
 
 _DELIMITER = '=' * 80 + '\n'
 # Field types in .msg text ('foo_msgs/Bar' in 'foo_msgs/Bar[] bar'), as rosbag2 parses them.
@@ -669,9 +675,9 @@ class BagWriter:
     A write that fails (disk full, I/O error) raises :class:`BagWriteError` and ends the bag
     then and there: the chunk in progress is lost, every file ends after its last chunk on
     disk, ``metadata.yaml`` says what they hold, and the writer is closed. While it writes, the
-    bag keeps :data:`RESERVE_SIZE` bytes of the disk in a file ``.reserve``, given back for
-    this ending; a bag whose ``metadata.yaml`` could not be written even so is repaired by
-    :func:`reindex`.
+    bag keeps room for this ending in a file ``.reserve`` (:data:`RESERVE_SIZE` bytes, or
+    more for a large metadata), given back first; a bag whose ``metadata.yaml`` could not be
+    written even so is repaired by :func:`reindex`.
 
     Parameters
     ----------
@@ -742,6 +748,10 @@ class BagWriter:
         self._closed = False
         self.failure: Optional[BagWriteError] = None
         self._reserve = self.directory / RESERVE_FILE
+        self._reserved = 0
+        # Bytes of metadata.yaml at most, kept up as topics and files are added: dumping the
+        # whole metadata for each would cost time growing with the topics.
+        self._metadata_size = _METADATA_FILE_SIZE
         created = not self.directory.exists()
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
@@ -763,19 +773,35 @@ class BagWriter:
 
     def _hold_reserve(self) -> None:
         """
-        Take RESERVE_SIZE bytes of the disk for the ending of a bag whose disk fills up.
+        Hold room on the disk for the ending of a bag whose disk fills up.
+
+        The ending is the metadata twice (the file's last record and metadata.yaml): the
+        reserve is twice what metadata.yaml would take with every count at its largest, and
+        at least RESERVE_SIZE bytes.
         """
-        with open(self._reserve, 'wb') as reserve:
+        size = max(RESERVE_SIZE, 2 * self._metadata_size + 4096)
+        if size <= self._reserved:
+            return
+        with open(self._reserve, 'ab') as reserve:
             try:
                 # Blocks taken for real, where zeros written might be kept as a hole.
-                os.posix_fallocate(reserve.fileno(), 0, RESERVE_SIZE)
-                return
+                os.posix_fallocate(reserve.fileno(), 0, size)
             except AttributeError:
-                pass  # not on this OS
+                reserve.write(bytes(size - self._reserved))  # not on this OS
             except OSError as error:
                 if error.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
                     raise
-            reserve.write(bytes(RESERVE_SIZE))
+                reserve.write(bytes(size - self._reserved))
+        self._reserved = size
+
+    def _grow_reserve(self) -> None:
+        """
+        Hold room for the larger metadata of more topics or files, if the disk has it.
+        """
+        try:
+            self._hold_reserve()
+        except OSError:
+            pass  # a disk this full fails the next write, and that ends the bag
 
     # The topics live in the bag: each file registers all of them and counts its own messages.
     def _open_file(self) -> None:
@@ -844,6 +870,10 @@ class BagWriter:
             self._files[-1].add_topic(topic)
         except BagWriteError as error:
             raise self._fail(error) from None
+        # As nested in metadata.yaml, with the largest count there can be.
+        entry = {'information': {'topics': [topic.metadata(_LARGEST_COUNT)]}}
+        self._metadata_size += len(_dump_yaml(entry).encode('utf-8'))
+        self._grow_reserve()
 
     def write(
         self,
@@ -898,6 +928,8 @@ class BagWriter:
             self._open_file()
         except BagWriteError as error:
             raise self._fail(error) from None
+        self._metadata_size += _METADATA_FILE_ENTRY_SIZE + len(self._files[-1].path.name)
+        self._grow_reserve()
 
     def flush(self) -> None:
         """

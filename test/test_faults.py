@@ -1,9 +1,9 @@
 """
-Faults survived, with real processes: kills, restarts, a silent reference, and signals.
+Faults survived, with real processes: kills, restarts, a silent reference, a stuck teardown.
 
 The loop runs in real time (every node ``mode: realtime``) on the physical cart of
 config/physical.yaml with friction, so that a cart left without torque coasts to a stop.
-docs/faults.md tabulates what is tried here and what happens.
+docs/faults.md tabulates what is tried here and what happens; test_signals.py the signals.
 """
 
 import math
@@ -18,7 +18,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -205,62 +204,6 @@ def test_faults_are_survived(loop):
     loop.holding.clear()
     loop.spin_until(lambda: any('reference' in message for message in loop.holding)
                     and loop.torques and loop.torques[-1][1] == (0.0, 0.0))
-
-
-EXECUTABLES = {
-    'plant_node': ['-p', 'mode:=realtime'],
-    'reference_node': ['-p', 'mode:=realtime'],
-    'controller_node': [],
-    'recorder': None,
-}
-
-
-@pytest.mark.parametrize('stop', [signal.SIGINT, signal.SIGTERM])
-@pytest.mark.parametrize('executable', EXECUTABLES)
-def test_signals_end_every_executable_cleanly(ros_context, tmp_path, executable, stop):
-    if executable == 'recorder':
-        command = ['--topics', '/odom', '--out', str(tmp_path / 'bag')]
-    else:
-        command = ['--ros-args', *EXECUTABLES[executable]]
-    process = subprocess.Popen([sys.executable, '-m', f'tiny_decoupling.{executable}',
-                                *command], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
-    node = rclpy.create_node('witness', context=ros_context)
-    torques = []
-    # Being subscribed to, the controller opens its start gate; the others are up once
-    # their topics are in the graph.
-    node.create_subscription(Float64MultiArray, 'wheel_torques',
-                             lambda msg: torques.append(tuple(msg.data)), CONTROL_QOS)
-    odometry = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
-    up = {'plant_node': lambda: node.count_publishers('/joint_states') > 0,
-          'reference_node': lambda: node.count_publishers('/reference') > 0,
-          'controller_node': lambda: node.count_subscribers('/reference') > 0,
-          'recorder': lambda: odometry.get_subscription_count() > 0}[executable]
-    try:
-        deadline = time.monotonic() + 30.0
-        while not up():
-            assert time.monotonic() < deadline and process.poll() is None
-            executor.spin_once(timeout_sec=0.05)
-        process.send_signal(stop)
-        output, _ = process.communicate(timeout=20)
-        if executable == 'controller_node':
-            # Its last word is zero torque.
-            deadline = time.monotonic() + 5.0
-            while not torques and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.05)
-            assert torques[-1] == (0.0, 0.0)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.communicate()
-        executor.shutdown()
-        node.destroy_node()
-    assert process.returncode == 0, output
-    assert 'Traceback' not in output
-    if executable == 'recorder':
-        assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
 
 
 STUCK_AT_TEARDOWN = '''

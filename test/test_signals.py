@@ -62,6 +62,9 @@ def children(pid):
     return [child for child, parent, _ in live_processes() if parent == pid]
 
 
+_STARTED = []
+
+
 def start(tmp_path, module, *arguments):
     """``python -m tiny_decoupling.<module>`` in a session of its own; output to a log."""
     log = tmp_path / f'{module}.log'
@@ -70,7 +73,19 @@ def start(tmp_path, module, *arguments):
                                     *arguments], stdout=stream, stderr=subprocess.STDOUT,
                                    start_new_session=True)
     process.log = log
+    _STARTED.append(process)
     return process
+
+
+@pytest.fixture(autouse=True)
+def _nothing_left_running():
+    """A test that failed half-way leaves no process to disturb the next ones."""
+    yield
+    while _STARTED:
+        process = _STARTED.pop()
+        if group_members(process.pid):
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
 
 
 def wait_until(condition, process, timeout=60.0, executor=None):
@@ -288,3 +303,67 @@ def test_sim_killed_leaves_no_node(tmp_path):
     print(f'nodes gone {time.monotonic() - started:.2f} s after sim was killed')
     for log in (tmp_path / 'run' / 'logs').iterdir():
         assert 'Traceback' not in log.read_text(), log
+
+
+def opened(pid, directory):
+    """Whether process ``pid`` has a file of ``directory`` open."""
+    try:
+        links = [os.readlink(path) for path in Path('/proc', str(pid), 'fd').iterdir()]
+    except OSError:
+        return False  # gone, or a descriptor closed while we looked
+    return any(link.startswith(str(directory)) for link in links)
+
+
+def test_plot_signalled_ends_cleanly(tmp_path):
+    """Drawing the figures is stopped where it is: exit 0, a line, no traceback."""
+    bag = tmp_path / 'bag'
+    with BagWriter(bag) as writer:
+        writer.add_topic('/wheel_torques', 'std_msgs/msg/Float64MultiArray', [CONTROL_QOS])
+        for index in range(2000):
+            writer.write('/wheel_torques', serialize_message(
+                Float64MultiArray(data=[float(index), -float(index)])), 10**9 + index * 10**6)
+    figures = tmp_path / 'figures'
+    plot = start(tmp_path, 'plot', str(bag), '--out', str(figures))
+    # Under way: reading the bag, or drawing (seconds) once it has.
+    wait_until(lambda: opened(plot.pid, bag) or figures.is_dir(), plot)
+    os.kill(plot.pid, signal.SIGTERM)
+    assert 'plot: stopped by SIGTERM' in ended_cleanly(plot)
+
+
+def test_compare_signalled_with_its_workers_ends_cleanly(tmp_path):
+    """A signal to the group reaches compare's workers too: they leave it to compare."""
+    out = tmp_path / 'compare'
+    compare = start(tmp_path, 'compare', '--quick', '--jobs', '2', '--out', str(out))
+    wait_until(lambda: len(children(compare.pid)) == 2, compare)
+    os.killpg(compare.pid, signal.SIGTERM)
+    assert 'compare: stopped by SIGTERM' in ended_cleanly(compare)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize('executable, arguments', [
+    ('bench', ['--steps', '500', '--repeat', '1', '--carts', '1', '--no-paper']),
+    ('recorder_bench', ['--duration', '2', '--repeat', '1', '--scenarios', 'paced', '--modes',
+                        'cli', '--lockstep-duration', '0']),
+])
+def test_benchmarks_signalled_stop_their_processes(tmp_path, executable, arguments):
+    """A benchmark signalled alone stops the processes it started, and writes nothing."""
+    out = tmp_path / 'bench.json'
+    process = start(tmp_path, executable, *arguments, '--out', str(out))
+    wait_until(lambda: len(children(process.pid)) >= 2, process)
+    os.kill(process.pid, signal.SIGHUP)
+    assert f'{executable}: stopped by SIGHUP' in ended_cleanly(process)
+    assert not out.exists()
+
+
+def test_bench_killed_leaves_no_process(tmp_path):
+    """bench's floor processes end by themselves when bench is killed outright."""
+    bench = start(tmp_path, 'bench', '--steps', '500', '--repeat', '1', '--carts', '1',
+                  '--no-paper')
+    wait_until(lambda: len(children(bench.pid)) == 3, bench)
+    started = children(bench.pid)
+    os.kill(bench.pid, signal.SIGKILL)
+    bench.wait(timeout=10)
+    deadline = time.monotonic() + 10.0
+    while any(pid in started for pid, _, _ in live_processes()):
+        assert time.monotonic() < deadline, 'the processes outlived bench'
+        time.sleep(0.01)  # polling /proc

@@ -12,6 +12,7 @@ from pathlib import Path
 import struct
 import subprocess
 import sys
+from types import SimpleNamespace
 
 from nav_msgs.msg import Odometry
 import pytest
@@ -143,6 +144,24 @@ def test_without_a_type_the_first_one_seen_is_recorded_and_others_warned_about(
     [(topic, type_name, _, data)] = bag.read_messages(tmp_path / 'bag')
     assert (topic, type_name) == ('/odom', STRING)
     assert deserialize_message(data, String).data == 'first'
+
+
+def test_of_several_types_at_once_the_one_most_publishers_offer_is_chosen(
+        ros_context, tmp_path):
+    recorder = Recorder(tmp_path / 'bag', context=ros_context)
+
+    def offers(*types):
+        return [SimpleNamespace(topic_type=type_name) for type_name in types]
+
+    try:
+        assert recorder._first_type('/x', offers(STRING, ODOMETRY, ODOMETRY)) == ODOMETRY
+        assert recorder._first_type('/x', offers(ODOMETRY, STRING)) == ODOMETRY  # by name
+        # A type whose Python interface is missing is passed over (and warned about once).
+        assert recorder._first_type(
+            '/x', offers('nope_msgs/msg/A', 'nope_msgs/msg/A', STRING)) == STRING
+        assert recorder._first_type('/x', offers('nope_msgs/msg/A')) is None
+    finally:
+        recorder.destroy_node()
 
 
 def test_a_type_that_cannot_be_recorded_is_refused_by_name(ros_context, tmp_path):

@@ -466,10 +466,8 @@ class Recorder(Node):
                     self.get_logger().warning(f'not recording {name} as {type_name}: {error}')
                 continue
             installed.append(type_name)
-        if not installed:
-            return None
-        return max(installed, key=lambda type_name: (offers[type_name], -installed.index(
-            type_name)))
+        # max() keeps the first of equals: by name among those most publishers offer.
+        return max(installed, key=offers.__getitem__) if installed else None
 
     def _note_other_types(self, name: str, others: Set[str]) -> None:
         """

@@ -314,11 +314,12 @@ def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
         writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
     assert len(writer.paths) > 1
 
-    def no_room(path, *arguments):
-        raise bag.BagWriteError(path, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)))
+    def no_room(path, mode, **options):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(bag, '_BagFile', no_room)
-    with pytest.raises(bag.BagWriteError, match='No space left on device'):
+    # The next file cannot even be created.
+    monkeypatch.setattr(bag, 'open', no_room, raising=False)
+    with pytest.raises(bag.BagWriteError, match=r'bag_\d+\.mcap: \[Errno 28\] No space left'):
         for index in range(40, 400):
             writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
     monkeypatch.undo()

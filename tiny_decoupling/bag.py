@@ -450,8 +450,12 @@ class _FlushingStream:
 
     def __init__(self, path: Path):
         self.path = path
-        # Unbuffered: a buffer would keep the bytes of a failed write and fail again at close.
-        self._file = open(path, 'xb', buffering=0)
+        try:
+            # Unbuffered: a buffer would keep the bytes of a failed write and fail again at
+            # close.
+            self._file = open(path, 'xb', buffering=0)
+        except OSError as error:
+            raise BagWriteError(path, error) from None
         self._position = 0
 
     def write(self, data) -> int:

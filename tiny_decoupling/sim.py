@@ -299,7 +299,12 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
         outcome = experiment.finished.result()
     finally:
         if experiment is not None:
-            experiment.stop(executor)
+            # A run cut short has its last steps in flight: the recorder takes them while the
+            # nodes stop. A finished run has them all (see _poll), and what the nodes say as
+            # they stop (the controller's zero torque) comes after its end.
+            cut_short = experiment.finished.done() and (
+                experiment.finished.result() == 'interrupted')
+            experiment.stop(executor if cut_short else None)
         # The bag is closed: what is left is letting go of rclpy, which can hang (see
         # node_runtime.run); the watchdog ends sim then.
         watched = arm_teardown_watchdog()

@@ -63,15 +63,27 @@ def children(pid):
 
 
 _STARTED = []
+# The executables keep ignoring a stop signal ignored when they start (nohup's SIGHUP, the
+# SIGINT of a background job, which this test run may be): they start as from a terminal,
+# with none ignored but those named.
+SIGNALS_AT_START = ('import os, signal, sys\n'
+                    'for number in (signal.SIGHUP, signal.SIGINT, signal.SIGTERM):\n'
+                    '    ignored = str(int(number)) in sys.argv[1].split(",")\n'
+                    '    signal.signal(number, signal.SIG_IGN if ignored else signal.SIG_DFL)\n'
+                    'os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n')
 
 
-def start(tmp_path, module, *arguments):
-    """``python -m tiny_decoupling.<module>`` in a session of its own; output to a log."""
+def start(tmp_path, module, *arguments, ignored=()):
+    """
+    ``python -m tiny_decoupling.<module>`` in a session of its own, the ``ignored`` signals
+    ignored from the start; output to a log.
+    """
     log = tmp_path / f'{module}.log'
     with open(log, 'w') as stream:
-        process = subprocess.Popen([sys.executable, '-m', f'tiny_decoupling.{module}',
-                                    *arguments], stdout=stream, stderr=subprocess.STDOUT,
-                                   start_new_session=True)
+        process = subprocess.Popen(
+            [sys.executable, '-c', SIGNALS_AT_START, ','.join(str(int(n)) for n in ignored),
+             '-m', f'tiny_decoupling.{module}', *arguments], stdout=stream,
+            stderr=subprocess.STDOUT, start_new_session=True)
     process.log = log
     _STARTED.append(process)
     return process
@@ -215,6 +227,18 @@ def test_signals_end_every_executable_cleanly(witness, tmp_path, executable, sig
         assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
         with Reader(tmp_path / 'bag') as bag:
             assert {c.topic: c.msgcount for c in bag.connections} == {'/odom': ODOMETRY_SENT}
+
+
+def test_a_signal_ignored_at_start_stays_ignored(witness, tmp_path):
+    """Under nohup a closing terminal's SIGHUP leaves the node be; SIGTERM still stops it."""
+    node, executor = witness
+    process = start(tmp_path, 'reference_node', '--ros-args', '-p', 'mode:=realtime',
+                    ignored=[signal.SIGHUP])
+    wait_until(lambda: node.count_publishers('/reference') > 0, process, executor=executor)
+    # Had SIGHUP stopped it, the SIGTERM would be the one ignored.
+    os.kill(process.pid, signal.SIGHUP)
+    os.kill(process.pid, signal.SIGTERM)
+    assert IGNORED not in ended_cleanly(process)
 
 
 def start_sim(tmp_path):

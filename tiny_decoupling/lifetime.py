@@ -5,7 +5,9 @@ The first of the three stop signals asks the executable to stop and close what i
 bag gets its ``metadata.yaml``, the controller says zero torque); a later one, while it
 closes, is ignored with a line on stderr, so that Ctrl-C twice or a supervisor's SIGTERM
 after a terminal's SIGHUP cannot cut the close short. ``node_runtime``'s teardown watchdog
-bounds how long the close may take.
+bounds how long the close may take. A signal ignored when the process started stays ignored,
+as Python leaves SIGINT and as the shells mean it: ``nohup``'s SIGHUP, the SIGINT of a
+script's background job.
 
 A process that starts processes of the package names itself in their environment
 (:func:`child_environment`); each of them asks Linux for a SIGTERM when that parent dies
@@ -42,7 +44,8 @@ class StopSignals:
         self.requested = None
         self._interrupt = interrupt
         for number in STOP_SIGNALS:
-            signal.signal(number, self._handle)
+            if signal.getsignal(number) != signal.SIG_IGN:
+                signal.signal(number, self._handle)
         atexit.register(self.ignore)
 
     @staticmethod

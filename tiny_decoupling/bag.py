@@ -44,9 +44,9 @@ import struct
 import sys
 from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.data_stream import RecordBuilder
 from mcap.records import (
     Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema)
 from mcap.stream_reader import breakup_chunk, StreamReader

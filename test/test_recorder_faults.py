@@ -430,9 +430,12 @@ def small_disk(tmp_path):
     """A 3 MiB tmpfs in tmp_path (root only), unmounted at the end."""
     mount_point = tmp_path / 'small'
     mount_point.mkdir()
-    mounted = subprocess.run(
-        ['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(mount_point)],
-        capture_output=True, text=True)
+    try:
+        mounted = subprocess.run(
+            ['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(mount_point)],
+            capture_output=True, text=True)
+    except FileNotFoundError:
+        pytest.skip('cannot mount a tmpfs here: no mount command')
     if mounted.returncode != 0:
         pytest.skip(f'cannot mount a tmpfs here: {mounted.stderr.strip()}')
     try:

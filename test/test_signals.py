@@ -241,10 +241,10 @@ def test_a_signal_ignored_at_start_stays_ignored(witness, tmp_path):
     assert IGNORED not in ended_cleanly(process)
 
 
-def start_sim(tmp_path):
+def start_sim(tmp_path, ignored=()):
     """sim on the paper's config for far longer than a test, once it is stepping."""
     sim = start(tmp_path, 'sim', '--params-file', PAPER, '--duration', '600', '--out',
-                str(tmp_path / 'run'))
+                str(tmp_path / 'run'), ignored=ignored)
     bag = tmp_path / 'run' / 'bag' / 'bag_0.mcap'
     # Mid-run: hundreds of steps in the bag (its chunks are written once a second), each
     # node a process of its own. Watched from outside: a subscriber of the test's own to
@@ -274,13 +274,16 @@ def assert_closed_partial_run(out, signal_names):
 
 
 def test_sim_signalled_alone_stops_its_nodes_and_closes_the_bag(tmp_path):
-    """SIGTERM to sim's PID mid-run, as a supervisor sends it; SIGINT while it stops."""
-    sim, nodes = start_sim(tmp_path)
+    """
+    SIGTERM to sim's PID mid-run, as a supervisor sends it; SIGHUP while it stops. sim runs
+    as a script's background job (sim &), SIGINT ignored, which its nodes inherit.
+    """
+    sim, nodes = start_sim(tmp_path, ignored=[signal.SIGINT])
     os.kill(sim.pid, signal.SIGTERM)
     started = time.monotonic()
     # The second signal once sim is stopping its nodes: the first of them has ended.
     wait_until(lambda: len(children(sim.pid)) < 3, sim, timeout=30)
-    os.kill(sim.pid, signal.SIGINT)
+    os.kill(sim.pid, signal.SIGHUP)
     output = ended_cleanly(sim)
     took = time.monotonic() - started
     assert IGNORED in output

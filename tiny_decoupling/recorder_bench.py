@@ -388,7 +388,7 @@ def _run_cli(scenario, topic, duration, environment, work_dir, rate):
             publisher.poll()
             if _bag_size(bag_dir) != size:
                 size, changed = _bag_size(bag_dir), time.monotonic()
-        recorder.send_signal(signal.SIGINT)
+        recorder.send_signal(signal.SIGTERM)  # SIGINT is ignored in a background job
         output, _ = recorder.communicate(timeout=RUN_TIMEOUT)
         if recorder.returncode != 0:
             raise RuntimeError(f'recorder exited with {recorder.returncode}: {output[-500:]}')

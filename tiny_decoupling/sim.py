@@ -191,13 +191,15 @@ class Experiment:
 
     def stop(self, executor=None):
         """
-        End every node (processes: SIGINT, then SIGKILL if it hangs) and close the bag;
+        End every node (processes: SIGTERM, then SIGKILL if it hangs) and close the bag;
         ``executor`` is spun meanwhile, so that the recorder takes the nodes' last words.
         """
         for node in self.nodes.values():
             if hasattr(node, 'on_exit'):
                 node.on_exit()
-        stop_processes(self.processes.values(), signal.SIGINT, timeout=10, spin=None if (
+        # SIGTERM, not SIGINT: a node keeps ignoring a signal ignored when it started, and
+        # the shells start a script's background jobs (sim &) with SIGINT ignored.
+        stop_processes(self.processes.values(), signal.SIGTERM, timeout=10, spin=None if (
             executor is None) else lambda: executor.spin_once(timeout_sec=0.05))
         if executor is not None:
             # What the nodes sent before they ended may still wait in the recorder's queues:

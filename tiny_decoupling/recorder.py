@@ -594,7 +594,7 @@ def reindex_main(bag_dir) -> int:
 
 def main(args=None) -> int:
     """
-    Run the recorder until SIGINT or SIGTERM, then close the bag (or reindex a bag).
+    Run the recorder until SIGINT, SIGTERM or SIGHUP, then close the bag (or reindex a bag).
     """
     argv = sys.argv if args is None else args
     try:

@@ -705,7 +705,7 @@ class Replayer(Node):
         At the end of the bag, let reliable subscribers acknowledge the last messages.
 
         run() calls this. Fast DDS acknowledges across processes on its writer heartbeat, so
-        the wait often lasts the whole ACK_TIMEOUT; after SIGINT or SIGTERM there is none.
+        the wait often lasts the whole ACK_TIMEOUT; after a stop signal there is none.
         """
         if not self.done.done():
             self._report()
@@ -781,7 +781,7 @@ def parse_arguments(argv) -> argparse.Namespace:
 
 def main(args=None) -> int:
     """
-    Replay a bag until its end (or, with --loop, SIGINT or SIGTERM).
+    Replay a bag until its end (or, with --loop, SIGINT, SIGTERM or SIGHUP).
     """
     argv = sys.argv if args is None else args
     try:

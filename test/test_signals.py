@@ -112,8 +112,12 @@ def wait_until(condition, process, timeout=60.0, executor=None):
             time.sleep(0.01)  # polling /proc: nothing to spin
 
 
-def ended_cleanly(process, timeout=60.0):
-    """Wait for ``process``; assert exit code 0, no traceback and nothing of it left."""
+def ended_cleanly(process, timeout=60.0, orphans_end_within=0.0):
+    """
+    Wait for ``process``; assert exit code 0, no traceback and nothing of it left, at once
+    or, for a child it had just started when signalled (and so could not stop), once the
+    parent-death signal has ended it.
+    """
     try:
         process.wait(timeout=timeout)
     finally:
@@ -123,6 +127,9 @@ def ended_cleanly(process, timeout=60.0):
     output = process.log.read_text()
     assert process.returncode == 0, output[-3000:]
     assert 'Traceback' not in output, output[-3000:]
+    deadline = time.monotonic() + orphans_end_within
+    while group_members(process.pid) and time.monotonic() < deadline:
+        time.sleep(0.01)  # polling /proc
     assert group_members(process.pid) == [], f'left behind: {group_members(process.pid)}'
     return output
 
@@ -241,16 +248,16 @@ def test_a_signal_ignored_at_start_stays_ignored(witness, tmp_path):
     assert IGNORED not in ended_cleanly(process)
 
 
-def start_sim(tmp_path, ignored=()):
+def start_sim(tmp_path, *options, ignored=(), nodes=3):
     """sim on the paper's config for far longer than a test, once it is stepping."""
     sim = start(tmp_path, 'sim', '--params-file', PAPER, '--duration', '600', '--out',
-                str(tmp_path / 'run'), ignored=ignored)
+                str(tmp_path / 'run'), *options, ignored=ignored)
     bag = tmp_path / 'run' / 'bag' / 'bag_0.mcap'
     # Mid-run: hundreds of steps in the bag (its chunks are written once a second), each
     # node a process of its own. Watched from outside: a subscriber of the test's own to
     # /clock, say, would count in the plant's start gate and could start it too early.
     wait_until(lambda: bag.is_file() and bag.stat().st_size > 100_000
-               and len(children(sim.pid)) == 3, sim)
+               and len(children(sim.pid)) == nodes, sim)
     return sim, children(sim.pid)
 
 
@@ -262,7 +269,8 @@ def assert_closed_partial_run(out, signal_names):
         total = bag.message_count
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['interrupted'] in signal_names
-    assert summary['node_exit_codes'] == {'reference': 0, 'controller': 0, 'plant': 0}
+    assert summary['node_exit_codes'] in ({'reference': 0, 'controller': 0, 'plant': 0},
+                                          {})  # composed: no processes
     steps = summary['steps']
     assert 0 < steps < summary['expected_steps']
     # Each step is a /clock, an odometry, a reference and a torque, give or take the steps
@@ -317,6 +325,14 @@ def test_sim_signalled_with_its_group_closes_the_bag(tmp_path, first, second):
         assert 'Traceback' not in log.read_text(), log
 
 
+def test_sim_composed_signalled_stops_and_closes_the_bag(tmp_path):
+    """A composed run's executor never runs out of work: the signal still stops it."""
+    sim, _ = start_sim(tmp_path, '--in-process', nodes=0)
+    os.kill(sim.pid, signal.SIGTERM)
+    ended_cleanly(sim)
+    assert_closed_partial_run(tmp_path / 'run', ['SIGTERM'])
+
+
 def test_sim_killed_leaves_no_node(tmp_path):
     """SIGKILL cannot be handled: the nodes end by themselves, on the parent-death signal."""
     sim, nodes = start_sim(tmp_path)
@@ -363,22 +379,23 @@ def test_compare_signalled_with_its_workers_ends_cleanly(tmp_path):
     compare = start(tmp_path, 'compare', '--quick', '--jobs', '2', '--out', str(out))
     wait_until(lambda: len(children(compare.pid)) == 2, compare)
     os.killpg(compare.pid, signal.SIGTERM)
-    assert 'compare: stopped by SIGTERM' in ended_cleanly(compare)
+    assert 'compare: stopped by SIGTERM' in ended_cleanly(compare, orphans_end_within=5.0)
     assert not out.exists()
 
 
-@pytest.mark.parametrize('executable, arguments', [
-    ('bench', ['--steps', '500', '--repeat', '1', '--carts', '1', '--no-paper']),
+@pytest.mark.parametrize('executable, arguments, started', [
+    ('bench', ['--steps', '500', '--repeat', '1', '--carts', '1', '--no-paper'], 3),
     ('recorder_bench', ['--duration', '2', '--repeat', '1', '--scenarios', 'paced', '--modes',
-                        'cli', '--lockstep-duration', '0']),
+                        'cli', '--lockstep-duration', '0'], 2),
 ])
-def test_benchmarks_signalled_stop_their_processes(tmp_path, executable, arguments):
+def test_benchmarks_signalled_stop_their_processes(tmp_path, executable, arguments, started):
     """A benchmark signalled alone stops the processes it started, and writes nothing."""
     out = tmp_path / 'bench.json'
     process = start(tmp_path, executable, *arguments, '--out', str(out))
-    wait_until(lambda: len(children(process.pid)) >= 2, process)
+    wait_until(lambda: len(children(process.pid)) == started, process)
     os.kill(process.pid, signal.SIGHUP)
-    assert f'{executable}: stopped by SIGHUP' in ended_cleanly(process)
+    output = ended_cleanly(process, orphans_end_within=5.0)
+    assert f'{executable}: stopped by SIGHUP' in output
     assert not out.exists()
 
 

@@ -32,7 +32,9 @@ class StopSignals:
     """
     The stop signals, handled from now on for the rest of the process.
 
-    ``requested`` is the name of the first one received (None until then); a loop polls it.
+    ``requested`` is the name of the first one received (None until then); a loop polls it,
+    or ``on_signal``, if set, is called then (with no argument, from the handler: it should
+    only wake the loop, as a guard condition's ``trigger`` does).
     With ``interrupt`` the first one raises KeyboardInterrupt instead, as SIGINT does by
     default, for programs whose ``finally`` blocks do the cleaning up. Either way a later
     one is ignored. The handlers are not given back, and from the exit on the signals are
@@ -42,6 +44,7 @@ class StopSignals:
 
     def __init__(self, interrupt=False):
         self.requested = None
+        self.on_signal = None
         self._interrupt = interrupt
         for number in STOP_SIGNALS:
             if signal.getsignal(number) != signal.SIG_IGN:
@@ -63,6 +66,8 @@ class StopSignals:
             _say(f'{name} ignored: stopping already ({self.requested})\n')
             return
         self.requested = name
+        if self.on_signal is not None:
+            self.on_signal()
         if self._interrupt:
             raise KeyboardInterrupt(name)
 

@@ -19,6 +19,7 @@ import argparse
 import faulthandler
 import json
 import math
+import os
 from pathlib import Path
 import shutil
 import signal
@@ -28,9 +29,9 @@ import tempfile
 import time
 
 import rclpy
-from rclpy.clock import Clock, ClockType
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
+from std_msgs.msg import Empty
 
 from .composition import (
     closest_name, command, create_node, node_parameters, read_params_file, run_nodes,
@@ -60,6 +61,10 @@ STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques
 DECLARED = {kind: {spec.name for spec in table} | {'use_sim_time'} for kind, table in (
     ('plant', PLANT_PARAMETERS), ('reference', REFERENCE_PARAMETERS),
     ('controller', CONTROLLER_PARAMETERS))}
+
+
+class StopSpinning(Exception):
+    """Raised from a callback to take the executor out of its spin at once."""
 
 
 class RunFailed(Exception):
@@ -118,12 +123,23 @@ class Experiment:
     def stop_on(self, signals):
         """End the run as interrupted once ``signals`` (a StopSignals) has had a signal."""
         self._signals = signals
-        # Python runs a signal's handler only between bytecodes, and the executor waits in
-        # C++: the timer lets it run, and passes on what it asked for, within 0.1 s.
-        self.recorder.create_timer(0.1, self._poll_signals,
-                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # The signal's handler sends this process a message whose callback ends the run: in a
+        # composed run the executor never runs out of work, its timers (_poll) wait until the
+        # run is over and it does not look at the future it spins for; and rclpy's
+        # EventsExecutor takes no guard condition. Publishing takes no lock that Python code
+        # holds, which the handler could find taken.
+        topic = f'/_sim_{os.getpid()}/stop'
+        wake = self.recorder.create_publisher(Empty, topic, 1)
+        self.recorder.create_subscription(Empty, topic, self._on_stop_message, 1)
+        signals.on_signal = lambda: wake.publish(Empty())
+        if signals.requested is not None:  # before the run was ready to hear it
+            signals.on_signal()
 
-    def _poll_signals(self):
+    def _on_stop_message(self, _):
+        self.poll_signals()
+        raise StopSpinning  # out of the executor, between two callbacks
+
+    def poll_signals(self):
         """Settle the run as interrupted if a stop signal came; True if one did."""
         signals = getattr(self, '_signals', None)
         if signals is None or signals.requested is None:
@@ -141,7 +157,7 @@ class Experiment:
     def _poll(self):
         """Show progress; finish when the plant is done and every step is recorded."""
         # A signal to sim's process group also stops the nodes: that is no failure of theirs.
-        if self._poll_signals():
+        if self.poll_signals():
             return
         counts = self.recorder.message_counts
         self._show_progress(counts.get('/clock', 0))
@@ -297,16 +313,21 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
         experiment.start(executor)
         while not experiment.finished.done():
             # EventsExecutor processes nothing when this is called without a timeout.
-            executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
+            try:
+                executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
+            except StopSpinning:
+                pass
         outcome = experiment.finished.result()
     finally:
+        signals.on_signal = None  # the run is over: what it would wake is going
         if experiment is not None:
             # A run cut short has its last steps in flight: the recorder takes them while the
             # nodes stop. A finished run has them all (see _poll), and what the nodes say as
             # they stop (the controller's zero torque) comes after its end.
             cut_short = experiment.finished.done() and (
                 experiment.finished.result() == 'interrupted')
-            experiment.stop(executor if cut_short else None)
+            # (A composed run's nodes would step on: there the nodes are stopped in place.)
+            experiment.stop(executor if cut_short and not in_process else None)
         # The bag is closed: what is left is letting go of rclpy, which can hang (see
         # node_runtime.run); the watchdog ends sim then.
         watched = arm_teardown_watchdog()

@@ -34,7 +34,7 @@ class StopSignals:
 
     ``requested`` is the name of the first one received (None until then); a loop polls it,
     or ``on_signal``, if set, is called then (with no argument, from the handler: it should
-    only wake the loop, as a guard condition's ``trigger`` does).
+    only wake the loop and take no lock Python code holds, as sim's message to itself).
     With ``interrupt`` the first one raises KeyboardInterrupt instead, as SIGINT does by
     default, for programs whose ``finally`` blocks do the cleaning up. Either way a later
     one is ignored. The handlers are not given back, and from the exit on the signals are

@@ -394,3 +394,32 @@ def test_lockstep_diagnostics_say_what_the_nodes_do(ros_context):
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(ros_context,
+                                                                      second_context):
+    """
+    A subscriber of /clock and odom that is there before the loop's own nodes opens the
+    plant's start gate alone: the reference and the controller come late and miss step 0,
+    which the plant sends again once it has waited a while for its torque.
+    """
+    duration = 0.2
+    stranger = Harness(second_context, {'odom': Odometry, '/clock': Clock})
+    plant = PlantNode(context=ros_context, parameter_overrides=[
+        Parameter('duration', value=duration)])
+    executors = spin_pair(plant, ros_context, stranger, second_context)
+    try:
+        spin_both(executors, lambda: len(stranger.received['/clock']) == 1)
+        reference, controller = ReferenceNode(context=ros_context), ControllerNode(
+            context=ros_context)
+        executors[0].add_node(reference)
+        executors[0].add_node(controller)
+        executors[0].spin_until_future_complete(plant.done, timeout_sec=30.0)
+        assert plant.done.result() == 'finished'
+        cart = CartParameters()
+        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, False), Circle(),
+                                   (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
+        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-9, atol=1e-12)
+    finally:
+        for node in (plant, stranger.node, *executors[0].get_nodes()):
+            node.destroy_node()

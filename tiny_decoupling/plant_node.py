@@ -114,6 +114,7 @@ class PlantNode(ConfiguredNode):
     """
 
     MAX_CATCH_UP = 100  # realtime: control periods integrated at most in one late tick
+    STALL_PERIOD = 1.0  # lockstep: s of wall time after which an unanswered step is sent again
 
     def __init__(self, **kwargs):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
@@ -316,12 +317,39 @@ class PlantNode(ConfiguredNode):
     def _start_lockstep(self):
         self._started_at = time.monotonic()
         self.diagnostics.report(Diagnostics.OK, 'running')
+        self._watch_for_stalls()
         self._publish_step()
 
     def _follow_clock(self):
         self._started_at = time.monotonic()
         self.diagnostics.report(Diagnostics.OK, 'running, following /clock')
+        self._watch_for_stalls()
         self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
+
+    def _watch_for_stalls(self):
+        """
+        Lockstep: send a step again that has waited a whole STALL_PERIOD for its torque.
+
+        The start gate counts subscriptions, not who holds them: a stranger subscribed first
+        (``ros2 topic echo /clock``, a bridge that takes every topic) opens it before the
+        reference or the controller is matched, and they miss the first step, after which the
+        loop would wait for ever. A step sent again reaches them; the controller answers each
+        stamp once and the reference each tick, so a step that was not lost costs only the
+        duplicate messages.
+        """
+        self._unanswered = None  # the step pending at the last tick of the watch
+        self.create_wall_timer(self.STALL_PERIOD, self._publish_stalled_step)
+
+    def _publish_stalled_step(self):
+        if self.done.done() or not self._awaiting_torque:
+            self._unanswered = None
+            return
+        if self._unanswered == self.step_index:
+            self.get_logger().warning(
+                f'no torque for step {self.step_index} within {self.STALL_PERIOD:g} s: '
+                'publishing it again', throttle_duration_sec=10.0)
+            self._publish_state(self.sim_time_ns)
+        self._unanswered = self.step_index
 
     def _publish_step_when_followers_ready(self):
         previous = self.sim_time_ns - self._period_ns

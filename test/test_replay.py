@@ -524,9 +524,10 @@ def test_every_message_of_a_split_bag_is_replayed_whatever_metadata_yaml_says(
     assert run.replayer.message_counts == {'/wheel_torques': len(payloads)}
     assert [m[3] for m in recorded] == payloads
     assert f'{said}: replaying what the files hold' in capfd.readouterr().err
-    # At the recorded pace from the first message on: 198 ms of bag time.
-    assert_spacing([m[2] for m in recorded], [2 * index * MS for index in range(100)],
-                   run.replayer.timing())
+    # At the recorded pace from the first message on: 198 ms of bag time, judged by the send
+    # times (2 ms apart, receipt in this busy process bunches them).
+    assert_spacing(publish_times(run.recorder.bag_directory, '/wheel_torques'),
+                   [2 * index * MS for index in range(100)], run.replayer.timing())
 
 
 @pytest.mark.parametrize('signal_number', [signal.SIGINT, signal.SIGTERM])

@@ -3,11 +3,13 @@
 """
 
 import math
+import os
 from pathlib import Path
 import re
 import signal
 import subprocess
 import sys
+import time
 
 from conftest import make_test_executor, spin_until
 from mcap.reader import make_reader
@@ -595,3 +597,52 @@ def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
     finally:
         for node in nodes:
             node.destroy_node()
+
+
+def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_context,
+                                                                         tmp_path):
+    """
+    A bag's last message logged at 2**63 - 1 ns once made the replay's one-shot timer overflow
+    into one that was always ready: a busy loop that no signal ended. It now sleeps in
+    seconds, uses no CPU to speak of, and stops on SIGTERM.
+    """
+    from std_msgs.msg import String
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    string = typestore.types['std_msgs/msg/String']
+    writer = Writer(tmp_path / 'far', version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    connection = writer.add_connection('/chatter', 'std_msgs/msg/String', typestore=typestore)
+    for log_time in (10**9, 2**63 - 1):
+        writer.write(connection, log_time,
+                     typestore.serialize_cdr(string(data='x'), 'std_msgs/msg/String'))
+    writer.close()
+    probe = rclpy.create_node('probe', context=ros_context)
+    received = []
+    probe.create_subscription(String, '/chatter', received.append, 10)
+    executor = make_test_executor(ros_context)
+    executor.add_node(probe)
+    process = subprocess.Popen([sys.executable, '-m', 'tiny_decoupling.replay',
+                                str(tmp_path / 'far'), '--wait-for-subscribers', '1'],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ticks = os.sysconf('SC_CLK_TCK')
+
+    def cpu_seconds():
+        fields = open(f'/proc/{process.pid}/stat').read().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / ticks
+
+    try:
+        spin_until(executor, lambda: received or process.poll() is not None)
+        # The first message is out; the second is due in 292 years.
+        before, started = cpu_seconds(), time.monotonic()
+        spin_until(executor, lambda: time.monotonic() - started > 3.0 or process.poll())
+        used = (cpu_seconds() - before) / (time.monotonic() - started)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        probe.destroy_node()
+    assert process.returncode == 0, stderr
+    assert 'Traceback' not in stderr
+    assert used < 0.5, f'{used:.0%} of a core while waiting'

@@ -62,6 +62,8 @@ CLOCK_QOS = QoSProfile(
 CLOCK_FREQUENCY = 100.0
 # The deadline timer fires this early; the rest of the wait is a busy wait (ns).
 WAKE_EARLY = 500_000
+# The longest a replay sleeps before it looks at the clock again, in ns.
+LONGEST_WAIT = 1_000_000_000
 # Retry period when the read-ahead thread has fallen behind playback (ns).
 UNDERRUN_RETRY = 1_000_000
 # Bounds of the read-ahead buffer: a window within both is held in memory whole.
@@ -610,11 +612,14 @@ class Replayer(Node):
 
     def _arm(self, delay: int) -> None:
         """
-        Call :meth:`_on_timer` once, ``delay`` ns from now, from a new one-shot timer.
+        Call :meth:`_on_timer` once, ``delay`` ns from now (at most LONGEST_WAIT: it looks
+        again then), from a new one-shot timer.
         """
         self._disarm()
+        # A message logged centuries later (a log time near 2**63 ns) would overflow rcl's
+        # timer arithmetic into a timer that is always ready, a busy loop deaf to signals.
         self._timer = self.create_timer(
-            max(delay, 1_000) * 1e-9, self._on_timer, clock=self._steady)
+            min(max(delay, 1_000), LONGEST_WAIT) * 1e-9, self._on_timer, clock=self._steady)
 
     def _disarm(self) -> None:
         if self._timer is not None:

@@ -2,6 +2,7 @@
 
 import math
 import re
+import time
 
 from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
@@ -423,3 +424,34 @@ def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(ros_contex
     finally:
         for node in (plant, stranger.node, *executors[0].get_nodes()):
             node.destroy_node()
+
+
+def test_a_stranger_subscribed_is_not_taken_for_the_recorder(ros_context, second_context,
+                                                              tmp_path):
+    """
+    With wait_for_recorder the controller waits for the plant and a recorder on
+    wheel_torques: a stranger subscribed there counts, but it is not a recorder, and the
+    controller starts only once the recorder is there too.
+    """
+    from tiny_decoupling.recorder import Recorder
+    controller = ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('wait_for_recorder', value=True)])
+    peers = Harness(second_context, {'wheel_torques': Float64MultiArray})  # the plant
+    stranger = Harness(second_context, {'wheel_torques': Float64MultiArray})
+    executors = spin_pair(controller, ros_context, peers, second_context)
+    executors[1].add_node(stranger.node)
+    started = lambda: any(sub.topic_name == '/odom' for sub in controller.subscriptions)  # noqa
+    recorder = None
+    try:
+        spin_both(executors, lambda: controller._publisher.get_subscription_count() == 2)
+        # Matched twice, as the gate asks: it polls every 10 ms; give it half a second.
+        deadline = time.monotonic() + 0.5
+        spin_both(executors, lambda: time.monotonic() > deadline)
+        assert not started()
+        recorder = Recorder(tmp_path / 'bag', {'/wheel_torques': None}, context=second_context)
+        executors[1].add_node(recorder)
+        spin_both(executors, started)
+    finally:
+        for node in (controller, peers.node, stranger.node, recorder):
+            if node is not None:
+                node.destroy_node()

@@ -116,7 +116,8 @@ class ControllerNode(ConfiguredNode):
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
         recorder = 1 if self.get_parameter('wait_for_recorder').value else 0
-        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe)
+        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe,
+                  recorder=bool(recorder))
 
     def on_configuration(self, configuration):
         """Apply changed limits; warn once if the model is not a physical cart."""

@@ -299,13 +299,21 @@ class StartGate:
     Matching is seen from the publisher's side, which is the side that decides whether a
     reliable, volatile message reaches a subscriber; a node that starts talking only after
     its own gate has opened therefore loses no message at start-up.
+
+    A count does not say who is subscribed: a stranger (``ros2 topic echo``, a bridge that
+    takes every topic) can stand in for a recorder that is not there yet. With ``recorder``
+    the gate also waits until a node named ``recorder`` subscribes to each listed publisher's
+    topic, so that a recorded run loses nothing of its start to a stranger.
     """
 
     POLL_PERIOD = 0.01  # s, wall time
+    RECORDER = 'recorder'  # the node name the recorder runs under
 
-    def __init__(self, node, requirements, start):
+    def __init__(self, node, requirements, start, recorder=False):
         self._node = node
         self._requirements = [(pub, count) for pub, count in requirements if count > 0]
+        self._recorded = ([entity.topic_name for entity, _ in self._requirements
+                           if hasattr(entity, 'get_subscription_count')] if recorder else [])
         self._start = start
         self._timer = node.create_wall_timer(self.POLL_PERIOD, self._poll)
         self._waited = 0
@@ -324,6 +332,10 @@ class StartGate:
                     else entity.get_publisher_count())
             if have < count:
                 missing.append(f'{entity.topic_name} {have}/{count}')
+        for topic in self._recorded:
+            if not any(info.node_name == self.RECORDER
+                       for info in self._node.get_subscriptions_info_by_topic(topic)):
+                missing.append(f'{topic} (no {self.RECORDER} yet)')
         if missing:
             self._waited += 1
             if self._waited % int(5.0 / self.POLL_PERIOD) == 0:

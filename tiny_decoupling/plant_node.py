@@ -177,7 +177,7 @@ class PlantNode(ConfiguredNode):
             # The clock owner listens to this plant's odom too.
             needs.append((self._odometry_publisher, odom_subscribers + 1 + recorder))
             start = self._follow_clock
-        self._gate = StartGate(self, needs, start)
+        self._gate = StartGate(self, needs, start, recorder=bool(recorder))
 
     def _watch_reference(self):
         """

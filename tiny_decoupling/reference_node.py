@@ -100,7 +100,8 @@ class ReferenceNode(ConfiguredNode):
         self._publish_path()
         recorder = 1 if get('wait_for_recorder').value else 0
         subscribers = get('reference_subscribers').value
-        StartGate(self, [(self._publisher, subscribers + recorder)], self._subscribe)
+        StartGate(self, [(self._publisher, subscribers + recorder)], self._subscribe,
+                  recorder=bool(recorder))
 
     def on_configuration(self, configuration):
         """The motion changed at run time: redraw the path."""

@@ -129,7 +129,8 @@ def test_controller_says_when_the_loop_is_slower_than_its_gains_allow(controller
     assert level == DiagnosticStatus.OK and values['delay_margin_ms'] == '14.6'
     assert float(values['loop_delay_ms']) < 14.6
     level, values = status_with_inputs_aged(0.03, 'tracking, loop slower than the gains allow')
-    assert level == DiagnosticStatus.WARN and float(values['loop_delay_ms']) > 14.6
+    # Said the moment the smoothed delay passes the margin, shown to 0.1 ms: 14.6 at least.
+    assert level == DiagnosticStatus.WARN and float(values['loop_delay_ms']) >= 14.6
 
 
 @pytest.mark.parametrize('case', [

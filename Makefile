@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS_STAMP := $(VENV)/.deps
 PKG_STAMP := $(VENV)/.package
-SOURCES := setup.py setup.cfg package.xml $(wildcard tiny_decoupling/*.py) $(wildcard config/*.yaml)
+SOURCES := setup.py setup.cfg package.xml $(wildcard tiny_decoupling/*.py tiny_decoupling/*/*.py) $(wildcard config/*.yaml)
 
 .PHONY: demo test venv bench clean
 

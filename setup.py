@@ -6,21 +6,10 @@ import sys
 
 from setuptools import find_packages, setup
 
+from tiny_decoupling import EXECUTABLES
+
 package_name = 'tiny_decoupling'
 
-# Executable name -> module whose main() it runs.
-EXECUTABLES = {
-    'plant_node': 'plant_node',
-    'reference_node': 'reference_node',
-    'controller_node': 'controller_node',
-    'recorder': 'recorder',
-    'sim': 'sim',
-    'plot': 'plot',
-    'compare': 'compare',
-    'replay': 'replay',
-    'recorder_bench': 'recorder_bench',
-    'bench': 'bench',
-}
 
 
 def shebang():
@@ -52,7 +41,7 @@ def executable_wrappers():
         path.write_text(
             shebang() +
             'import sys\n'
-            f'from {package_name}.{module} import main\n'
+            f'from {module} import main\n'
             'sys.exit(main())\n')
         path.chmod(0o755)
         paths.append(str(path.relative_to(Path(__file__).resolve().parent)))
@@ -82,7 +71,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            f'{name} = {package_name}.{module}:main' for name, module in EXECUTABLES.items()
+            f'{name} = {module}:main' for name, module in EXECUTABLES.items()
         ],
     },
 )

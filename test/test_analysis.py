@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiny_decoupling.analysis import (
+from tiny_decoupling.tools.analysis import (
     fit_circle, resolve_topic, RunData, settling_time, summarize, tracking_error, wrap_angle,
     yaw_from_quaternion)
 
@@ -232,7 +232,7 @@ def _is_png(path):
 
 
 def test_make_figures_writes_every_png(tmp_path):
-    from tiny_decoupling.plot import make_figures
+    from tiny_decoupling.tools.plot import make_figures
 
     written = make_figures(decaying_run(duration=2.0), tmp_path / 'figures')
     assert [path.name for path in written] == ALL_FIGURES
@@ -240,12 +240,12 @@ def test_make_figures_writes_every_png(tmp_path):
 
 
 def test_make_figures_skips_figures_without_data(tmp_path, caplog):
-    from tiny_decoupling.plot import make_figures
+    from tiny_decoupling.tools.plot import make_figures
 
     run = decaying_run(duration=1.0, with_torque=False)
     cart_only = RunData(**{name: getattr(run, name) for name in (
         'odom_time', 'odom_x', 'odom_y', 'odom_theta', 'odom_v', 'odom_w')})
-    with caplog.at_level(logging.WARNING, logger='tiny_decoupling.plot'):
+    with caplog.at_level(logging.WARNING, logger='tiny_decoupling.tools.plot'):
         written = make_figures(cart_only, tmp_path)
     assert [path.name for path in written] == ['fig5_velocity.png']
     assert sorted(path.name for path in tmp_path.iterdir()) == ['fig5_velocity.png']
@@ -303,12 +303,12 @@ def lockstep_messages(run, namespace='', drop_last_torques=0):
 
 def write_bag(bag_dir, messages):
     """
-    Write (topic, message, log_time_ns) tuples as a rosbag2 bag through tiny_decoupling.bag.
+    Write (topic, message, log_time_ns) tuples as a rosbag2 bag through tiny_decoupling.bags.bag.
     """
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
 
-    bag = pytest.importorskip('tiny_decoupling.bag')
+    bag = pytest.importorskip('tiny_decoupling.bags.bag')
     with bag.BagWriter(bag_dir) as writer:
         for topic, message, log_ns in messages:
             if message is None:
@@ -361,7 +361,7 @@ def small_run():
 
 @pytest.mark.parametrize('namespace', ['', '/cart1'])
 def test_load_run_reads_back_a_bag(tmp_path, small_run, namespace):
-    from tiny_decoupling.analysis import load_run
+    from tiny_decoupling.tools.analysis import load_run
 
     bag_dir = write_bag(tmp_path / 'run', lockstep_messages(small_run, namespace))
     run = load_run(bag_dir, namespace=namespace)
@@ -382,7 +382,7 @@ def test_load_run_reads_any_frame_ids_and_array_layout(tmp_path, small_run):
     """The in-place reader follows frame ids that change length and a filled-in layout."""
     from std_msgs.msg import MultiArrayDimension
 
-    from tiny_decoupling.analysis import load_run
+    from tiny_decoupling.tools.analysis import load_run
 
     def varied():
         for index, (topic, message, log_ns) in enumerate(lockstep_messages(small_run)):
@@ -402,7 +402,7 @@ def test_load_run_reads_any_frame_ids_and_array_layout(tmp_path, small_run):
 
 def test_load_run_reads_through_rclpy_what_the_cdr_reader_refuses(tmp_path, small_run,
                                                                   monkeypatch):
-    from tiny_decoupling import analysis
+    from tiny_decoupling.tools import analysis
 
     bag_dir = write_bag(tmp_path / 'run', lockstep_messages(small_run))
     in_place = analysis.load_run(bag_dir)
@@ -418,7 +418,7 @@ def test_load_run_reads_through_rclpy_what_the_cdr_reader_refuses(tmp_path, smal
 
 
 def test_torques_are_timed_by_log_time_when_counts_differ(tmp_path, small_run):
-    from tiny_decoupling.analysis import load_run
+    from tiny_decoupling.tools.analysis import load_run
 
     # The run was cut short: the last three odom messages were never answered.
     run = load_run(write_bag(tmp_path / 'cut', lockstep_messages(small_run,
@@ -429,7 +429,7 @@ def test_torques_are_timed_by_log_time_when_counts_differ(tmp_path, small_run):
 
 
 def test_load_run_with_missing_topic(tmp_path, small_run):
-    from tiny_decoupling.analysis import load_run
+    from tiny_decoupling.tools.analysis import load_run
 
     messages = [item for item in lockstep_messages(small_run)
                 if item[0] != '/wheel_torques']
@@ -440,7 +440,7 @@ def test_load_run_with_missing_topic(tmp_path, small_run):
 
 
 def test_plot_main_writes_figures_next_to_the_bag(tmp_path, small_run, capsys):
-    from tiny_decoupling.plot import main
+    from tiny_decoupling.tools.plot import main
 
     bag_dir = write_bag(tmp_path / 'run', lockstep_messages(small_run, '/cart1'))
     assert main([str(bag_dir), '--namespace', '/cart1']) == 0
@@ -450,7 +450,7 @@ def test_plot_main_writes_figures_next_to_the_bag(tmp_path, small_run, capsys):
 
 
 def test_plot_main_fails_on_a_bag_without_usable_data(tmp_path, small_run, capsys):
-    from tiny_decoupling.plot import main
+    from tiny_decoupling.tools.plot import main
 
     clock_only = [item for item in lockstep_messages(small_run) if item[0] == '/clock']
     bag_dir = write_bag(tmp_path / 'clock_only', clock_only)
@@ -461,16 +461,16 @@ def test_plot_main_fails_on_a_bag_without_usable_data(tmp_path, small_run, capsy
 
 
 def test_plot_main_fails_on_a_missing_bag(tmp_path, capsys):
-    from tiny_decoupling.plot import main
+    from tiny_decoupling.tools.plot import main
 
-    pytest.importorskip('tiny_decoupling.bag')
+    pytest.importorskip('tiny_decoupling.bags.bag')
     assert main([str(tmp_path / 'nothing_here')]) == 1
     assert 'plot:' in capsys.readouterr().err
 
 
 def test_load_run_reads_a_plain_mcap_bag_cut_short(tmp_path, small_run):
-    from tiny_decoupling.analysis import load_run
-    from tiny_decoupling.plot import make_figures
+    from tiny_decoupling.tools.analysis import load_run
+    from tiny_decoupling.tools.plot import make_figures
 
     bag_dir = tmp_path / 'killed'
     bag_dir.mkdir()

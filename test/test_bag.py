@@ -19,7 +19,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from tiny_decoupling import bag
+from tiny_decoupling.bags import bag
 import yaml
 
 ODOMETRY = 'nav_msgs/msg/Odometry'

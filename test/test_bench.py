@@ -8,7 +8,7 @@ import sys
 def test_bench_measures_each_loop_against_its_floor(tmp_path):
     out = tmp_path / 'bench.json'
     result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.bench', '--steps', '500', '--repeat', '1',
+        [sys.executable, '-m', 'tiny_decoupling.bench.lockstep', '--steps', '500', '--repeat', '1',
          '--carts', '1', '2', '--no-paper', '--out', str(out)],
         capture_output=True, text=True, timeout=300, cwd=tmp_path)  # as installed, not the tree
     assert result.returncode == 0, result.stderr[-2000:]

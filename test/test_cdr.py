@@ -10,10 +10,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from tiny_decoupling.cdr import (
+from tiny_decoupling.bags.cdr import (
     ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
     read_float64_array, read_odometry, read_stamp)
-from tiny_decoupling.messages import fill_odometry, make_odometry, time_from_ns
+from tiny_decoupling.nodes.messages import fill_odometry, make_odometry, time_from_ns
 
 FRAMES = [('odom', 'base_link'), ('', ''), ('o', 'ab'), ('map', 'cart_7/base_link_long_name')]
 

@@ -9,9 +9,10 @@ from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 
-from tiny_decoupling.bag import read_messages
-from tiny_decoupling.messages import planar_from_odometry
-from tiny_decoupling.recorder import Recorder
+from tiny_decoupling import EXECUTABLES
+from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.nodes.messages import planar_from_odometry
+from tiny_decoupling.tools.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = str(REPO / 'config' / 'chase.yaml')
@@ -41,7 +42,7 @@ def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path)
     executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     processes = [subprocess.Popen(
-        [sys.executable, '-m', f'tiny_decoupling.{executable}', '--ros-args', '-r',
+        [sys.executable, '-m', EXECUTABLES[executable], '--ros-args', '-r',
          f'__ns:={namespace}', '--params-file', PARAMS, '-p', 'wait_for_recorder:=true', *extra],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         for executable, namespace, extra in NODES]

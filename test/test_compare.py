@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from tiny_decoupling import compare
-from tiny_decoupling.closed_loop import ClosedLoopResult
-from tiny_decoupling.compare import (
+from tiny_decoupling.tools import compare
+from tiny_decoupling.core.closed_loop import ClosedLoopResult
+from tiny_decoupling.tools.compare import (
     CARTS, default_configurations, main, measure, run_comparison, run_configuration, Settings,
     start_state)
 

@@ -10,12 +10,12 @@ from conftest import make_test_executor
 import numpy as np
 import pytest
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.composition import (
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.nodes.composition import (
     command, create_node, node_parameters, NodeSpec, run_nodes, stop_processes)
-from tiny_decoupling.control import PaperLaw
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.trajectory import Circle
+from tiny_decoupling.core.control import PaperLaw
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import Circle
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = str(REPO / 'config' / 'paper.yaml')
@@ -69,7 +69,7 @@ def test_command_line_carries_namespace_remaps_and_parameters():
     spec = NodeSpec('plant', '/cart1', {'publish_clock': False, 'follower_topics': ['/x']},
                     (('reference', '/reference'),))
     arguments = command(spec, PAPER)
-    assert arguments[1:5] == ['-m', 'tiny_decoupling.plant_node', '--ros-args', '-r']
+    assert arguments[1:5] == ['-m', 'tiny_decoupling.nodes.plant', '--ros-args', '-r']
     assert arguments[5:8] == ['__ns:=/cart1', '-r', 'reference:=/reference']
     assert 'publish_clock:=false' in arguments and 'follower_topics:=["/x"]' in arguments
     assert 'mass:=10.0' in arguments and 'initial_pose:=[0.1, 1.0, 0.0]' in arguments

@@ -18,12 +18,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 
-from tiny_decoupling.composition import node_parameters, read_params_file, section_matches
-from tiny_decoupling.controller_node import ControllerNode
-from tiny_decoupling.node_runtime import (
+from tiny_decoupling import EXECUTABLES
+from tiny_decoupling.nodes.composition import node_parameters, read_params_file, section_matches
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.runtime import (
     ConfigurationError, configuration_warnings, parse_ros_arguments, undeclared_parameters)
-from tiny_decoupling.plant_node import PlantNode
-from tiny_decoupling import sim
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.tools import sim
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
@@ -254,7 +255,7 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
 
 def refusal(module, *arguments):
     """Run ``python -m tiny_decoupling.<module> arguments``; its stderr lines and exit code."""
-    result = subprocess.run([sys.executable, '-m', f'tiny_decoupling.{module}', *arguments],
+    result = subprocess.run([sys.executable, '-m', EXECUTABLES[module], *arguments],
                             capture_output=True, text=True, timeout=60, cwd=REPO,
                             env=dict(os.environ, PYTHONPATH=str(REPO)))
     return [line for line in result.stderr.splitlines() if line.strip()], result.returncode

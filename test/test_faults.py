@@ -22,10 +22,11 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.bag import read_messages
-from tiny_decoupling.control import world_velocity
-from tiny_decoupling.messages import CONTROL_QOS, ns_from_time, planar_from_odometry
-from tiny_decoupling.recorder import Recorder
+from tiny_decoupling import EXECUTABLES
+from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.core.control import world_velocity
+from tiny_decoupling.nodes.messages import CONTROL_QOS, ns_from_time, planar_from_odometry
+from tiny_decoupling.tools.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = str(REPO / 'config' / 'physical.yaml')
@@ -50,7 +51,7 @@ NODE_ARGS = {
 def start(name, log_dir):
     log = open(log_dir / f'{name}.log', 'a')
     return subprocess.Popen(
-        [sys.executable, '-m', f'tiny_decoupling.{name}_node', '--ros-args',
+        [sys.executable, '-m', EXECUTABLES[f'{name}_node'], '--ros-args',
          '--params-file', PARAMS, *NODE_ARGS[name]], stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -210,7 +211,7 @@ STUCK_AT_TEARDOWN = '''
 import sys
 from rclpy.node import Node
 from rclpy.task import Future
-from tiny_decoupling import node_runtime
+from tiny_decoupling.nodes import runtime as node_runtime
 
 node_runtime.TEARDOWN_TIMEOUT = 1.0
 

@@ -23,16 +23,16 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from tiny_decoupling.cdr import (
+from tiny_decoupling.bags.cdr import (
     ClockWriter, Float64PairWriter, OdometryWriter, read_float64_array, read_stamp)
-from tiny_decoupling.control import LAWS, saturate, world_velocity
-from tiny_decoupling.controller_node import ControllerNode
-from tiny_decoupling.guards import implausible
-from tiny_decoupling.messages import fill_odometry, make_odometry, PlanarReader, time_from_ns
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.plant_node import PlantNode
-from tiny_decoupling.reference_node import ReferenceNode
-from tiny_decoupling.trajectory import Circle, ReferenceSample
+from tiny_decoupling.core.control import LAWS, saturate, world_velocity
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.core.guards import implausible
+from tiny_decoupling.nodes.messages import fill_odometry, make_odometry, PlanarReader, time_from_ns
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.reference import ReferenceNode
+from tiny_decoupling.core.trajectory import Circle, ReferenceSample
 
 MS = 1_000_000
 MAX_TORQUE = 200.0  # N m, the limit of every controller and plant under fuzz
@@ -508,9 +508,9 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
     from conftest import make_test_executor
     from rosgraph_msgs.msg import Clock
 
-    from tiny_decoupling.closed_loop import run_closed_loop
-    from tiny_decoupling.control import PaperLaw
-    from tiny_decoupling.messages import CONTROL_QOS
+    from tiny_decoupling.core.closed_loop import run_closed_loop
+    from tiny_decoupling.core.control import PaperLaw
+    from tiny_decoupling.nodes.messages import CONTROL_QOS
 
     duration = 1.0
     plant = PlantNode(context=ros_context, parameter_overrides=[
@@ -562,9 +562,9 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(ros_context, 
     from rclpy._rclpy_pybind11 import RCLError
     from rosgraph_msgs.msg import Clock
 
-    from tiny_decoupling.bag import read_messages
-    from tiny_decoupling.messages import CONTROL_QOS
-    from tiny_decoupling.recorder import Recorder
+    from tiny_decoupling.bags.bag import read_messages
+    from tiny_decoupling.nodes.messages import CONTROL_QOS
+    from tiny_decoupling.tools.recorder import Recorder
 
     topics = {'/odom': (Odometry, odometry_cases, odometry(MS, (0.1, 1.0, 0.0), (1, 0, 0))),
               '/wheel_torques': (Float64MultiArray, torque_cases,

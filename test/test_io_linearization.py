@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import delay_margin, IoLinearizationLaw, world_velocity, wrap_angle
-from tiny_decoupling.model import CartParameters, generalized_acceleration
-from tiny_decoupling.trajectory import Circle
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import delay_margin, IoLinearizationLaw, world_velocity, wrap_angle
+from tiny_decoupling.core.model import CartParameters, generalized_acceleration
+from tiny_decoupling.core.trajectory import Circle
 
 RNG = np.random.default_rng(3)
 PHYSICAL = [

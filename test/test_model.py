@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import PaperLaw, world_velocity, wrap_angle
-from tiny_decoupling.decoupling import a_bar, c_bar, m_bar, m_bar_pinv, psi
-from tiny_decoupling.model import (
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import PaperLaw, world_velocity, wrap_angle
+from tiny_decoupling.core.decoupling import a_bar, c_bar, m_bar, m_bar_pinv, psi
+from tiny_decoupling.core.model import (
     CartIntegrator, CartParameters, constraint_force, constraint_matrix, coriolis_matrix,
     generalized_acceleration, generalized_velocity, input_matrix, kinematics_matrix,
     mass_matrix)
-from tiny_decoupling.trajectory import Circle
+from tiny_decoupling.core.trajectory import Circle
 
 PAPER = CartParameters()
 CARTS = [

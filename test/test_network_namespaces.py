@@ -19,10 +19,11 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 import yaml
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import LAWS
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.trajectory import make_reference
+from tiny_decoupling import EXECUTABLES
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import LAWS
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import make_reference
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / 'scripts' / 'netns_pair.sh'
@@ -148,7 +149,7 @@ def test_plant_and_controller_in_two_namespaces_run_the_loop_of_the_math_core(
             with open(logs[name], 'w') as log:
                 processes[name] = subprocess.Popen(
                     ['ip', 'netns', 'exec', namespace, sys.executable, '-m',
-                     f'tiny_decoupling.{command[0]}', *command[1:]],
+                     EXECUTABLES[command[0]], *command[1:]],
                     cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=log,
                     stderr=subprocess.STDOUT)
         try:

@@ -13,16 +13,16 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import PaperLaw, world_velocity, wrap_angle
-from tiny_decoupling.controller_node import ControllerNode
-from tiny_decoupling.messages import (
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import PaperLaw, world_velocity, wrap_angle
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.messages import (
     CONTROL_QOS, fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.node_runtime import ConfigurationError
-from tiny_decoupling.plant_node import PlantNode
-from tiny_decoupling.reference_node import ReferenceNode
-from tiny_decoupling.trajectory import Circle, make_reference, ReferenceSample
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.reference import ReferenceNode
+from tiny_decoupling.core.trajectory import Circle, make_reference, ReferenceSample
 
 
 class Harness:
@@ -433,7 +433,7 @@ def test_a_stranger_subscribed_is_not_taken_for_the_recorder(ros_context, second
     wheel_torques: a stranger subscribed there counts, but it is not a recorder, and the
     controller starts only once the recorder is there too.
     """
-    from tiny_decoupling.recorder import Recorder
+    from tiny_decoupling.tools.recorder import Recorder
     controller = ControllerNode(context=ros_context, parameter_overrides=[
         Parameter('wait_for_recorder', value=True)])
     peers = Harness(second_context, {'wheel_torques': Float64MultiArray})  # the plant

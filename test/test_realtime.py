@@ -13,10 +13,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.controller_node import ControllerNode
-from tiny_decoupling.messages import CONTROL_QOS, fill_odometry, make_odometry
-from tiny_decoupling.plant_node import PlantNode
-from tiny_decoupling.trajectory import Circle
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.messages import CONTROL_QOS, fill_odometry, make_odometry
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.core.trajectory import Circle
 
 REALTIME = [Parameter('mode', value='realtime'), Parameter('input_timeout', value=0.2)]
 

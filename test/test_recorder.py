@@ -24,9 +24,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
-from tiny_decoupling import bag
-from tiny_decoupling.recorder import main as recorder_main
-from tiny_decoupling.recorder import QUEUE_DEPTH, Recorder, SequenceGaps
+from tiny_decoupling.bags import bag
+from tiny_decoupling.tools.recorder import main as recorder_main
+from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder, SequenceGaps
 import yaml
 
 ODOMETRY = 'nav_msgs/msg/Odometry'
@@ -325,7 +325,7 @@ def test_command_line_recorder_closes_the_bag_on_a_signal(
     environment = recorder_environment()
     environment['TINY_DECOUPLING_EXECUTOR'] = executor_name
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', '/odom', '--out',
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', '/odom', '--out',
          str(out), '--ros-args', '-p', 'flush_period:=0.1'],
         cwd=REPOSITORY, env=environment, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
@@ -368,7 +368,7 @@ def test_command_line_recorder_refuses_an_existing_bag(tmp_path):
     out.mkdir()
     (out / 'metadata.yaml').write_text('')
     finished = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--all', '--out', str(out)],
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--all', '--out', str(out)],
         cwd=REPOSITORY, env=recorder_environment(), capture_output=True, text=True,
         timeout=TIMEOUT)
     assert finished.returncode == 2
@@ -389,7 +389,7 @@ def test_command_line_arguments_are_checked(arguments):
 
 def test_command_line_recorder_refuses_a_split_size_rosbag2_refuses(tmp_path):
     finished = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--all', '--out',
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--all', '--out',
          str(tmp_path / 'small'), '--max-size', '100'],
         cwd=REPOSITORY, env=recorder_environment(), capture_output=True, text=True,
         timeout=TIMEOUT)
@@ -403,7 +403,7 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
     flush_period = 0.2  # s
     split_period = 1.0  # s: the recording is killed within its second file
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', '/odom', '--out',
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', '/odom', '--out',
          str(out), '--max-duration', str(split_period), '--compression', 'zstd',
          '--ros-args', '-p', f'flush_period:={flush_period}'],
         cwd=REPOSITORY, env=recorder_environment(), stdout=subprocess.PIPE,

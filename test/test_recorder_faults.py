@@ -21,8 +21,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from std_msgs.msg import String, UInt8MultiArray
-from tiny_decoupling import bag
-from tiny_decoupling.recorder import Recorder, topic_argument
+from tiny_decoupling.bags import bag
+from tiny_decoupling.tools.recorder import Recorder, topic_argument
 import yaml
 
 from conftest import _fresh_context, make_test_executor, spin_until
@@ -414,7 +414,7 @@ def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executo
 
 def run_recorder(*arguments, timeout=TIMEOUT):
     return subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', *arguments], cwd=REPOSITORY,
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', *arguments], cwd=REPOSITORY,
         env=executable_environment(), capture_output=True, text=True, timeout=timeout)
 
 
@@ -456,7 +456,7 @@ def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(
         ros_context, small_disk):
     out = small_disk / 'bag'
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', f'/blob:{BLOB}',
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', f'/blob:{BLOB}',
          '--out', str(out)],
         cwd=REPOSITORY, env=executable_environment(), stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True)
@@ -555,7 +555,7 @@ def test_reindex_on_a_read_only_disk_changes_nothing(small_disk):
 def test_sim_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(small_disk):
     out = small_disk / 'run'
     finished = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
          str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', '60', '--out', str(out)],
         cwd=REPOSITORY, env=executable_environment(), capture_output=True, text=True,
         timeout=300)

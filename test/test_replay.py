@@ -28,16 +28,16 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 import yaml
 
-from tiny_decoupling import replay
-from tiny_decoupling.bag import BagWriter, read_messages, read_metadata
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import PaperLaw
-from tiny_decoupling.controller_node import ControllerNode
-from tiny_decoupling.messages import CONTROL_QOS, LATCHED_QOS, ns_from_time
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.plant_node import PlantNode
-from tiny_decoupling.recorder import Recorder
-from tiny_decoupling.trajectory import Circle
+from tiny_decoupling.tools import replay
+from tiny_decoupling.bags.bag import BagWriter, read_messages, read_metadata
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import PaperLaw
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.messages import CONTROL_QOS, LATCHED_QOS, ns_from_time
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.tools.recorder import Recorder
+from tiny_decoupling.core.trajectory import Circle
 
 REPO = Path(__file__).resolve().parents[1]
 TORQUES = 'std_msgs/msg/Float64MultiArray'
@@ -103,7 +103,7 @@ def paper_bag(tmp_path_factory):
     """
     out = tmp_path_factory.mktemp('paper')
     result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
          str(REPO / 'config' / 'paper.yaml'), '--duration', '0.5', '--out', str(out)],
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -276,7 +276,7 @@ def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
     executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.replay', str(paper_bag),
+        [sys.executable, '-m', 'tiny_decoupling.tools.replay', str(paper_bag),
          '--wait-for-subscribers', '1'], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         text=True)
     try:
@@ -540,7 +540,7 @@ def test_a_looping_replay_stops_cleanly_on_a_signal(ros_context, irregular_bag, 
     executor = make_test_executor(ros_context)
     executor.add_node(probe)
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.replay', str(irregular_bag), '--loop',
+        [sys.executable, '-m', 'tiny_decoupling.tools.replay', str(irregular_bag), '--loop',
          '--rate', '10', '--wait-for-subscribers', '1'],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -621,7 +621,7 @@ def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_con
     probe.create_subscription(String, '/chatter', received.append, 10)
     executor = make_test_executor(ros_context)
     executor.add_node(probe)
-    process = subprocess.Popen([sys.executable, '-m', 'tiny_decoupling.replay',
+    process = subprocess.Popen([sys.executable, '-m', 'tiny_decoupling.tools.replay',
                                 str(tmp_path / 'far'), '--wait-for-subscribers', '1'],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ticks = os.sysconf('SC_CLK_TCK')

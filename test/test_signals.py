@@ -24,8 +24,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.bag import BagWriter, read_messages
-from tiny_decoupling.messages import CONTROL_QOS
+from tiny_decoupling import EXECUTABLES
+from tiny_decoupling.bags.bag import BagWriter, read_messages
+from tiny_decoupling.nodes.messages import CONTROL_QOS
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = str(REPO / 'config' / 'paper.yaml')
@@ -82,7 +83,7 @@ def start(tmp_path, module, *arguments, ignored=()):
     with open(log, 'w') as stream:
         process = subprocess.Popen(
             [sys.executable, '-c', SIGNALS_AT_START, ','.join(str(int(n)) for n in ignored),
-             '-m', f'tiny_decoupling.{module}', *arguments], stdout=stream,
+             '-m', EXECUTABLES[module], *arguments], stdout=stream,
             stderr=subprocess.STDOUT, start_new_session=True)
     process.log = log
     _STARTED.append(process)

@@ -12,7 +12,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 import yaml
 
-from tiny_decoupling.bag import read_messages
+from tiny_decoupling.bags.bag import read_messages
 
 REPO = Path(__file__).resolve().parents[1]
 STEP_TOPICS = {
@@ -26,7 +26,7 @@ STEP_TOPICS = {
 
 def run_sim(out, *arguments, duration='1.5'):
     return subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
          str(REPO / 'config' / 'paper.yaml'), '--duration', duration, '--out', str(out),
          *arguments], capture_output=True, text=True, timeout=300)
 
@@ -76,7 +76,7 @@ def test_figures_are_written(paper_run):
 
 
 def test_plot_remakes_the_figures_from_the_bag(paper_run, tmp_path):
-    result = subprocess.run([sys.executable, '-m', 'tiny_decoupling.plot',
+    result = subprocess.run([sys.executable, '-m', 'tiny_decoupling.tools.plot',
                              str(paper_run / 'bag'), '--out', str(tmp_path)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -109,7 +109,7 @@ def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composit
     params.write_text((REPO / 'config' / 'paper.yaml').read_text().replace(
         'inertia: 5.0', 'inertia: 10.0', 1))  # the plant's: singular
     result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(params),
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params),
          '--duration', '1', '--out', str(tmp_path / 'out'), *composition],
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 1
@@ -126,7 +126,7 @@ def test_physical_cart_with_model_mismatch_friction_and_torque_limits(tmp_path):
     path = tmp_path / 'mismatch.yaml'
     path.write_text(yaml.safe_dump(params))
     result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(path),
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(path),
          '--duration', '4', '--out', str(tmp_path / 'out')],
         capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr

@@ -6,11 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import (
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import (
     IoLinearizationLaw, reference_acceleration, world_velocity, wrap_angle)
-from tiny_decoupling.model import CartParameters, constraint_matrix
-from tiny_decoupling.trajectory import (
+from tiny_decoupling.core.model import CartParameters, constraint_matrix
+from tiny_decoupling.core.trajectory import (
     AxleCurve, Circle, FigureEight, Line, make_reference, ReferenceSample, SHAPES, Sinusoid)
 
 POSES = [(0.0, 0.0, 0.0), (1.5, -2.0, 0.7), (-3.0, 4.0, -2.5), (0.2, 0.1, 3.1)]

@@ -19,6 +19,8 @@ import time
 
 import yaml
 
+from tiny_decoupling import EXECUTABLES
+
 
 @dataclass(frozen=True)
 class NodeSpec:
@@ -197,7 +199,7 @@ def node_parameters(params_file, node_name):
 
 def command(spec, params_file):
     """The command line that starts ``spec`` as its own process."""
-    arguments = [sys.executable, '-m', f'tiny_decoupling.{spec.kind}_node', '--ros-args']
+    arguments = [sys.executable, '-m', EXECUTABLES[f'{spec.kind}_node'], '--ros-args']
     if spec.namespace:
         arguments += ['-r', f'__ns:={spec.namespace}']
     arguments += spec.remap_arguments
@@ -236,9 +238,9 @@ def create_node(spec, params_file, context):
     """The node of ``spec`` in this process, on ``context``."""
     from rclpy.parameter import Parameter
 
-    from .controller_node import ControllerNode
-    from .plant_node import PlantNode
-    from .reference_node import ReferenceNode
+    from tiny_decoupling.nodes.controller import ControllerNode
+    from tiny_decoupling.nodes.plant import PlantNode
+    from tiny_decoupling.nodes.reference import ReferenceNode
     node_class = {'plant': PlantNode, 'reference': ReferenceNode,
                   'controller': ControllerNode}[spec.kind]
     values = dict(node_parameters(params_file, spec.name), **spec.parameters)

@@ -12,7 +12,7 @@ from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .cdr import OdometryReader
+from tiny_decoupling.bags.cdr import OdometryReader
 
 # Reliable and deep enough that a lockstep loop never loses a step.
 CONTROL_QOS = QoSProfile(

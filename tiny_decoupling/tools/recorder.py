@@ -45,9 +45,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
-from tiny_decoupling.bag import (
+from tiny_decoupling.bags.bag import (
     _split_type_name, BagWriteError, BagWriter, DEFAULT_CHUNK_SIZE, reindex)
-from tiny_decoupling.node_runtime import ConfigurationError, parse_ros_arguments, run
+from tiny_decoupling.nodes.runtime import ConfigurationError, parse_ros_arguments, run
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
 EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})

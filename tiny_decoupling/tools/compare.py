@@ -6,7 +6,7 @@ whether the io_linearization law does. `default_configurations` lists the runs t
 it: every law on the paper's cart, on physical carts and on a small cart, for every
 reference shape, with and without feed-forward; then a model-mismatch row (the controller's
 mass and inertia 10 % off the plant's, plant friction on) and a torque-limit row.
-`run_comparison` runs them with `tiny_decoupling.closed_loop.run_closed_loop`, in parallel
+`run_comparison` runs them with `tiny_decoupling.core.closed_loop.run_closed_loop`, in parallel
 processes, and reduces each run to a few numbers.
 
 ``compare [--out DIR] [--duration S] [--quick]`` writes ``DIR/comparison.md`` (a Markdown
@@ -28,12 +28,12 @@ import time
 
 import numpy as np
 
-from tiny_decoupling.analysis import settling_time
-from tiny_decoupling.closed_loop import run_closed_loop
-from tiny_decoupling.control import LAWS
-from tiny_decoupling.lifetime import end_with_parent, STOP_SIGNALS, StopSignals
-from tiny_decoupling.model import CartParameters
-from tiny_decoupling.trajectory import make_reference
+from tiny_decoupling.tools.analysis import settling_time
+from tiny_decoupling.core.closed_loop import run_closed_loop
+from tiny_decoupling.core.control import LAWS
+from tiny_decoupling.nodes.lifetime import end_with_parent, STOP_SIGNALS, StopSignals
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import make_reference
 
 
 # Carts, by name. The small cart is 25 kg with a yaw inertia of I - m d^2 = 1.75 kg m^2
@@ -112,7 +112,7 @@ class Configuration:
     Attributes
     ----------
     law : str
-        A key of `tiny_decoupling.control.LAWS`.
+        A key of `tiny_decoupling.core.control.LAWS`.
     cart : str
         A key of `CARTS`: the plant.
     reference : str
@@ -223,7 +223,7 @@ def build_reference(name, com_offset):
     Returns
     -------
     object
-        A reference with ``sample(t)`` returning a `tiny_decoupling.trajectory.ReferenceSample`.
+        A reference with ``sample(t)`` returning a `tiny_decoupling.core.trajectory.ReferenceSample`.
     """
     return make_reference(name, com_offset=com_offset, **REFERENCES[name])
 
@@ -276,7 +276,7 @@ def measure(result, period, max_torque=0.0):
 
     Parameters
     ----------
-    result : tiny_decoupling.closed_loop.ClosedLoopResult
+    result : tiny_decoupling.core.closed_loop.ClosedLoopResult
         The run.
     period : float
         Its control period, s.
@@ -298,7 +298,7 @@ def measure(result, period, max_torque=0.0):
             RMS position error over every sample recorded, start transient included, m.
         ``time_to_1cm_s``
             First time after which the position error stays below 1 cm to the end
-            (`tiny_decoupling.analysis.settling_time`), s; None if it never does or the run
+            (`tiny_decoupling.tools.analysis.settling_time`), s; None if it never does or the run
             diverged.
         ``peak_torque_nm``
             Largest |tau| of either wheel, N m.

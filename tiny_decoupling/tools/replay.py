@@ -46,11 +46,11 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMessage
 import yaml
 
-from tiny_decoupling.bag import checked_metadata, read_messages
-from tiny_decoupling.messages import time_from_ns
-from tiny_decoupling.node_runtime import (
+from tiny_decoupling.bags.bag import checked_metadata, read_messages
+from tiny_decoupling.nodes.messages import time_from_ns
+from tiny_decoupling.nodes.runtime import (
     ConfigurationError, parse_ros_arguments, run, StartGate)
-from tiny_decoupling.recorder import message_class
+from tiny_decoupling.tools.recorder import message_class
 
 # rosbag2 play offers keep-last with rmw_qos_profile_default's depth on every topic.
 PLAYBACK_DEPTH = 10

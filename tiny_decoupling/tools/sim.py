@@ -33,17 +33,17 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
-from .composition import (
+from tiny_decoupling.nodes.composition import (
     closest_name, command, create_node, node_parameters, read_params_file, run_nodes,
     section_matches, stop_processes)
-from .controller_node import PARAMETERS as CONTROLLER_PARAMETERS
-from .lifetime import child_environment, end_with_parent, StopSignals
-from .node_runtime import (
+from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
+from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
+from tiny_decoupling.nodes.runtime import (
     arm_teardown_watchdog, ConfigurationError, ensure_log_directory, make_executor,
     parse_ros_arguments)
-from .plant_node import PARAMETERS as PLANT_PARAMETERS
-from .recorder import QUEUE_DEPTH, Recorder
-from .reference_node import PARAMETERS as REFERENCE_PARAMETERS
+from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
+from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
+from tiny_decoupling.nodes.reference import PARAMETERS as REFERENCE_PARAMETERS
 
 TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
@@ -292,8 +292,8 @@ def configuration_warnings(params_file):
 
 def run_experiment(params_file, duration, out_dir, realtime=False, in_process=False):
     """Run, record, summarise and plot one experiment; returns the summary dict."""
-    from .analysis import load_run, summarize
-    from .plot import make_figures
+    from tiny_decoupling.tools.analysis import load_run, summarize
+    from tiny_decoupling.tools.plot import make_figures
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if (out_dir / 'bag').exists():
@@ -369,7 +369,7 @@ def _timing(bag_dir, steps, period, realtime):
     """
     import numpy as np
 
-    from .bag import read_messages
+    from tiny_decoupling.bags.bag import read_messages
     first = None
     torque_times = []
     # The first step: the first /clock in lockstep, the first odometry in realtime.

@@ -1,7 +1,7 @@
 """
 Figures of a recorded run: the paper's figures 3 to 5, the position error and the torques.
 
-``plot BAG [--out DIR] [--namespace NS]`` reads a bag with `tiny_decoupling.analysis.load_run`
+``plot BAG [--out DIR] [--namespace NS]`` reads a bag with `tiny_decoupling.tools.analysis.load_run`
 and writes PNGs next to it. Figures are drawn on `matplotlib.figure.Figure` objects with the
 Agg canvas, so no display and no pyplot state are involved.
 """
@@ -16,8 +16,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 import numpy as np
 
-from tiny_decoupling.analysis import fit_circle, settling_time, summarize, tracking_error
-from tiny_decoupling.lifetime import StopSignals
+from tiny_decoupling.tools.analysis import fit_circle, settling_time, summarize, tracking_error
+from tiny_decoupling.nodes.lifetime import StopSignals
 
 LOGGER = logging.getLogger(__name__)
 
@@ -260,7 +260,7 @@ def make_figures(run, out_dir):
 
     Parameters
     ----------
-    run : tiny_decoupling.analysis.RunData
+    run : tiny_decoupling.tools.analysis.RunData
         The run.
     out_dir : str or os.PathLike
         Directory for the PNGs, created if needed.
@@ -288,7 +288,7 @@ def _topics_hint(bag_dir):
     """Name the bag's topics, to help choose --namespace; '' if they cannot be read."""
     from mcap.exceptions import McapError
 
-    from tiny_decoupling.bag import read_metadata
+    from tiny_decoupling.bags.bag import read_metadata
 
     try:
         entries = read_metadata(bag_dir).get('topics_with_message_count') or []
@@ -324,7 +324,7 @@ def _plot(options):
     """Draw the figures that ``options`` ask for; return the exit code."""
     from mcap.exceptions import McapError
 
-    from tiny_decoupling.analysis import load_run
+    from tiny_decoupling.tools.analysis import load_run
 
     try:
         run = load_run(options.bag, namespace=options.namespace)

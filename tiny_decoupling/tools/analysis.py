@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cdr import OdometryReader, read_float64_array
+from tiny_decoupling.bags.cdr import OdometryReader, read_float64_array
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 TORQUE_TYPE = 'std_msgs/msg/Float64MultiArray'
@@ -502,7 +502,7 @@ def load_run(bag_dir, namespace=''):
     RunData
         The run.
     """
-    from tiny_decoupling.bag import read_messages
+    from tiny_decoupling.bags.bag import read_messages
 
     topics = {
         resolve_topic(namespace, ODOM_TOPIC): ('odom', ODOM_TYPE),

@@ -18,12 +18,12 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
 
-from .cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
-from .guards import InputGuard
-from .messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
-from .node_runtime import (
+from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
+from tiny_decoupling.core.guards import InputGuard
+from tiny_decoupling.nodes.messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
+from tiny_decoupling.nodes.runtime import (
     ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
-from .trajectory import make_reference, SHAPES
+from tiny_decoupling.core.trajectory import make_reference, SHAPES
 
 PARAMETERS = [
     Parameter('shape', 'circle', 'Reference motion; chase follows target_topic',

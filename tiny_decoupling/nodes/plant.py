@@ -17,13 +17,13 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .cdr import ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp
-from .closed_loop import divergence
-from .control import saturate
-from .guards import implausible, InputGuard
-from .messages import CONTROL_QOS, PlanarReader, wheel_torques
-from .model import CartIntegrator, CartParameters
-from .node_runtime import (
+from tiny_decoupling.bags.cdr import ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp
+from tiny_decoupling.core.closed_loop import divergence
+from tiny_decoupling.core.control import saturate
+from tiny_decoupling.core.guards import implausible, InputGuard
+from tiny_decoupling.nodes.messages import CONTROL_QOS, PlanarReader, wheel_torques
+from tiny_decoupling.core.model import CartIntegrator, CartParameters
+from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
     run, StartGate, WAIT_FOR_RECORDER)
 

@@ -33,8 +33,8 @@ import sys
 import tempfile
 import time
 
-from .composition import command, create_node, NodeSpec, run_nodes, stop_processes
-from .lifetime import child_environment, end_with_parent, StopSignals
+from tiny_decoupling.nodes.composition import command, create_node, NodeSpec, run_nodes, stop_processes
+from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
 
 PAPER = 'paper.yaml'
 LOOP_KINDS = ('floor', 'bytes floor', 'lean', 'package')
@@ -81,14 +81,14 @@ def floor_node(spec, steps, context=None, kind='bytes floor'):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from .cdr import (
+    from tiny_decoupling.bags.cdr import (
         ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
         read_float64_array, read_stamp)
-    from .control import PaperLaw, reference_acceleration, world_velocity
-    from .messages import CONTROL_QOS, make_odometry, planar_state
-    from .model import CartIntegrator, CartParameters
-    from .node_runtime import StartGate
-    from .trajectory import Circle, ReferenceSample
+    from tiny_decoupling.core.control import PaperLaw, reference_acceleration, world_velocity
+    from tiny_decoupling.nodes.messages import CONTROL_QOS, make_odometry, planar_state
+    from tiny_decoupling.core.model import CartIntegrator, CartParameters
+    from tiny_decoupling.nodes.runtime import StartGate
+    from tiny_decoupling.core.trajectory import Circle, ReferenceSample
 
     class FloorNode(rclpy.node.Node):
         def create_wall_timer(self, period, callback):
@@ -273,7 +273,7 @@ def floor_process(spec_json, steps, kind):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from .node_runtime import make_executor
+    from tiny_decoupling.nodes.runtime import make_executor
     spec = NodeSpec.from_json(spec_json)
     end_with_parent()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -313,7 +313,7 @@ def in_processes(kind, carts, steps, environment):
         try:
             for index, spec in enumerate(specs):
                 if kind != 'package':
-                    arguments = [sys.executable, '-m', 'tiny_decoupling.bench', '--floor-node',
+                    arguments = [sys.executable, '-m', 'tiny_decoupling.bench.lockstep', '--floor-node',
                                  json.dumps(spec.__dict__), '--steps', str(steps),
                                  '--floor-kind', kind]
                 else:
@@ -343,7 +343,7 @@ def composed(kind, carts, steps):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from .node_runtime import make_executor
+    from tiny_decoupling.nodes.runtime import make_executor
     params = config_path(PAPER)
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     context = rclpy.Context()
@@ -376,9 +376,9 @@ def math_core(steps):
     Microseconds of the math of one control period, no ROS: what the nodes compute each
     step (the reference sample, the law with its world velocity, one RK4 period).
     """
-    from .control import PaperLaw, world_velocity
-    from .model import CartIntegrator, CartParameters
-    from .trajectory import Circle
+    from tiny_decoupling.core.control import PaperLaw, world_velocity
+    from tiny_decoupling.core.model import CartIntegrator, CartParameters
+    from tiny_decoupling.core.trajectory import Circle
     cart = CartParameters()
     law, integrator, reference = PaperLaw(cart, 1000.0, 100.0), CartIntegrator(cart), Circle()
     state, d = (0.1, 1.0, 0.0, 0.0, 0.0), cart.com_offset
@@ -397,7 +397,7 @@ def paper_run(composition, environment):
     sim's last line when the run failed.
     """
     with tempfile.TemporaryDirectory() as out:
-        arguments = [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file',
+        arguments = [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
                      config_path(PAPER), '--duration', '20', '--out', out]
         log = open(Path(out, 'sim.log'), 'w+')
         process = subprocess.Popen(arguments + ['--in-process'] * (composition == 'composed'),

@@ -33,11 +33,11 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
-from .composition import (
+from tiny_decoupling.nodes.composition import (
     closest_name, NODE_NAMES, ParamsFileError, read_params_file, section_matches)
-from .guards import DropCounter
-from .lifetime import end_with_parent, StopSignals
-from .model import CartParameters
+from tiny_decoupling.core.guards import DropCounter
+from tiny_decoupling.nodes.lifetime import end_with_parent, StopSignals
+from tiny_decoupling.core.model import CartParameters
 
 
 @dataclass(frozen=True)

@@ -19,14 +19,14 @@ import math
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
-from .control import delay_margin, LAWS, reference_acceleration, world_velocity
-from .guards import extrapolate, InputGuard, TorqueShaper
-from .cdr import Float64PairWriter
-from .messages import PlanarReader
-from .node_runtime import (
+from tiny_decoupling.core.control import delay_margin, LAWS, reference_acceleration, world_velocity
+from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
+from tiny_decoupling.bags.cdr import Float64PairWriter
+from tiny_decoupling.nodes.messages import PlanarReader
+from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
     run, StartGate, WAIT_FOR_RECORDER)
-from .trajectory import ReferenceSample
+from tiny_decoupling.core.trajectory import ReferenceSample
 
 WHEELS = ['right_wheel_joint', 'left_wheel_joint']
 

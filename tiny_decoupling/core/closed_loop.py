@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from .control import saturate, world_velocity
-from .model import CartIntegrator
+from tiny_decoupling.core.control import saturate, world_velocity
+from tiny_decoupling.core.model import CartIntegrator
 
 
 @dataclass

@@ -11,7 +11,7 @@ takes it:
 
 - ``floor``: a bare raw subscription in this process that only counts (no writing), on the
   same executor and QoS as the recorder: what rclpy and the middleware deliver at best;
-- ``inprocess``: the :class:`~tiny_decoupling.recorder.Recorder` node in this process;
+- ``inprocess``: the :class:`~tiny_decoupling.tools.recorder.Recorder` node in this process;
 - ``cli``: the ``recorder`` executable as its own process.
 
 Each run prints the published count, the count recorded (read back from the bag), the loss
@@ -42,7 +42,7 @@ import tempfile
 import threading
 import time
 
-from tiny_decoupling.lifetime import child_environment, end_with_parent, StopSignals
+from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
 
 SCENARIOS = {
     'odometry': 'nav_msgs/msg/Odometry',
@@ -121,7 +121,7 @@ def publish(scenario, topic, duration, rate=PACED_RATE):
     from rclpy.duration import Duration
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
-    from tiny_decoupling.recorder import message_class
+    from tiny_decoupling.tools.recorder import message_class
 
     end_with_parent()
     context = rclpy.Context()
@@ -177,7 +177,7 @@ class _Publisher:
 
     def __init__(self, scenario, topic, duration, environment, rate=PACED_RATE):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', 'tiny_decoupling.recorder_bench', '--publish', scenario,
+            [sys.executable, '-m', 'tiny_decoupling.bench.recorder', '--publish', scenario,
              '--topic', topic, '--duration', repr(duration), '--paced-rate', repr(rate)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
             text=True, env=environment)
@@ -264,7 +264,7 @@ def _bag_numbers(bag_dir, topic):
     Count, bytes, receive span and sequence numbers of what a bag holds on ``topic``.
     """
     from mcap.reader import make_reader
-    from tiny_decoupling.bag import read_metadata
+    from tiny_decoupling.bags.bag import read_metadata
 
     count = size = 0
     first = last = None
@@ -294,8 +294,8 @@ def _run_in_process(mode, scenario, topic, duration, environment, work_dir, rate
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
-    from tiny_decoupling.node_runtime import make_executor
-    from tiny_decoupling.recorder import message_class, Recorder
+    from tiny_decoupling.nodes.runtime import make_executor
+    from tiny_decoupling.tools.recorder import message_class, Recorder
 
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
@@ -364,7 +364,7 @@ def _run_cli(scenario, topic, duration, environment, work_dir, rate):
     """
     bag_dir = Path(work_dir) / f'cli_{scenario}'
     recorder = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.recorder', '--topics', topic, '--out',
+        [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', topic, '--out',
          str(bag_dir), '--ros-args', '-p', f'flush_period:={CLI_FLUSH_PERIOD}'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=environment)
     publisher = None
@@ -444,12 +444,12 @@ def lockstep(params_file, duration, environment, work_dir):
     """
     Run ``sim`` and count what its recorder recorded on each step topic.
     """
-    from tiny_decoupling.bag import read_metadata
+    from tiny_decoupling.bags.bag import read_metadata
 
     out = Path(work_dir) / 'lockstep'
     started = time.monotonic()
     process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.sim', '--params-file', str(params_file),
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params_file),
          '--duration', repr(duration), '--out', str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=environment)
     try:

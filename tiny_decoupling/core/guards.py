@@ -12,8 +12,8 @@ No ROS here: the nodes feed these with stamps in nanoseconds and plain tuples.
 import math
 import time
 
-from .control import saturate, world_velocity
-from .trajectory import ReferenceSample
+from tiny_decoupling.core.control import saturate, world_velocity
+from tiny_decoupling.core.trajectory import ReferenceSample
 
 # What no odometry or reference of a cart can say, whatever the cart: beyond these a value is
 # a fault (a unit error, a corrupted message, a state that has blown up), not a motion.

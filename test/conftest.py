@@ -44,7 +44,7 @@ def make_test_executor(context, kind=None):
     """The package's executor (or ``kind``: 'single') on ``context``, shut down at the end."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from tiny_decoupling.nodes.runtime import make_executor
+    from tiny_decoupling.nodes.session import make_executor
     executor = SingleThreadedExecutor(context=context) if kind == 'single' else make_executor(
         context)
     _EXECUTORS.append(executor)

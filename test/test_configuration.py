@@ -21,8 +21,9 @@ from rclpy.parameter_client import AsyncParameterClient
 from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.nodes.composition import node_parameters, read_params_file, section_matches
 from tiny_decoupling.nodes.controller import ControllerNode
-from tiny_decoupling.nodes.runtime import (
-    ConfigurationError, configuration_warnings, parse_ros_arguments, undeclared_parameters)
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.session import (
+    configuration_warnings, parse_ros_arguments, undeclared_parameters)
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.tools import sim
 

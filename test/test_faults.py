@@ -211,9 +211,9 @@ STUCK_AT_TEARDOWN = '''
 import sys
 from rclpy.node import Node
 from rclpy.task import Future
-from tiny_decoupling.nodes import runtime as node_runtime
+from tiny_decoupling.nodes import session
 
-node_runtime.TEARDOWN_TIMEOUT = 1.0
+session.TEARDOWN_TIMEOUT = 1.0
 
 
 class StuckAtTeardown(Node):
@@ -227,7 +227,7 @@ class StuckAtTeardown(Node):
             pass
 
 
-sys.exit(node_runtime.run(StuckAtTeardown))
+sys.exit(session.run(StuckAtTeardown))
 '''
 
 

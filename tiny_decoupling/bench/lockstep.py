@@ -273,7 +273,7 @@ def floor_process(spec_json, steps, kind):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from tiny_decoupling.nodes.runtime import make_executor
+    from tiny_decoupling.nodes.session import make_executor
     spec = NodeSpec.from_json(spec_json)
     end_with_parent()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -343,7 +343,7 @@ def composed(kind, carts, steps):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from tiny_decoupling.nodes.runtime import make_executor
+    from tiny_decoupling.nodes.session import make_executor
     params = config_path(PAPER)
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     context = rclpy.Context()

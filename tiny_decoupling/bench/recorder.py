@@ -294,7 +294,7 @@ def _run_in_process(mode, scenario, topic, duration, environment, work_dir, rate
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from rclpy.task import Future
-    from tiny_decoupling.nodes.runtime import make_executor
+    from tiny_decoupling.nodes.session import make_executor
     from tiny_decoupling.tools.recorder import message_class, Recorder
 
     context = rclpy.Context()

@@ -25,7 +25,8 @@ from tiny_decoupling.bags.cdr import Float64PairWriter
 from tiny_decoupling.nodes.messages import PlanarReader
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
-    run, StartGate, WAIT_FOR_RECORDER)
+    StartGate, WAIT_FOR_RECORDER)
+from tiny_decoupling.nodes.session import run
 from tiny_decoupling.core.trajectory import ReferenceSample
 
 WHEELS = ['right_wheel_joint', 'left_wheel_joint']

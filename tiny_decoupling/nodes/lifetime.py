@@ -4,7 +4,7 @@ How an executable ends: alike on SIGINT, SIGTERM and SIGHUP, and never after its
 The first of the three stop signals asks the executable to stop and close what it holds (a
 bag gets its ``metadata.yaml``, the controller says zero torque); a later one, while it
 closes, is ignored with a line on stderr, so that Ctrl-C twice or a supervisor's SIGTERM
-after a terminal's SIGHUP cannot cut the close short. ``node_runtime``'s teardown watchdog
+after a terminal's SIGHUP cannot cut the close short. ``session``'s teardown watchdog
 bounds how long the close may take. A signal ignored when the process started stays ignored,
 as Python leaves SIGINT and as the shells mean it: ``nohup``'s SIGHUP, the SIGINT of a
 script's background job.

@@ -25,7 +25,8 @@ from tiny_decoupling.nodes.messages import CONTROL_QOS, PlanarReader, wheel_torq
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
-    run, StartGate, WAIT_FOR_RECORDER)
+    StartGate, WAIT_FOR_RECORDER)
+from tiny_decoupling.nodes.session import run
 
 PARAMETERS = CART_PARAMETERS + [
     Parameter('initial_pose', [0.1, 1.0, 0.0], 'Start pose [x (m), y (m), theta (rad)]',

@@ -22,7 +22,8 @@ from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
 from tiny_decoupling.core.guards import InputGuard
 from tiny_decoupling.nodes.messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
 from tiny_decoupling.nodes.runtime import (
-    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, run, StartGate, WAIT_FOR_RECORDER)
+    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, StartGate, WAIT_FOR_RECORDER)
+from tiny_decoupling.nodes.session import run
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
 
 PARAMETERS = [

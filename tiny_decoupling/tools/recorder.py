@@ -47,7 +47,8 @@ from rclpy.task import Future
 
 from tiny_decoupling.bags.bag import (
     _split_type_name, BagWriteError, BagWriter, DEFAULT_CHUNK_SIZE, reindex)
-from tiny_decoupling.nodes.runtime import ConfigurationError, parse_ros_arguments, run
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.session import parse_ros_arguments, run
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
 EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})
@@ -356,7 +357,7 @@ class Recorder(Node):
 
     def on_exit(self) -> None:
         """
-        Close the bag when the executable stops (node_runtime.run calls this).
+        Close the bag when the executable stops (session.run calls this).
 
         Raises
         ------

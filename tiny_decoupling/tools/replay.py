@@ -48,8 +48,8 @@ import yaml
 
 from tiny_decoupling.bags.bag import checked_metadata, read_messages
 from tiny_decoupling.nodes.messages import time_from_ns
-from tiny_decoupling.nodes.runtime import (
-    ConfigurationError, parse_ros_arguments, run, StartGate)
+from tiny_decoupling.nodes.runtime import ConfigurationError, StartGate
+from tiny_decoupling.nodes.session import parse_ros_arguments, run
 from tiny_decoupling.tools.recorder import message_class
 
 # rosbag2 play offers keep-last with rmw_qos_profile_default's depth on every topic.

@@ -38,9 +38,9 @@ from tiny_decoupling.nodes.composition import (
     section_matches, stop_processes)
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
-from tiny_decoupling.nodes.runtime import (
-    arm_teardown_watchdog, ConfigurationError, ensure_log_directory, make_executor,
-    parse_ros_arguments)
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.session import (
+    arm_teardown_watchdog, ensure_log_directory, make_executor, parse_ros_arguments)
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
 from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
 from tiny_decoupling.nodes.reference import PARAMETERS as REFERENCE_PARAMETERS
@@ -329,10 +329,10 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
             # (A composed run's nodes would step on: there the nodes are stopped in place.)
             experiment.stop(executor if cut_short and not in_process else None)
         # The bag is closed: what is left is letting go of rclpy, which can hang (see
-        # node_runtime.run); the watchdog ends sim then.
+        # session.run); the watchdog ends sim then.
         watched = arm_teardown_watchdog()
         if executor is not None:
-            # Let go of the nodes before destroying them (see node_runtime.run).
+            # Let go of the nodes before destroying them (see session.run).
             executor.shutdown(timeout_sec=5.0)
         if experiment is not None:
             for node in [*experiment.nodes.values(), experiment.recorder]:

@@ -27,7 +27,7 @@ def _fresh_context():
 
 @pytest.fixture
 def ros_context():
-    """A fresh, initialised rclpy Context, shut down after the test."""
+    """Yield a fresh, initialised rclpy Context, shut down after the test."""
     yield from _fresh_context()
 
 
@@ -41,7 +41,7 @@ _EXECUTORS = []
 
 
 def make_test_executor(context, kind=None):
-    """The package's executor (or ``kind``: 'single') on ``context``, shut down at the end."""
+    """Return the package's executor (or ``kind``: 'single') on ``context``, shut at the end."""
     from rclpy.executors import SingleThreadedExecutor
 
     from tiny_decoupling.nodes.session import make_executor
@@ -53,7 +53,7 @@ def make_test_executor(context, kind=None):
 
 @pytest.fixture(autouse=True)
 def _shut_executors_down():
-    """An executor left running after its context is gone would spin on and starve the rest."""
+    """Shut down every executor of the test: one left running would spin on and starve the rest."""
     yield
     while _EXECUTORS:
         _EXECUTORS.pop().shutdown()

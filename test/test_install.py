@@ -14,13 +14,14 @@ import sys
 
 import pytest
 
+from tiny_decoupling import EXECUTABLES
+
 REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = ['plant_node', 'reference_node', 'controller_node', 'recorder', 'sim', 'plot',
-               'compare', 'replay', 'recorder_bench', 'bench']
 SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', 'tiny_decoupling', 'config']
 
 
 def copy_package(destination):
+    """Copy what the package is built from into ``destination``."""
     destination.mkdir(parents=True)
     for name in SOURCES:
         source = REPO / name
@@ -31,7 +32,13 @@ def copy_package(destination):
             shutil.copy2(source, destination / name)
 
 
+def files_under(directory):
+    """Return the paths of every file and folder under ``directory``, relative to it."""
+    return sorted(path.relative_to(directory) for path in directory.rglob('*'))
+
+
 def assert_ros2_run_layout(prefix):
+    """Assert that ``prefix`` has the ament index entry, the shared files and every executable."""
     index = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'tiny_decoupling'
     assert index.is_file()
     assert (prefix / 'share' / 'tiny_decoupling' / 'package.xml').is_file()
@@ -55,12 +62,17 @@ def run_like_ros2_run(environment, executable, *arguments):
 
 
 def test_colcon_build_installs_executables_where_ros2_run_looks(tmp_path):
-    colcon = shutil.which('colcon', path=str(Path(sys.executable).parent)) or shutil.which('colcon')
+    colcon = (shutil.which('colcon', path=str(Path(sys.executable).parent))
+              or shutil.which('colcon'))
     if colcon is None:
         pytest.skip('colcon is not installed (pip install colcon-common-extensions)')
-    copy_package(tmp_path / 'src' / 'tiny_decoupling')
+    source = tmp_path / 'src' / 'tiny_decoupling'
+    copy_package(source)
+    before = files_under(source)
     subprocess.run([colcon, 'build', '--event-handlers', 'console_direct-'], cwd=tmp_path,
                    check=True, capture_output=True, timeout=300)
+    # The build writes into the workspace's build/ and install/, nothing into the source.
+    assert files_under(source) == before
     prefix = tmp_path / 'install' / 'tiny_decoupling'
     assert_ros2_run_layout(prefix)
     # What `source install/setup.bash` sets up, then a real run of an executable.

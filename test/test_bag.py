@@ -19,7 +19,12 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from tiny_decoupling.bags import bag
+from tiny_decoupling.bags.consistency import checked_metadata
+from tiny_decoupling.bags.definitions import canonical_type_name, message_definition, type_hash
+from tiny_decoupling.bags.qos import qos_profile_to_dict, serialize_qos_profiles
+from tiny_decoupling.bags.reader import read_messages, read_metadata
+from tiny_decoupling.bags.reindex import reindex
+from tiny_decoupling.bags.writer import BagWriter
 import yaml
 
 ODOMETRY = 'nav_msgs/msg/Odometry'
@@ -61,7 +66,7 @@ def write_bag(directory, count=50, **writer_options):
     Returns a list of (topic, type_name, log_time_ns, data) in write (= log-time) order.
     """
     written = []
-    with bag.BagWriter(directory, **writer_options) as writer:
+    with BagWriter(directory, **writer_options) as writer:
         for topic, type_name in TOPICS.items():
             writer.add_topic(topic, type_name, [QoSProfile(depth=10)])
         for index in range(count):
@@ -81,7 +86,7 @@ def written(tmp_path):
 
 
 def test_definition_has_every_nested_type_once():
-    text = bag.message_definition(ODOMETRY)
+    text = message_definition(ODOMETRY)
     assert text.startswith('# This represents an estimate of a position and velocity')
     headers = [line for line in text.splitlines() if line.startswith('MSG: ')]
     assert sorted(headers) == sorted(set(headers))
@@ -106,25 +111,25 @@ def test_definition_has_every_nested_type_once():
 ])
 def test_definition_of_other_types(type_name, nested):
     headers = {
-        line[len('MSG: '):] for line in bag.message_definition(type_name).splitlines()
+        line[len('MSG: '):] for line in message_definition(type_name).splitlines()
         if line.startswith('MSG: ')}
     assert headers == nested
 
 
 def test_unknown_type_is_refused():
     with pytest.raises(LookupError):
-        bag.message_definition('nonexistent_msgs/msg/Nothing')
+        message_definition('nonexistent_msgs/msg/Nothing')
     with pytest.raises(LookupError):
-        bag.type_hash('nonexistent_msgs/msg/Nothing')
+        type_hash('nonexistent_msgs/msg/Nothing')
     with pytest.raises(ValueError):
-        bag.message_definition('not a type')
+        message_definition('not a type')
 
 
 def test_type_hash_comes_from_the_installed_description():
-    value = bag.type_hash(ODOMETRY)
+    value = type_hash(ODOMETRY)
     assert value.startswith('RIHS01_')
     assert len(value) == len('RIHS01_') + 64
-    assert value != bag.type_hash(TORQUES)
+    assert value != type_hash(TORQUES)
 
 
 def test_qos_profiles_serialise_like_rosbag2_version_9():
@@ -132,24 +137,24 @@ def test_qos_profiles_serialise_like_rosbag2_version_9():
         history=HistoryPolicy.KEEP_LAST, depth=7, reliability=ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL, liveliness=LivelinessPolicy.AUTOMATIC,
         deadline=Duration(nanoseconds=2**63 - 1), lifespan=Duration(seconds=1.5))
-    assert bag.qos_profile_to_dict(profile) == {
+    assert qos_profile_to_dict(profile) == {
         'history': 'keep_last', 'depth': 7, 'reliability': 'best_effort',
         'durability': 'transient_local', 'deadline': INFINITE,
         'lifespan': {'sec': 1, 'nsec': 500_000_000}, 'liveliness': 'automatic',
         'liveliness_lease_duration': {'sec': 0, 'nsec': 0},
         'avoid_ros_namespace_conventions': False}
     plain = {'history': 3, 'depth': 0, 'reliability': 'RELIABLE', 'deadline': INFINITE}
-    converted = bag.qos_profile_to_dict(plain)
+    converted = qos_profile_to_dict(plain)
     assert converted['history'] == 'unknown'
     assert converted['reliability'] == 'reliable'
     assert converted['durability'] == 'volatile'
     assert converted['deadline'] == INFINITE
-    text = bag.serialize_qos_profiles([plain])
+    text = serialize_qos_profiles([plain])
     assert text.startswith('- history: unknown\n  depth: 0\n  reliability: reliable\n')
     assert yaml.safe_load(text) == [converted]
-    assert bag.serialize_qos_profiles([]) == '[]'
+    assert serialize_qos_profiles([]) == '[]'
     with pytest.raises(ValueError):
-        bag.qos_profile_to_dict({'reliability': 'sometimes'})
+        qos_profile_to_dict({'reliability': 'sometimes'})
 
 
 def test_mcap_library_reads_the_bag(written):
@@ -164,13 +169,13 @@ def test_mcap_library_reads_the_bag(written):
         assert set(schemas) == set(TOPICS.values())
         for name, schema in schemas.items():
             assert schema.encoding == 'ros2msg'
-            assert schema.data.decode() == bag.message_definition(name)
+            assert schema.data.decode() == message_definition(name)
         channels = {c.topic: c for c in summary.channels.values()}
         assert set(channels) == set(TOPICS)
         for topic, channel in channels.items():
             assert channel.message_encoding == 'cdr'
             assert summary.schemas[channel.schema_id].name == TOPICS[topic]
-            assert channel.metadata['topic_type_hash'] == bag.type_hash(TOPICS[topic])
+            assert channel.metadata['topic_type_hash'] == type_hash(TOPICS[topic])
             profiles = yaml.safe_load(channel.metadata['offered_qos_profiles'])
             assert profiles[0]['history'] == 'keep_last'
             assert profiles[0]['depth'] == 10
@@ -212,9 +217,9 @@ def test_metadata_yaml_has_the_jazzy_layout(written):
         metadata = entry['topic_metadata']
         assert metadata['type'] == TOPICS[name]
         assert metadata['serialization_format'] == 'cdr'
-        assert metadata['type_description_hash'] == bag.type_hash(TOPICS[name])
+        assert metadata['type_description_hash'] == type_hash(TOPICS[name])
         assert metadata['offered_qos_profiles'][0]['durability'] == 'volatile'
-    assert bag.read_metadata(directory) == info
+    assert read_metadata(directory) == info
 
 
 def test_rosbags_decodes_every_message_from_the_bags_own_schemas(written):
@@ -246,9 +251,9 @@ def test_rosbags_decodes_every_message_from_the_bags_own_schemas(written):
 
 def test_read_messages_filters_topics_and_reads_bare_files(written):
     directory, messages = written
-    assert list(bag.read_messages(directory)) == messages
+    assert list(read_messages(directory)) == messages
     odometry = [m for m in messages if m[0] == '/odom']
-    assert list(bag.read_messages(directory / 'run_0.mcap', topics=['/odom'])) == odometry
+    assert list(read_messages(directory / 'run_0.mcap', topics=['/odom'])) == odometry
 
 
 def chunk_ends(path):
@@ -277,11 +282,11 @@ def test_truncated_file_yields_its_complete_chunks(tmp_path, compression):
     (copy / 'copy_0.mcap').write_bytes(data[:cut])
     complete = [m for m in messages if m[2] <= ends[2][1]]
     assert 0 < len(complete) < len(messages)
-    assert list(bag.read_messages(copy)) == complete
-    assert list(bag.read_messages(copy, topics=['/clock'])) == [
+    assert list(read_messages(copy)) == complete
+    assert list(read_messages(copy, topics=['/clock'])) == [
         m for m in complete if m[0] == '/clock']
     # Without metadata.yaml the metadata is rebuilt from what the file holds.
-    info = bag.read_metadata(copy)
+    info = read_metadata(copy)
     assert info['message_count'] == len(complete)
     assert {t['topic_metadata']['name']: t['message_count']
             for t in info['topics_with_message_count']} == {
@@ -289,9 +294,9 @@ def test_truncated_file_yields_its_complete_chunks(tmp_path, compression):
     assert info['starting_time']['nanoseconds_since_epoch'] == complete[0][2]
     # A file cut inside its first chunk, or inside its header, holds no message.
     (copy / 'copy_0.mcap').write_bytes(data[:ends[0][0] - 10])
-    assert list(bag.read_messages(copy)) == []
+    assert list(read_messages(copy)) == []
     (copy / 'copy_0.mcap').write_bytes(data[:5])
-    assert list(bag.read_messages(copy)) == []
+    assert list(read_messages(copy)) == []
 
 
 def test_messages_come_back_in_log_time_order(tmp_path):
@@ -299,35 +304,35 @@ def test_messages_come_back_in_log_time_order(tmp_path):
     data = serialize_message(Float64MultiArray(data=[1.0]))
     # Log times go backwards within and across chunks.
     times = [START_NS + ((7 * i) % 200) * STEP_NS for i in range(200)]
-    with bag.BagWriter(directory, chunk_size=512) as writer:
+    with BagWriter(directory, chunk_size=512) as writer:
         writer.add_topic('/wheel_torques', TORQUES)
         for log_time in times:
             writer.write('/wheel_torques', data, log_time)
-    assert [m[2] for m in bag.read_messages(directory)] == sorted(times)
+    assert [m[2] for m in read_messages(directory)] == sorted(times)
     # The same without the summary: drop the footer as a killed writer would.
     source = directory / 'shuffled_0.mcap'
     copy = tmp_path / 'copy.mcap'
     copy.write_bytes(source.read_bytes()[:-40])
-    read = [m[2] for m in bag.read_messages(copy)]
+    read = [m[2] for m in read_messages(copy)]
     assert read == sorted(read)
     assert len(read) == len(times)
 
 
 def test_unclosed_writer_leaves_flushed_chunks_readable(tmp_path):
     directory = tmp_path / 'open'
-    writer = bag.BagWriter(directory)
+    writer = BagWriter(directory)
     writer.add_topic('/clock', CLOCK)
     data = serialize_message(Clock(clock=Time(sec=3)))
     for index in range(10):
         writer.write('/clock', data, START_NS + index)
-    assert list(bag.read_messages(directory)) == []
+    assert list(read_messages(directory)) == []
     writer.flush()
-    assert len(list(bag.read_messages(directory))) == 10
+    assert len(list(read_messages(directory))) == 10
     writer.write('/clock', data, START_NS + 10)
     writer.close()
     writer.close()
-    assert len(list(bag.read_messages(directory))) == 11
-    assert bag.read_metadata(directory)['message_count'] == 11
+    assert len(list(read_messages(directory))) == 11
+    assert read_metadata(directory)['message_count'] == 11
     with pytest.raises(ValueError):
         writer.write('/clock', data, START_NS + 11)
 
@@ -335,21 +340,21 @@ def test_unclosed_writer_leaves_flushed_chunks_readable(tmp_path):
 def test_existing_bags_are_not_overwritten(written, tmp_path):
     directory, _ = written
     with pytest.raises(FileExistsError, match='not empty'):
-        bag.BagWriter(directory)
+        BagWriter(directory)
     empty = tmp_path / 'empty'
     empty.mkdir()
-    with bag.BagWriter(empty) as writer:
+    with BagWriter(empty) as writer:
         writer.add_topic('/clock', CLOCK)
-    info = bag.read_metadata(empty)
+    info = read_metadata(empty)
     assert info['message_count'] == 0
     assert info['topics_with_message_count'][0]['message_count'] == 0
-    assert list(bag.read_messages(empty)) == []
+    assert list(read_messages(empty)) == []
 
 
 def test_bad_arguments_are_refused(tmp_path):
     with pytest.raises(ValueError):
-        bag.BagWriter(tmp_path / 'a', compression='lz4')
-    with bag.BagWriter(tmp_path / 'b') as writer:
+        BagWriter(tmp_path / 'a', compression='lz4')
+    with BagWriter(tmp_path / 'b') as writer:
         writer.add_topic('/clock', CLOCK)
         with pytest.raises(ValueError):
             writer.add_topic('/clock', CLOCK)
@@ -362,8 +367,8 @@ def test_zstd_chunks_are_compressed(tmp_path):
     with open(tmp_path / 'small' / 'small_0.mcap', 'rb') as stream:
         summary = make_reader(stream).get_summary()
     assert {index.compression for index in summary.chunk_indexes} == {'zstd'}
-    assert list(bag.read_messages(tmp_path / 'small')) == messages
-    info = bag.read_metadata(tmp_path / 'small')
+    assert list(read_messages(tmp_path / 'small')) == messages
+    info = read_metadata(tmp_path / 'small')
     assert info['compression_format'] == info['compression_mode'] == ''
 
 
@@ -372,7 +377,7 @@ def test_copy_of_a_bag_directory_is_still_a_bag(written, tmp_path):
     # metadata.yaml names files relative to the bag, so a renamed copy still reads.
     moved = tmp_path / 'moved'
     shutil.copytree(directory, moved)
-    assert list(bag.read_messages(moved)) == messages
+    assert list(read_messages(moved)) == messages
 
 
 def test_reads_a_bag_written_by_another_rosbag2_writer(tmp_path):
@@ -388,8 +393,8 @@ def test_reads_a_bag_written_by_another_rosbag2_writer(tmp_path):
             data = bytes(typestore.serialize_cdr(message, TORQUES))
             writer.write(connection, START_NS + index, data)
             written.append(('/wheel_torques', TORQUES, START_NS + index, data))
-    assert list(bag.read_messages(directory)) == written
-    info = bag.read_metadata(directory)
+    assert list(read_messages(directory)) == written
+    info = read_metadata(directory)
     assert info['message_count'] == 20
     assert info['topics_with_message_count'][0]['topic_metadata']['type'] == TORQUES
 
@@ -453,14 +458,14 @@ def test_split_by_size_like_rosbag2(tmp_path, compression):
         assert times == [m[2] for m in messages[first:first + len(times)]]
         first += len(times)
     assert first == info['message_count'] == len(messages)
-    assert list(bag.read_messages(directory)) == messages
+    assert list(read_messages(directory)) == messages
 
 
 def test_split_by_duration_like_rosbag2(tmp_path):
     directory = tmp_path / 'timed'
     limit = 0.0105  # s; messages 1 ms apart on each topic
     messages = write_bag(directory, count=50, max_bagfile_duration=limit)
-    files = bag.read_metadata(directory)['files']
+    files = read_metadata(directory)['files']
     assert len(files) == 5
     starts = [f['starting_time']['nanoseconds_since_epoch'] for f in files]
     for index, entry in enumerate(files):
@@ -469,7 +474,7 @@ def test_split_by_duration_like_rosbag2(tmp_path):
             # The message that opened the next file came more than the limit after this start.
             assert starts[index + 1] - starts[index] > limit * 1e9
     assert sum(f['message_count'] for f in files) == len(messages)
-    assert list(bag.read_messages(directory)) == messages
+    assert list(read_messages(directory)) == messages
 
 
 @pytest.mark.parametrize('compression', [None, 'zstd'])
@@ -493,10 +498,10 @@ def test_rosbags_decodes_split_and_compressed_bags(tmp_path, compression):
 
 def test_split_sizes_are_refused_below_the_rosbag2_minimum(tmp_path):
     with pytest.raises(ValueError, match='1024'):
-        bag.BagWriter(tmp_path / 'a', max_bagfile_size=1000)
+        BagWriter(tmp_path / 'a', max_bagfile_size=1000)
     with pytest.raises(ValueError):
-        bag.BagWriter(tmp_path / 'b', max_bagfile_duration=-1.0)
-    with bag.BagWriter(tmp_path / 'c', max_bagfile_size=1024) as writer:
+        BagWriter(tmp_path / 'b', max_bagfile_duration=-1.0)
+    with BagWriter(tmp_path / 'c', max_bagfile_size=1024) as writer:
         writer.add_topic('/clock', CLOCK)
         # A file is never split before it holds a message, however large its header is.
         writer.write('/clock', serialize_message(Clock()), START_NS)
@@ -523,7 +528,7 @@ def kill_copy(source, target):
 @pytest.mark.parametrize('compression', [None, 'zstd'])
 def test_reindex_repairs_a_killed_split_bag(tmp_path, compression):
     source = tmp_path / 'live'
-    writer = bag.BagWriter(
+    writer = BagWriter(
         source, chunk_size=2048, compression=compression,
         max_bagfile_size=SPLIT_SIZES[compression],
         custom_data={'run': 'kill test'})
@@ -542,13 +547,13 @@ def test_reindex_repairs_a_killed_split_bag(tmp_path, compression):
     assert not (killed / 'metadata.yaml').exists()
     with pytest.raises(Exception):
         Reader(killed).open()
-    before = bag.read_metadata(killed)
-    assert list(bag.read_messages(killed)) == written
+    before = read_metadata(killed)
+    assert list(read_messages(killed)) == written
     assert before['message_count'] == len(written)
 
-    info = bag.reindex(killed)
+    info = reindex(killed)
     assert info == before
-    assert bag.read_metadata(killed) == info
+    assert read_metadata(killed) == info
     # What only the bag's own record held survives (rosbag2#1699).
     assert info['custom_data'] == {'run': 'kill test'}
     assert info['ros_distro'] == writer.ros_distro
@@ -568,12 +573,12 @@ def test_reindex_repairs_a_killed_split_bag(tmp_path, compression):
 def test_reindex_leaves_a_closed_bag_as_it_was(written):
     directory, messages = written
     original = (directory / 'run_0.mcap').read_bytes()
-    expected = bag.read_metadata(directory)
-    assert bag.reindex(directory) == expected
+    expected = read_metadata(directory)
+    assert reindex(directory) == expected
     assert (directory / 'run_0.mcap').read_bytes() == original
-    assert bag.read_metadata(directory) == expected
+    assert read_metadata(directory) == expected
     with pytest.raises(FileNotFoundError):
-        bag.reindex(directory / 'missing')
+        reindex(directory / 'missing')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -651,11 +656,11 @@ def test_every_message_of_the_files_is_read_whatever_metadata_yaml_says(tmp_path
     # Ten steps (40 messages) in each file: the 11th step is more than 9.5 ms after a file's
     # first message.
     messages = write_bag(directory, count=50, max_bagfile_duration=0.0095)
-    assert len(bag.read_metadata(directory)['files']) == 5
-    assert bag.checked_metadata(directory)[1] == []
+    assert len(read_metadata(directory)['files']) == 5
+    assert checked_metadata(directory)[1] == []
     rewrite_metadata(directory, change)
-    assert list(bag.read_messages(directory)) == messages
-    metadata, disagreements = bag.checked_metadata(directory)
+    assert list(read_messages(directory)) == messages
+    metadata, disagreements = checked_metadata(directory)
     assert len(disagreements) == len(said)
     for sentence, pattern in zip(disagreements, said):
         assert re.search(pattern, sentence), sentence
@@ -667,18 +672,18 @@ def test_every_message_of_the_files_is_read_whatever_metadata_yaml_says(tmp_path
     assert {entry['topic_metadata']['name']: entry['message_count']
             for entry in metadata['topics_with_message_count']} == {topic: 50 for topic in TOPICS}
     # The rest stays metadata.yaml's.
-    assert metadata['ros_distro'] == bag.read_metadata(directory)['ros_distro']
+    assert metadata['ros_distro'] == read_metadata(directory)['ros_distro']
 
 
 def test_an_unreadable_metadata_yaml_leaves_the_files_readable(written):
     directory, messages = written
     (directory / 'metadata.yaml').write_text('rosbag2_bagfile_information: [unclosed\n')
-    assert list(bag.read_messages(directory)) == messages
-    metadata, [disagreement] = bag.checked_metadata(directory)
+    assert list(read_messages(directory)) == messages
+    metadata, [disagreement] = checked_metadata(directory)
     assert 'metadata.yaml is not valid YAML' in disagreement
     assert metadata['message_count'] == len(messages)
     with pytest.raises(ValueError, match='not valid YAML'):
-        bag.read_metadata(directory)
+        read_metadata(directory)
 
 
 def write_legacy_bag(directory, count=5):
@@ -708,19 +713,19 @@ def test_legacy_type_names_are_read_as_rosbag2_reads_them(tmp_path):
     directory = tmp_path / 'legacy'
     payloads = write_legacy_bag(directory)
     assert 'type: std_msgs/String\n' in (directory / 'metadata.yaml').read_text()
-    read = list(bag.read_messages(directory))
+    read = list(read_messages(directory))
     assert [(m[0], m[1], m[3]) for m in read] == [
         ('/chatter', 'std_msgs/msg/String', data) for data in payloads]
-    [entry] = bag.read_metadata(directory)['topics_with_message_count']
+    [entry] = read_metadata(directory)['topics_with_message_count']
     assert entry['topic_metadata']['type'] == 'std_msgs/msg/String'
-    metadata, disagreements = bag.checked_metadata(directory)
+    metadata, disagreements = checked_metadata(directory)
     assert disagreements == []
     assert metadata['topics_with_message_count'][0]['topic_metadata']['type'] == (
         'std_msgs/msg/String')
     # Without metadata.yaml, from the schema alone; the new names are left as they are.
     (directory / 'metadata.yaml').unlink()
-    [entry] = bag.read_metadata(directory)['topics_with_message_count']
+    [entry] = read_metadata(directory)['topics_with_message_count']
     assert entry['topic_metadata']['type'] == 'std_msgs/msg/String'
-    assert bag._canonical_type_name('std_msgs/msg/String') == 'std_msgs/msg/String'
-    assert bag._canonical_type_name('example_interfaces/srv/AddTwoInts_Request') == (
+    assert canonical_type_name('std_msgs/msg/String') == 'std_msgs/msg/String'
+    assert canonical_type_name('example_interfaces/srv/AddTwoInts_Request') == (
         'example_interfaces/srv/AddTwoInts_Request')

@@ -24,7 +24,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
-from tiny_decoupling.bags import bag
+from tiny_decoupling.bags.definitions import type_hash
+from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder, SequenceGaps
 import yaml
@@ -112,7 +113,7 @@ def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
         executor.shutdown()
         recorder.destroy_node()
         publisher_node.destroy_node()
-    read = list(bag.read_messages(tmp_path / 'bag'))
+    read = list(read_messages(tmp_path / 'bag'))
     for topic, message_type in (('/odom', Odometry), ('/wheel_torques', Float64MultiArray)):
         recorded = [m[3] for m in read if m[0] == topic]
         assert recorded == arrived[topic]
@@ -120,10 +121,10 @@ def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
     assert {m[1] for m in read} == {ODOMETRY, TORQUES}
     log_times = [m[2] for m in read]
     assert log_times == sorted(log_times)
-    info = bag.read_metadata(tmp_path / 'bag')
+    info = read_metadata(tmp_path / 'bag')
     assert info['message_count'] == 2 * count
     metadata = channel_metadata(tmp_path / 'bag')
-    assert metadata['/odom']['topic_type_hash'] == bag.type_hash(ODOMETRY)
+    assert metadata['/odom']['topic_type_hash'] == type_hash(ODOMETRY)
     offered = yaml.safe_load(metadata['/odom']['offered_qos_profiles'])
     assert len(offered) == 1
     assert offered[0]['reliability'] == 'reliable'
@@ -198,7 +199,7 @@ def test_queue_overflow_is_counted_as_drops(context, second_context, tmp_path, e
         recorder.destroy_node()
         node.destroy_node()
     positions = [deserialize_message(m[3], Odometry).pose.pose.position.x
-                 for m in bag.read_messages(tmp_path / 'overflow')]
+                 for m in read_messages(tmp_path / 'overflow')]
     # The first message, then the newest ones: the gap is in the bag's sequence numbers too.
     assert positions == [0.0] + [float(i) for i in range(burst + 2 - recorded, burst + 1)]
     [(_, sequences, _)] = mcap_sequences(tmp_path / 'overflow')
@@ -235,10 +236,10 @@ def test_topic_appearing_after_start_is_recorded(context, tmp_path):
         recorder.destroy_node()
         node.destroy_node()
     late = [deserialize_message(m[3], Float64MultiArray).data[0]
-            for m in bag.read_messages(tmp_path / 'late', topics=['/late'])]
+            for m in read_messages(tmp_path / 'late', topics=['/late'])]
     assert late == [float(index) for index in range(20)]
     topics = {t['topic_metadata']['name']: t for t in
-              bag.read_metadata(tmp_path / 'late')['topics_with_message_count']}
+              read_metadata(tmp_path / 'late')['topics_with_message_count']}
     assert topics['/late']['message_count'] == 20
     assert topics['/late']['topic_metadata']['offered_qos_profiles'][0]['reliability'] == (
         'best_effort')
@@ -275,10 +276,10 @@ def test_records_everything_with_qos_adapted_to_the_offers(context, tmp_path):
         executor.shutdown()
         recorder.destroy_node()
         node.destroy_node()
-    read = list(bag.read_messages(tmp_path / 'all', topics=['/cart1/reference_path']))
+    read = list(read_messages(tmp_path / 'all', topics=['/cart1/reference_path']))
     assert [m[3] for m in read] == [serialize_message(path)]
     topics = {t['topic_metadata']['name']
-              for t in bag.read_metadata(tmp_path / 'all')['topics_with_message_count']}
+              for t in read_metadata(tmp_path / 'all')['topics_with_message_count']}
     assert topics == {'/cart1/reference_path', '/clock'}
 
 
@@ -291,7 +292,7 @@ def test_names_resolve_against_the_namespace(context, tmp_path):
         assert recorder.message_counts == {'/cart2/odom': 0, '/clock': 0}
     finally:
         recorder.destroy_node()
-    assert bag.read_metadata(tmp_path / 'names')['message_count'] == 0
+    assert read_metadata(tmp_path / 'names')['message_count'] == 0
 
 
 def test_existing_bag_is_refused(context, tmp_path):
@@ -307,7 +308,7 @@ def recorded_count(directory):
     """
     if not any(directory.glob('*.mcap')):
         return 0
-    return sum(1 for _ in bag.read_messages(directory))
+    return sum(1 for _ in read_messages(directory))
 
 
 def recorder_environment():
@@ -356,8 +357,8 @@ def test_command_line_recorder_closes_the_bag_on_a_signal(
     assert process.returncode == 0, output
     assert 'Traceback' not in output
     assert (out / 'metadata.yaml').is_file()
-    info = bag.read_metadata(out)
-    recorded = [deserialize_message(m[3], Odometry) for m in bag.read_messages(out)]
+    info = read_metadata(out)
+    recorded = [deserialize_message(m[3], Odometry) for m in read_messages(out)]
     assert info['message_count'] == len(recorded) >= 5
     assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
     assert recorded == sent[:len(recorded)]
@@ -425,7 +426,7 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
 
     def in_second_file():
         second = out / 'killed_1.mcap'
-        return second.is_file() and sum(1 for _ in bag.read_messages(second)) >= 10
+        return second.is_file() and sum(1 for _ in read_messages(second)) >= 10
 
     try:
         # The second file's messages are readable only once a chunk of it was flushed by
@@ -444,20 +445,20 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
         executor.shutdown()
         node.destroy_node()
     assert not (out / 'metadata.yaml').exists()
-    recorded = [deserialize_message(m[3], Odometry) for m in bag.read_messages(out)]
+    recorded = [deserialize_message(m[3], Odometry) for m in read_messages(out)]
     assert len(recorded) >= 100
     assert recorded == sent[:len(recorded)]
     # What is lost is at most what came in the last flush period (with 0.3 s for delivery
     # and scheduling on a loaded machine).
     assert killed_at - sent_at[len(recorded) - 1] < flush_period + 0.3
-    info = bag.read_metadata(out)
+    info = read_metadata(out)
     assert info['message_count'] == len(recorded)
     assert info['relative_file_paths'][:2] == ['killed_0.mcap', 'killed_1.mcap']
     assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
 
     # Recovery: complete the cut-short file and write metadata.yaml, then any reader opens it.
     assert recorder_main(['recorder', '--reindex', str(out)]) == 0
-    assert bag.read_metadata(out) == info
+    assert read_metadata(out) == info
     with Reader(out) as reader:
         assert reader.message_count == len(recorded)
         assert [deserialize_message(data, Odometry) for _, _, data in reader.messages()] == (
@@ -491,7 +492,7 @@ def test_log_time_is_the_node_clock_at_receipt(context, tmp_path, sim_time):
         executor.shutdown()
         recorder.destroy_node()
         publisher_node.destroy_node()
-    (_, _, log_time, _), = bag.read_messages(tmp_path / 'bag')
+    (_, _, log_time, _), = read_messages(tmp_path / 'bag')
     if sim_time:
         assert log_time == sim_now
     else:

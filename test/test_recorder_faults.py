@@ -14,6 +14,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
@@ -21,7 +22,13 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
 from std_msgs.msg import String, UInt8MultiArray
-from tiny_decoupling.bags import bag
+from tiny_decoupling.bags import bag_file
+from tiny_decoupling.bags.bag_file import BagWriteError
+from tiny_decoupling.bags.definitions import type_hash
+from tiny_decoupling.bags.layout import RESERVE_FILE
+from tiny_decoupling.bags.reader import read_messages, read_metadata
+from tiny_decoupling.bags.reindex import reindex
+from tiny_decoupling.bags.writer import BagWriter, RESERVE_SIZE
 from tiny_decoupling.tools.recorder import Recorder, topic_argument
 import yaml
 
@@ -44,7 +51,7 @@ def odometry(index):
 def recorded_topics(directory):
     """Map each topic of a bag's metadata to its entry."""
     return {entry['topic_metadata']['name']: entry
-            for entry in bag.read_metadata(directory)['topics_with_message_count']}
+            for entry in read_metadata(directory)['topics_with_message_count']}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -102,13 +109,13 @@ def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
         recorder.destroy_node()
         stray_node.destroy_node()
         real_node.destroy_node()
-    read = list(bag.read_messages(tmp_path / 'bag'))
+    read = list(read_messages(tmp_path / 'bag'))
     assert [m[1] for m in read] == [ODOMETRY] * 5
     assert [deserialize_message(m[3], Odometry).pose.pose.position.x for m in read] == [
         0.0, 1.0, 2.0, 3.0, 4.0]
     metadata = recorded_topics(tmp_path / 'bag')['/odom']['topic_metadata']
     assert metadata['type'] == ODOMETRY
-    assert metadata['type_description_hash'] == bag.type_hash(ODOMETRY)
+    assert metadata['type_description_hash'] == type_hash(ODOMETRY)
     assert [p['reliability'] for p in metadata['offered_qos_profiles']] == ['best_effort']
 
 
@@ -141,7 +148,7 @@ def test_without_a_type_the_first_one_seen_is_recorded_and_others_warned_about(
         recorder.destroy_node()
         node.destroy_node()
         other_node.destroy_node()
-    [(topic, type_name, _, data)] = bag.read_messages(tmp_path / 'bag')
+    [(topic, type_name, _, data)] = read_messages(tmp_path / 'bag')
     assert (topic, type_name) == ('/odom', STRING)
     assert deserialize_message(data, String).data == 'first'
 
@@ -236,7 +243,7 @@ def fill(directory, room, once, when, **options):
     Write 4 KiB messages into a bag whose disk has ``room`` bytes after the first chunk;
     return (messages written before the error, the error).
     """
-    writer = bag.BagWriter(directory, chunk_size=16 * 1024, **options)
+    writer = BagWriter(directory, chunk_size=16 * 1024, **options)
     writer.add_topic('/blob', BLOB, [{}])
     written = 0
     payload = bytearray(4096)
@@ -251,7 +258,7 @@ def fill(directory, room, once, when, **options):
         write()  # the first chunk is on disk by now
     current = writer._files[-1].stream
     disk = current._file = FailingFile(current._file, room, once)
-    with pytest.raises(bag.BagWriteError) as raised:
+    with pytest.raises(BagWriteError) as raised:
         while written < 1000:
             if when == 'flush' and written % 3 == 0:
                 writer.flush()
@@ -281,26 +288,26 @@ def test_a_full_disk_ends_the_bag_where_it_is_on_disk(tmp_path, when, once):
     assert str(error).startswith(
         f'cannot write {directory / "bag_0.mcap"}: [Errno 28] No space left on device; ')
     assert '\n' not in str(error)
-    read = list(bag.read_messages(directory))
+    read = list(read_messages(directory))
     # Everything of the chunks on disk, in order; what the failed chunk held is lost.
     assert indices(read) == list(range(len(read)))
     assert written - 16 * 1024 // 4096 - 1 <= len(read) <= written
     if when == 'close':
         assert len(read) == written  # the close flushes first: nothing lost
-    metadata = bag.read_metadata(directory)
+    metadata = read_metadata(directory)
     assert metadata['message_count'] == len(read)
     assert recorded_topics(directory)['/blob']['message_count'] == len(read)
     assert metadata['files'][0]['message_count'] == len(read)
     assert f'{len(read)} messages kept in {directory}, metadata.yaml written' in str(error)
     assert sorted(p.name for p in directory.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
     # Ended by a footer when the disk had room for it; else cut short at its last chunk.
-    ends_well = (directory / 'bag_0.mcap').read_bytes().endswith(bag.MCAP_MAGIC)
+    ends_well = (directory / 'bag_0.mcap').read_bytes().endswith(MCAP_MAGIC)
     assert ends_well == once
     if once:
         with Reader(directory) as reader:
             assert reader.message_count == len(read)
             assert len(list(reader.messages())) == len(read)
-    assert bag.reindex(directory)['message_count'] == len(read)
+    assert reindex(directory)['message_count'] == len(read)
     with Reader(directory) as reader:
         assert indices((None, None, None, data) for _, _, data in reader.messages()) == (
             list(range(len(read))))
@@ -308,7 +315,7 @@ def test_a_full_disk_ends_the_bag_where_it_is_on_disk(tmp_path, when, once):
 
 def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
     directory = tmp_path / 'bag'
-    writer = bag.BagWriter(directory, chunk_size=16 * 1024, max_bagfile_size=64 * 1024)
+    writer = BagWriter(directory, chunk_size=16 * 1024, max_bagfile_size=64 * 1024)
     writer.add_topic('/blob', BLOB, [{}])
     for index in range(40):
         writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
@@ -318,14 +325,14 @@ def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
     # The next file cannot even be created.
-    monkeypatch.setattr(bag, 'open', no_room, raising=False)
-    with pytest.raises(bag.BagWriteError, match=r'bag_\d+\.mcap: \[Errno 28\] No space left'):
+    monkeypatch.setattr(bag_file, 'open', no_room, raising=False)
+    with pytest.raises(BagWriteError, match=r'bag_\d+\.mcap: \[Errno 28\] No space left'):
         for index in range(40, 400):
             writer.write('/blob', struct.pack('<I', index) + bytes(4092), index + 1)
     monkeypatch.undo()
-    read = list(bag.read_messages(directory))
+    read = list(read_messages(directory))
     assert indices(read) == list(range(len(read)))
-    metadata = bag.read_metadata(directory)
+    metadata = read_metadata(directory)
     assert metadata['message_count'] == len(read) > 40
     assert metadata['relative_file_paths'] == [p.name for p in writer.paths]
     with Reader(directory) as reader:
@@ -334,32 +341,32 @@ def test_a_full_disk_at_a_split_keeps_the_files_before(tmp_path, monkeypatch):
 
 def test_the_disk_reserve_holds_room_for_the_ending_of_many_topics(tmp_path):
     directory = tmp_path / 'bag'
-    writer = bag.BagWriter(directory)
-    reserve = directory / bag.RESERVE_FILE
-    assert reserve.stat().st_size == bag.RESERVE_SIZE
+    writer = BagWriter(directory)
+    reserve = directory / RESERVE_FILE
+    assert reserve.stat().st_size == RESERVE_SIZE
     for index in range(80):
         writer.add_topic(f'/topic_{index}', BLOB, [{}])
     held = reserve.stat()
     writer.close()
     metadata = (directory / 'metadata.yaml').stat().st_size
     # The ending is the metadata twice: the last metadata record and metadata.yaml.
-    assert held.st_size >= 2 * metadata > bag.RESERVE_SIZE
+    assert held.st_size >= 2 * metadata > RESERVE_SIZE
     assert held.st_blocks * 512 >= held.st_size  # taken for real, not a hole
     assert not reserve.exists()
 
 
 def test_metadata_that_cannot_be_written_leaves_no_half_file(tmp_path):
     directory = tmp_path / 'bag'
-    writer = bag.BagWriter(directory)
+    writer = BagWriter(directory)
     writer.add_topic('/blob', BLOB, [{}])
     writer.write('/blob', bytes(10), 1)
     # A directory where metadata.yaml's temporary file would go: the rename cannot happen.
     (directory / '.metadata.yaml.partial').mkdir()
-    with pytest.raises(bag.BagWriteError, match='metadata.yaml: .*recorder --reindex'):
+    with pytest.raises(BagWriteError, match='metadata.yaml: .*recorder --reindex'):
         writer.close()
     assert not (directory / 'metadata.yaml').exists()
     (directory / '.metadata.yaml.partial').rmdir()
-    assert bag.reindex(directory)['message_count'] == 1
+    assert reindex(directory)['message_count'] == 1
 
 
 @pytest.mark.parametrize('when', ['receiving', 'closing'])
@@ -393,7 +400,7 @@ def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executo
                 spin_until(executor, lambda: recorder.done.done()
                            or recorder.message_counts['/blob'] == sent)
             assert recorder.failure is not None
-        with pytest.raises(bag.BagWriteError) as raised:
+        with pytest.raises(BagWriteError) as raised:
             recorder.on_exit()
         assert raised.value is recorder.failure
         assert raised.value.errno == errno.ENOSPC
@@ -403,10 +410,10 @@ def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executo
         recorder.destroy_node()
         node.destroy_node()
     read = [struct.unpack_from('<I', deserialize_message(data, UInt8MultiArray).data)[0]
-            for _, _, _, data in bag.read_messages(tmp_path / 'bag')]
+            for _, _, _, data in read_messages(tmp_path / 'bag')]
     # What the failed chunk held is lost: at most 4 of these messages.
     assert read == list(range(len(read))) and received - 4 <= len(read) <= received
-    assert bag.read_metadata(tmp_path / 'bag')['message_count'] == len(read)
+    assert read_metadata(tmp_path / 'bag')['message_count'] == len(read)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -531,7 +538,7 @@ def test_recorder_refuses_an_out_it_cannot_write_in_one_line(small_disk):
 
 def test_reindex_on_a_read_only_disk_changes_nothing(small_disk):
     out = small_disk / 'bag'
-    writer = bag.BagWriter(out, chunk_size=1024)
+    writer = BagWriter(out, chunk_size=1024)
     writer.add_topic('/blob', BLOB, [{}])
     for index in range(20):
         writer.write('/blob', bytes(100), index)

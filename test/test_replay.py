@@ -29,11 +29,13 @@ from std_msgs.msg import Float64MultiArray, String
 import yaml
 
 from tiny_decoupling.tools import replay
-from tiny_decoupling.bags.bag import BagWriter, read_messages, read_metadata
+from tiny_decoupling.bags.reader import read_messages, read_metadata
+from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import PaperLaw
 from tiny_decoupling.nodes.controller import ControllerNode
-from tiny_decoupling.nodes.messages import CONTROL_QOS, LATCHED_QOS, ns_from_time
+from tiny_decoupling.nodes.messages import ns_from_time
+from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.tools.recorder import Recorder

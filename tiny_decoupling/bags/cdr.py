@@ -15,6 +15,11 @@ byte order; writers write little-endian, as every ROS 2 middleware on x86 and AR
 
 import math
 import struct
+from typing import Sequence, Tuple
+
+# (stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)) of an Odometry.
+OdometryFields = Tuple[int, Tuple[float, float], Tuple[float, float, float, float],
+                       Tuple[float, float, float]]
 
 _ENCAPSULATION_LE = b'\x00\x01\x00\x00'
 _HEADER = 4  # alignment is counted from the end of the encapsulation header
@@ -66,7 +71,7 @@ def _odometry_body_offset(data, order):
 
 class OdometryReader:
     """
-    Reads the fields of serialized nav_msgs/Odometry messages the loop uses.
+    Read the fields of serialized nav_msgs/Odometry messages that the loop uses.
 
     The offset of the pose depends on the two frame-id strings; a reader remembers the frame
     ids of the last message and finds the fields of the next with the same ids at once.
@@ -76,11 +81,16 @@ class OdometryReader:
         self._frames = None  # bytes from frame_id's length to the pose, of the last message
         self._offset = 0
 
-    def read(self, data):
+    def read(self, data: bytes) -> OdometryFields:
         """
-        ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))`` of a serialized Odometry: the
-        stamp, the position and orientation of the pose, the twist's forward, lateral and
-        yaw rates; or raise ValueError.
+        Return the fields of a serialized Odometry the loop uses, or raise ValueError.
+
+        Returns
+        -------
+        tuple
+            ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))``: the stamp, the position
+            and orientation of the pose, the twist's forward, lateral and yaw rates.
+
         """
         offset = self._offset
         if data[:2] != b'\x00\x01' or data[_HEADER + 8:offset] != self._frames:
@@ -108,13 +118,13 @@ class OdometryReader:
         return offset
 
 
-def read_odometry(data):
-    """:meth:`OdometryReader.read` of one message."""
+def read_odometry(data: bytes) -> OdometryFields:
+    """Return :meth:`OdometryReader.read` of one message."""
     return OdometryReader().read(data)
 
 
-def read_stamp(data):
-    """header.stamp (or a Clock's clock) of a serialized message, in nanoseconds."""
+def read_stamp(data: bytes) -> int:
+    """Return header.stamp (or a Clock's clock) of a serialized message, in nanoseconds."""
     try:
         sec, nanosec = _STAMP[_byte_order(data)].unpack_from(data, _HEADER)
     except struct.error:
@@ -128,8 +138,8 @@ _PAIR_HEAD = _ENCAPSULATION_LE + struct.pack('<III', 0, 0, 2)
 _PAIR = struct.Struct('<20x2d')
 
 
-def read_float64_array(data):
-    """The data of a serialized std_msgs/Float64MultiArray as a tuple, or raise ValueError."""
+def read_float64_array(data: bytes) -> Tuple[float, ...]:
+    """Return the data of a serialized std_msgs/Float64MultiArray, or raise ValueError."""
     if len(data) == 36 and data[:16] == _PAIR_HEAD:  # two entries, no layout: the usual
         return _PAIR.unpack(data)
     try:
@@ -170,7 +180,7 @@ def _padding(offset, size):
 class OdometryWriter:
     """Serialized nav_msgs/Odometry with fixed frame ids; covariances zero."""
 
-    def __init__(self, frame_id, child_frame_id):
+    def __init__(self, frame_id: str, child_frame_id: str):
         frames = b''
         for text in (frame_id, child_frame_id):
             chunk, _ = _cdr_string(_HEADER + 8 + len(frames), text)
@@ -179,11 +189,8 @@ class OdometryWriter:
         self._frames = frames
         self._struct = struct.Struct(f'<4siI{len(frames)}s7d288x6d288x')
 
-    def pack(self, stamp_ns, pose, twist):
-        """
-        The bytes of the odometry of a planar ``pose`` (x, y, theta) and body ``twist``
-        (v_x, v_y, w) at ``stamp_ns``.
-        """
+    def pack(self, stamp_ns: int, pose: Sequence[float], twist: Sequence[float]) -> bytes:
+        """Return the odometry of a planar ``pose`` (x, y, theta) and ``twist`` (v_x, v_y, w)."""
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         half = 0.5 * pose[2]
         return self._struct.pack(
@@ -196,8 +203,8 @@ class ClockWriter:
 
     _struct = struct.Struct('<4siI')
 
-    def pack(self, stamp_ns):
-        """The bytes of a Clock at ``stamp_ns``."""
+    def pack(self, stamp_ns: int) -> bytes:
+        """Return a Clock at ``stamp_ns``."""
         return self._struct.pack(_ENCAPSULATION_LE, *divmod(stamp_ns, 1_000_000_000))
 
 
@@ -207,15 +214,15 @@ class Float64PairWriter:
     # layout.dim: 0 entries; layout.data_offset: 0; data: 2 entries, padded to 8.
     _struct = struct.Struct('<16s4x2d')
 
-    def pack(self, first, second):
-        """The bytes of data = [first, second]."""
+    def pack(self, first: float, second: float) -> bytes:
+        """Return the array of data = [first, second]."""
         return self._struct.pack(_PAIR_HEAD, first, second)
 
 
 class JointStateWriter:
     """Serialized sensor_msgs/JointState of fixed joint names, positions, velocities, efforts."""
 
-    def __init__(self, frame_id, names):
+    def __init__(self, frame_id: str, names: Sequence[str]):
         count = len(names)
         head, _ = _cdr_string(_HEADER + 8, frame_id)
         offset = _HEADER + 8 + len(head)
@@ -236,8 +243,9 @@ class JointStateWriter:
             f'{len(part)}s' + (f'{count}d' if index else '')
             for index, part in enumerate(self._parts)))
 
-    def pack(self, stamp_ns, position, velocity, effort):
-        """The bytes of a joint state at ``stamp_ns``; each array has one entry per name."""
+    def pack(self, stamp_ns: int, position: Sequence[float], velocity: Sequence[float],
+             effort: Sequence[float]) -> bytes:
+        """Return a joint state at ``stamp_ns``; each array has one entry per name."""
         head, *arrays = self._parts
         values = []
         for prefix, array in zip(arrays, (position, velocity, effort)):

@@ -45,8 +45,11 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
-from tiny_decoupling.bags.bag import (
-    _split_type_name, BagWriteError, BagWriter, DEFAULT_CHUNK_SIZE, reindex)
+from tiny_decoupling.bags.bag_file import BagWriteError
+from tiny_decoupling.bags.definitions import split_type_name
+from tiny_decoupling.bags.layout import DEFAULT_CHUNK_SIZE
+from tiny_decoupling.bags.reindex import reindex
+from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.nodes.runtime import ConfigurationError
 from tiny_decoupling.nodes.session import parse_ros_arguments, run
 
@@ -397,7 +400,7 @@ class Recorder(Node):
         """
         if type_name is not None:
             try:
-                type_name = '/'.join(_split_type_name(type_name))
+                type_name = '/'.join(split_type_name(type_name))
                 message_class(type_name)
             except (LookupError, ValueError) as error:
                 raise ValueError(f'cannot record {name} as {type_name}: {error}') from None

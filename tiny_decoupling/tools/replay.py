@@ -46,7 +46,8 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMessage
 import yaml
 
-from tiny_decoupling.bags.bag import checked_metadata, read_messages
+from tiny_decoupling.bags.consistency import checked_metadata
+from tiny_decoupling.bags.reader import read_messages
 from tiny_decoupling.nodes.messages import time_from_ns
 from tiny_decoupling.nodes.runtime import ConfigurationError, StartGate
 from tiny_decoupling.nodes.session import parse_ros_arguments, run

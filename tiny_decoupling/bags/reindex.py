@@ -1,0 +1,172 @@
+"""
+Repair a bag whose writer was killed, as ``ros2 bag reindex`` and ``mcap recover`` do.
+
+A killed writer leaves its last file without a summary and the bag without
+``metadata.yaml``. :func:`reindex` rewrites every file cut short into a complete one holding
+what it holds up to its last complete chunk, then writes ``metadata.yaml`` from the files.
+"""
+
+import os
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.writer import Writer
+
+from tiny_decoupling.bags.bag_file import (
+    BagWriteError, library, mcap_writer, remove_quietly, write_replacing)
+from tiny_decoupling.bags.layout import (
+    dump_yaml, METADATA_FILE, METADATA_RECORD_NAME, PROFILE, RECOVERING_SUFFIX, RESERVE_FILE,
+    SERIALIZED_METADATA_KEY)
+from tiny_decoupling.bags.reader import (
+    found_mcap_files, reconstruct_metadata, summary_of, walk_records)
+
+# The records a recovered file keeps besides those in its chunks.
+_KEPT = (Schema, Channel, Message, Metadata, Attachment)
+
+
+def _is_complete(path: Path) -> bool:
+    """Tell whether an MCAP file ends with its summary and footer (its writer closed it)."""
+    with open(path, 'rb') as stream:
+        _, summary = summary_of(stream)
+    return summary is not None
+
+
+class _Copier:
+    """
+    Copy the records of an MCAP file cut short into a new writer on ``target``.
+
+    The writer is started at the first chunk, to compress its chunks as that one was; the
+    records before it are copied then.
+    """
+
+    def __init__(self, target: Any):
+        self._target = target
+        self._header: Optional[Header] = None
+        self._before_first_chunk: List[Any] = []
+        self._writer: Optional[Writer] = None
+        self._schema_ids: Dict[int, int] = {}
+        self._channel_ids: Dict[int, int] = {}
+
+    def take(self, record: Any, contents: List[Any]) -> None:
+        """Copy a top-level record, or the records of a chunk."""
+        if isinstance(record, Header):
+            self._header = record
+        elif isinstance(record, Chunk):
+            if self._writer is None:
+                self._start(record.compression)
+            for item in contents:
+                self._copy(item)
+        elif isinstance(record, _KEPT):
+            if self._writer is None:
+                self._before_first_chunk.append(record)
+            else:
+                self._copy(record)
+
+    def finish(self, metadata: Dict[str, Any]) -> None:
+        """End the file with a ``rosbag2`` metadata record and its summary."""
+        if self._writer is None:
+            self._start('')
+        self._writer.add_metadata(
+            METADATA_RECORD_NAME, {SERIALIZED_METADATA_KEY: dump_yaml(metadata)})
+        self._writer.finish()
+
+    def _start(self, compression: str) -> None:
+        header = self._header
+        self._writer = mcap_writer(
+            self._target, compression,
+            profile=header.profile if header is not None else PROFILE,
+            library_name=header.library if header is not None else library())
+        for record in self._before_first_chunk:
+            self._copy(record)
+
+    def _copy(self, record: Any) -> None:
+        writer = self._writer
+        if isinstance(record, Schema):
+            if record.id not in self._schema_ids:
+                self._schema_ids[record.id] = writer.register_schema(
+                    name=record.name, encoding=record.encoding, data=bytes(record.data))
+        elif isinstance(record, Channel):
+            if record.id not in self._channel_ids:
+                self._channel_ids[record.id] = writer.register_channel(
+                    topic=record.topic, message_encoding=record.message_encoding,
+                    schema_id=self._schema_ids.get(record.schema_id, 0),
+                    metadata=dict(record.metadata))
+        elif isinstance(record, Message):
+            channel_id = self._channel_ids.get(record.channel_id)
+            if channel_id is not None:
+                writer.add_message(
+                    channel_id=channel_id, log_time=record.log_time, data=bytes(record.data),
+                    publish_time=record.publish_time, sequence=record.sequence)
+        elif isinstance(record, Metadata):
+            writer.add_metadata(record.name, dict(record.metadata))
+        elif isinstance(record, Attachment):
+            writer.add_attachment(
+                create_time=record.create_time, log_time=record.log_time, name=record.name,
+                media_type=record.media_type, data=bytes(record.data))
+
+
+def _recover_file(path: Path, metadata: Dict[str, Any]) -> None:
+    """
+    Rewrite an MCAP file cut short into a complete one holding everything readable in it.
+
+    What is kept: the header, every schema and channel, every message of every complete chunk
+    (data, log and publish time, sequence, in file order), metadata records and attachments;
+    the chunk the writer was killed in is dropped. Chunks are compressed as the first one was.
+    A final ``rosbag2`` metadata record with ``metadata`` is added, as a closing writer adds
+    one. The new file replaces the old one only once it is complete and on disk.
+    """
+    partial = path.with_name(path.name + RECOVERING_SUFFIX)
+    # What cannot be written (a full disk, a read-only one) leaves no half file behind.
+    try:
+        with open(path, 'rb') as source, open(partial, 'wb') as target:
+            copier = _Copier(target)
+            for record, contents in walk_records(source):
+                copier.take(record, contents)
+            copier.finish(metadata)
+            target.flush()
+            os.fsync(target.fileno())
+        partial.replace(path)
+    except BaseException as error:
+        remove_quietly(partial)
+        if isinstance(error, OSError) and not isinstance(error, BagWriteError):
+            raise BagWriteError(path, error) from None
+        raise
+
+
+def reindex(bag_dir) -> Dict[str, Any]:
+    """
+    Repair a bag whose writer was killed: complete its cut-short files, write metadata.yaml.
+
+    This is what ``ros2 bag reindex`` and ``mcap recover`` do together. Every ``.mcap`` file
+    of the directory without its summary is rewritten with what it holds up to its last
+    complete chunk (see :func:`tiny_decoupling.bags.reader.read_messages`), so that readers
+    which need the summary (the ``rosbags`` library, Foxglove's indexed reading) open it;
+    then ``metadata.yaml`` is written from the files, replacing any there was. Run it only on
+    a bag no writer is writing any more. Every file is written aside and renamed over the old
+    one once complete: what cannot be written (a full or read-only disk) raises
+    :class:`~tiny_decoupling.bags.bag_file.BagWriteError` and leaves the bag as it was.
+
+    Returns
+    -------
+    dict
+        The new metadata, as :func:`tiny_decoupling.bags.reader.read_metadata` returns it.
+
+    """
+    directory = Path(bag_dir)
+    if not directory.is_dir():
+        raise FileNotFoundError(f'no bag directory at {directory}')
+    # What a killed writer left beside its files: rewrites cut short, its disk reserve.
+    for stale in [*directory.glob(f'*.mcap{RECOVERING_SUFFIX}'), directory / RESERVE_FILE]:
+        try:
+            stale.unlink(missing_ok=True)
+        except OSError as error:
+            raise BagWriteError(stale, error) from None
+    files = found_mcap_files(directory)
+    metadata = reconstruct_metadata(directory, files)
+    for path in files:
+        if not _is_complete(path):
+            _recover_file(path, metadata)
+    write_replacing(
+        directory / METADATA_FILE, dump_yaml({'rosbag2_bagfile_information': metadata}))
+    return metadata

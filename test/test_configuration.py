@@ -21,10 +21,10 @@ from rclpy.parameter_client import AsyncParameterClient
 from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.nodes.composition import node_parameters, read_params_file, section_matches
 from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.nodes.runtime import ConfigurationError
 from tiny_decoupling.nodes.session import (
     configuration_warnings, parse_ros_arguments, undeclared_parameters)
-from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.tools import sim
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,8 +70,9 @@ def test_section_keys_match_node_names(key, name, matches):
 @pytest.mark.parametrize('namespace', [None, '/cart1', '/a/b', '/a/cart1'])
 def test_node_parameters_are_what_rclpy_gives_the_node(ros_context, tmp_path, namespace):
     """
-    Every key form and the order of the sections, as rclpy applies them (later wins); and
-    beyond rclpy, the root namespace's section of a name for that name in every namespace.
+    Merge the sections of every key form in order, as rclpy applies them (later wins).
+
+    Beyond rclpy, the root namespace's section of a name is for that name in every namespace.
     """
     root = {key: name for key, name in ALL_KEYS.items() if key in ('plant', '/plant')}
     path = write_keys(tmp_path / 'params.yaml', ALL_KEYS if namespace is None else {
@@ -241,7 +242,7 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
              'control period of the plant (0.001 s): the run would have no step'),
             ((slow, 0.005, tmp_path / 'out'), '--duration 0.005 s is shorter than one control '
              'period of the plant (0.01 s)'),
-            ((bad, 1.0, tmp_path / 'out'), f"params file {bad}: plant: control_period must be a "
+            ((bad, 1.0, tmp_path / 'out'), f'params file {bad}: plant: control_period must be a '
              "number, got 'fast'"),
             ((paper, float('nan'), tmp_path / 'out'), '--duration must be a positive number'),
             ((paper, 1.0, a_file), f'--out {a_file}: is a file, not a directory'),

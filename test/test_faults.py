@@ -25,7 +25,8 @@ from std_msgs.msg import Float64MultiArray
 from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.bags.bag import read_messages
 from tiny_decoupling.core.control import world_velocity
-from tiny_decoupling.nodes.messages import CONTROL_QOS, ns_from_time, planar_from_odometry
+from tiny_decoupling.nodes.messages import ns_from_time, planar_from_odometry
+from tiny_decoupling.nodes.qos import CONTROL_QOS
 from tiny_decoupling.tools.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,9 +87,10 @@ class Observer:
 
     def error(self):
         """
-        Distance of the cart from the reference at the odometry's stamp: the newest reference
-        (50 Hz) is some 10 ms from the newest odometry (100 Hz), which at 2.7 m/s is
-        centimetres, so it is moved on to the odometry's time at its own velocity.
+        Return the distance of the cart from the reference at the odometry's stamp.
+
+        The newest reference (50 Hz) is some 10 ms from the newest odometry (100 Hz), which at
+        2.7 m/s is centimetres, so it is moved on to the odometry's time at its own velocity.
         """
         if self.odometry is None or self.reference is None:
             return math.inf
@@ -207,7 +209,7 @@ def test_faults_are_survived(loop):
                     and loop.torques and loop.torques[-1][1] == (0.0, 0.0))
 
 
-STUCK_AT_TEARDOWN = '''
+STUCK_AT_TEARDOWN = """
 import sys
 from rclpy.node import Node
 from rclpy.task import Future
@@ -228,7 +230,7 @@ class StuckAtTeardown(Node):
 
 
 sys.exit(session.run(StuckAtTeardown))
-'''
+"""
 
 
 def test_an_executable_stuck_in_its_teardown_is_ended():

@@ -26,20 +26,21 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from tiny_decoupling.bags.cdr import (
     ClockWriter, Float64PairWriter, OdometryWriter, read_float64_array, read_stamp)
 from tiny_decoupling.core.control import LAWS, saturate, world_velocity
-from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.core.guards import implausible
-from tiny_decoupling.nodes.messages import fill_odometry, make_odometry, PlanarReader, time_from_ns
 from tiny_decoupling.core.model import CartParameters
-from tiny_decoupling.nodes.plant import PlantNode
-from tiny_decoupling.nodes.reference import ReferenceNode
 from tiny_decoupling.core.trajectory import Circle, ReferenceSample
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.messages import fill_odometry, make_odometry, PlanarReader, time_from_ns
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.qos import CONTROL_QOS
+from tiny_decoupling.nodes.reference import ReferenceNode
 
 MS = 1_000_000
 MAX_TORQUE = 200.0  # N m, the limit of every controller and plant under fuzz
 CASE_COUNTS = {}    # test id: cases run, printed by each test
 
 
-# ---------------------------------------------------------------- the cases
+# The cases.
 
 def _set(data, offset, packed):
     return data[:offset] + packed + data[offset + len(packed):]
@@ -47,9 +48,10 @@ def _set(data, offset, packed):
 
 def cases(valid, doubles=(), refused=lambda offset, value: None, stamped=True, seed=0):
     """
-    (name, bytes, refused) of malformed and absurd variants of the serialized message
-    ``valid``: ``refused`` is True for a case that must be dropped, False for one that must
-    be taken, None where either is right (a flipped bit may leave a valid message).
+    Yield (name, bytes, refused) of malformed and absurd variants of the serialized ``valid``.
+
+    ``refused`` is True for a case that must be dropped, False for one that must be taken,
+    None where either is right (a flipped bit may leave a valid message).
 
     ``doubles`` are the offsets of the float64 fields worth setting to non-finite and absurd
     values, ``refused(offset, value)`` says whether such a value must be dropped; ``stamped``
@@ -89,15 +91,16 @@ def cases(valid, doubles=(), refused=lambda offset, value: None, stamped=True, s
 
 
 def odometry(stamp, pose, twist, frame_id='odom', child_frame_id='base_link'):
-    """Serialized Odometry with a planar pose and body twist."""
+    """Serialize an Odometry with a planar pose and body twist."""
     return OdometryWriter(frame_id, child_frame_id).pack(stamp, pose, twist)
 
 
 def odometry_doubles(data):
     """
-    Offsets of every double of a serialized Odometry with these frame ids, and the judge of
-    a value put there: what a planar cart's odometry says (x, y, the quaternion, v_x, v_y, w)
-    must be finite and plausible, the rest (z, roll and pitch rates, covariances) is unread.
+    Return the offsets of every double of a serialized Odometry, and the judge of a value there.
+
+    What a planar cart's odometry says (x, y, the quaternion, v_x, v_y, w) must be finite and
+    plausible, the rest (z, roll and pitch rates, covariances) is unread.
     """
     start = len(data) - 8 * (7 + 36 + 6 + 36)
     position, quaternion = (start, start + 8), range(start + 24, start + 56, 8)
@@ -117,7 +120,7 @@ def odometry_doubles(data):
 
 
 def odometry_cases(valid):
-    """The cases of an odometry message, and of one with other frame ids and covariances."""
+    """Yield the cases of an odometry, and of one with other frame ids and covariances."""
     yield from cases(valid, *odometry_doubles(valid))
     stamp, pose, twist = PlanarReader()(valid)
     msg = fill_odometry(make_odometry('map_frame_of_another_length', 'x'), time_from_ns(stamp),
@@ -130,7 +133,7 @@ def odometry_cases(valid):
 
 
 def torque_cases(valid):
-    """The cases of a torque command: the package's own form and one with a layout."""
+    """Yield the cases of a torque command: the package's own form and one with a layout."""
     def refused(offset, value):
         return not math.isfinite(value)  # a finite torque is taken, and saturated
 
@@ -150,7 +153,7 @@ def clock_cases(valid):
     yield from cases(valid)
 
 
-# ---------------------------------------------------------------- the nodes under fuzz
+# The nodes under fuzz.
 
 class Capture:
     """Every message a node publishes, by topic, instead of sending it."""
@@ -190,8 +193,7 @@ def callbacks(node):
 
 def fuzz(node, capture, topic, make_cases, valid, valid_round, request, clock=None):
     """
-    Feed every case ``make_cases(valid)`` to ``topic``'s callback; after each, ``valid_round``
-    must hold.
+    Feed every case ``make_cases(valid)`` to ``topic``'s callback; check ``valid_round`` after.
 
     With ``clock`` (a function giving the node's time in ns), the cases of a node that judges
     stamps by its clock are stamped afresh as they go in, unless the case is about the stamp.
@@ -233,7 +235,7 @@ def expected_torque(law, pose, twist, reference_pose, reference_twist, max_torqu
     return saturate(law.torque(pose, world_velocity(pose, twist), sample), max_torque)
 
 
-# ---------------------------------------------------------------- controller
+# The controller.
 
 CONTROLLER_OVERRIDES = {'max_torque': MAX_TORQUE, 'max_clock_skew': 0.0}
 
@@ -259,17 +261,19 @@ class ControllerDriver:
 
     def base(self, topic):
         """
-        A valid message of ``topic`` for the cases to be made from: stamped now in real time
-        (newer than any accepted yet), with the last answered stamp in lockstep (so that a
-        case taken for a valid message asks for no second answer).
+        Return a valid message of ``topic`` for the cases to be made from.
+
+        It is stamped now in real time (newer than any accepted yet), with the last answered
+        stamp in lockstep (so that a case taken for a valid message asks for no second
+        answer).
         """
         stamp = self.now()
         if topic == '/odom':
             return odometry(stamp, self.POSE, self.TWIST)
         return odometry(stamp, self.TARGET, self.TARGET_TWIST, child_frame_id='reference')
 
-    def round(self):
-        """One valid (reference, odometry) pair: exactly one command, the law's torque."""
+    def valid_round(self):
+        """Send one valid (reference, odometry) pair: exactly one command, the law's torque."""
         expected = expected_torque(self.law, self.POSE, self.TWIST, self.TARGET,
                                    self.TARGET_TWIST)
         deadline = time.monotonic() + 1.0
@@ -299,7 +303,7 @@ def test_controller_survives_any_input(ros_context, request, mode, topic):
     driver = ControllerDriver(ros_context, mode)
     try:
         fuzz(driver.node, driver.capture, topic, odometry_cases, driver.base(topic),
-             driver.round, request, driver.now if driver.realtime else None)
+             driver.valid_round, request, driver.now if driver.realtime else None)
     finally:
         driver.node.destroy_node()
 
@@ -322,7 +326,7 @@ def test_an_absurd_odometry_never_reaches_the_wheels(ros_context, max_torque):
     node.destroy_node()
 
 
-# ---------------------------------------------------------------- plant
+# The plant.
 
 # A physical cart (I > m d^2), so that the valid steps' braking torques brake.
 PLANT_OVERRIDES = {'max_torque': MAX_TORQUE, 'initial_pose': [0.1, 1.0, 0.0], 'inertia': 15.0}
@@ -344,7 +348,7 @@ class PlantDriver:
         self.clock = ClockWriter()
 
     def braking_torque(self):
-        """The torque that stops the cart's v and w within a period (whatever cases moved it)."""
+        """Return the torque that stops the cart's v and w within a period, however it moves."""
         cart, period = self.node.configuration.cart, self.node.configuration.control_period
         _, _, _, v, w = self.node.state
         total = -v * cart.wheel_radius * cart.mass / period
@@ -437,7 +441,7 @@ def test_a_refused_torque_stream_is_a_warning_and_zero_torque(ros_context):
     node.destroy_node()
 
 
-# ---------------------------------------------------------------- reference
+# The reference.
 
 class ReferenceDriver:
     def __init__(self, context, **overrides):
@@ -451,8 +455,10 @@ class ReferenceDriver:
 
     def clock_round(self):
         """
-        A tick of /clock: the reference of that time has been published (with the tick, or a
-        step ahead of it), and every reference published is the circle's at its stamp.
+        Send a tick of /clock: the reference of that time must have been published.
+
+        It comes with the tick, or a step ahead of it, and every reference published is the
+        circle's at its stamp.
         """
         self.tick += MS
         start = len(self.capture.messages)
@@ -465,7 +471,7 @@ class ReferenceDriver:
         assert self.tick in self.published, sorted(published)
 
     def chase_round(self):
-        """A target odometry is passed on as the reference, stamp and all."""
+        """Send a target odometry: it is passed on as the reference, stamp and all."""
         self.tick += MS
         start = len(self.capture.messages)
         target = odometry(self.tick, (1.0, 2.0, 0.5), (1.0, 0.0, 0.2), child_frame_id='t')
@@ -498,19 +504,19 @@ def test_chase_reference_survives_any_target(ros_context, request):
         driver.node.destroy_node()
 
 
-# ---------------------------------------------------------------- over DDS, the whole loop
+# Over DDS, the whole loop.
 
 def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
     """
-    A stranger on the graph sends 3 bytes on /clock and a NaN reference in the middle of a
-    lockstep run: the run ends exactly where the math core's closed loop does.
+    End a lockstep run where the math core does, whatever a stranger sends in the middle.
+
+    The stranger sends 3 bytes on /clock and a NaN reference half-way through.
     """
     from conftest import make_test_executor
     from rosgraph_msgs.msg import Clock
 
     from tiny_decoupling.core.closed_loop import run_closed_loop
     from tiny_decoupling.core.control import PaperLaw
-    from tiny_decoupling.nodes.messages import CONTROL_QOS
 
     duration = 1.0
     plant = PlantNode(context=ros_context, parameter_overrides=[
@@ -552,18 +558,18 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
             node.destroy_node()
 
 
-def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(ros_context, second_context,
-                                                                     tmp_path):
+def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
+        ros_context, second_context, tmp_path):
     """
-    A recorder writes what it receives as it is: malformed messages are recorded byte for
-    byte (a bag is a record of the wire), nothing ends it, and its bag closes and reads back.
+    Record malformed messages byte for byte (a bag is a record of the wire).
+
+    Nothing ends the recorder, and its bag closes and reads back.
     """
     from conftest import make_test_executor, spin_until
     from rclpy._rclpy_pybind11 import RCLError
     from rosgraph_msgs.msg import Clock
 
     from tiny_decoupling.bags.bag import read_messages
-    from tiny_decoupling.nodes.messages import CONTROL_QOS
     from tiny_decoupling.tools.recorder import Recorder
 
     topics = {'/odom': (Odometry, odometry_cases, odometry(MS, (0.1, 1.0, 0.0), (1, 0, 0))),

@@ -15,14 +15,16 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import PaperLaw, world_velocity, wrap_angle
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import Circle, make_reference, ReferenceSample
+from tiny_decoupling.nodes.composition import run_nodes
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import (
-    CONTROL_QOS, fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
-from tiny_decoupling.core.model import CartParameters
-from tiny_decoupling.nodes.runtime import ConfigurationError
+    fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
 from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.qos import CONTROL_QOS
 from tiny_decoupling.nodes.reference import ReferenceNode
-from tiny_decoupling.core.trajectory import Circle, make_reference, ReferenceSample
+from tiny_decoupling.nodes.runtime import ConfigurationError
 
 
 class Harness:
@@ -397,9 +399,11 @@ def test_lockstep_diagnostics_say_what_the_nodes_do(ros_context):
             node.destroy_node()
 
 
-def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(ros_context,
-                                                                      second_context):
+def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(
+        ros_context, second_context):
     """
+    Send step 0 again to a reference and a controller that missed it.
+
     A subscriber of /clock and odom that is there before the loop's own nodes opens the
     plant's start gate alone: the reference and the controller come late and miss step 0,
     which the plant sends again once it has waited a while for its torque.
@@ -426,12 +430,13 @@ def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(ros_contex
             node.destroy_node()
 
 
-def test_a_stranger_subscribed_is_not_taken_for_the_recorder(ros_context, second_context,
-                                                              tmp_path):
+def test_a_stranger_subscribed_is_not_taken_for_the_recorder(
+        ros_context, second_context, tmp_path):
     """
-    With wait_for_recorder the controller waits for the plant and a recorder on
-    wheel_torques: a stranger subscribed there counts, but it is not a recorder, and the
-    controller starts only once the recorder is there too.
+    Start a controller with wait_for_recorder only once the recorder is there.
+
+    The controller waits for the plant and a recorder on wheel_torques: a stranger subscribed
+    there counts, but it is not a recorder.
     """
     from tiny_decoupling.tools.recorder import Recorder
     controller = ControllerNode(context=ros_context, parameter_overrides=[
@@ -455,3 +460,39 @@ def test_a_stranger_subscribed_is_not_taken_for_the_recorder(ros_context, second
         for node in (controller, peers.node, stranger.node, recorder):
             if node is not None:
                 node.destroy_node()
+
+
+def test_a_best_effort_lockstep_fleet_runs_to_its_end_and_tracks(ros_context):
+    """
+    Run a fleet of two carts with ``qos_reliability: best_effort`` as a reliable one runs.
+
+    /clock (to the reference and the follower) and the follower's odometry (to the clock
+    owner) are subscribed with the configured profile too, which once they were not, and the
+    run never started. The carts start on the circle, so that a short run shows tracking.
+    """
+    duration, start = 0.3, Circle().sample(0.0)
+    classes = {'plant': PlantNode, 'reference': ReferenceNode, 'controller': ControllerNode}
+    specs = run_nodes(2, duration, qos_reliability='best_effort', feedforward=True,
+                      initial_pose=list(start.pose),
+                      initial_velocity=[start.twist[0], start.twist[2]])
+    nodes = [classes[spec.kind](
+        context=ros_context, namespace=spec.namespace, cli_args=spec.node_arguments,
+        parameter_overrides=[Parameter(name, value=value)
+                             for name, value in spec.parameters.items()]) for spec in specs]
+    plants = [node for node in nodes if isinstance(node, PlantNode)]
+    executor = make_test_executor(ros_context)
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        spin_until(executor, lambda: all(plant.done.done() for plant in plants), 60.0)
+        cart = CartParameters()
+        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, True), Circle(),
+                                   (*start.pose, start.twist[0], start.twist[2]), 1e-3,
+                                   duration + 1e-3)
+        for plant in plants:
+            assert plant.done.result() == 'finished' and plant.step_index == 300
+            np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
+            assert math.dist(plant.state[:2], Circle().sample(duration).pose[:2]) < 1e-3
+    finally:
+        for node in nodes:
+            node.destroy_node()

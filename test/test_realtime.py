@@ -13,10 +13,11 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.nodes.controller import ControllerNode
-from tiny_decoupling.nodes.messages import CONTROL_QOS, fill_odometry, make_odometry
-from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.core.trajectory import Circle
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.nodes.messages import fill_odometry, make_odometry
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.qos import CONTROL_QOS
 
 REALTIME = [Parameter('mode', value='realtime'), Parameter('input_timeout', value=0.2)]
 

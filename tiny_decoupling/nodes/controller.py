@@ -15,19 +15,21 @@ reference (exact for constant twists).
 
 from dataclasses import dataclass
 import math
+import sys
+from typing import Any, Dict, List, Optional, Tuple
 
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
+from tiny_decoupling.bags.cdr import Float64PairWriter
 from tiny_decoupling.core.control import delay_margin, LAWS, reference_acceleration, world_velocity
 from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
-from tiny_decoupling.bags.cdr import Float64PairWriter
+from tiny_decoupling.core.trajectory import ReferenceSample
 from tiny_decoupling.nodes.messages import PlanarReader
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
-    StartGate, WAIT_FOR_RECORDER)
+    WAIT_FOR_RECORDER)
 from tiny_decoupling.nodes.session import run
-from tiny_decoupling.core.trajectory import ReferenceSample
 
 WHEELS = ['right_wheel_joint', 'left_wheel_joint']
 
@@ -47,7 +49,7 @@ PARAMETERS = [
     Parameter('max_odometry_jump', 1.0, 'Realtime: refuse odometry this far (m) from where '
               'the previous one was heading; 0: no check', 0.0, 1e6),
     Parameter('max_clock_skew', 0.05, 'Realtime: refuse inputs stamped more than this (s) '
-              'ahead of this node\'s clock', 0.0, 10.0),
+              "ahead of this node's clock", 0.0, 10.0),
     Parameter('max_torque', 0.0, 'Saturation of each wheel torque command (N m); 0: none',
               0.0, 1e9),
     Parameter('max_torque_rate', 0.0, 'Rate limit of each wheel torque command (N m/s); '
@@ -65,18 +67,18 @@ PARAMETERS = [
 class ControllerConfiguration:
     """The law the controller runs and the limits of its commands."""
 
-    law: object
+    law: Any  # a law of tiny_decoupling.core.control.LAWS
     max_torque: float
     max_torque_rate: float
     input_timeout: float
     max_reference_jump: float
     max_odometry_jump: float
     max_clock_skew: float
-    order: tuple  # command index -> 0 (right) or 1 (left)
+    order: Tuple[int, int]  # command index -> 0 (right) or 1 (left)
 
     @staticmethod
-    def build(values):
-        """Build and validate from parameter values."""
+    def build(values: Dict[str, Any]) -> 'ControllerConfiguration':
+        """Build and validate from parameter values (ValueError names a bad one)."""
         law_class = LAWS[values['law']]
         wheels, joints = list(values['wheel_joints']), list(values['joints'])
         if len(wheels) != 2 or wheels[0] == wheels[1]:
@@ -93,7 +95,7 @@ class ControllerConfiguration:
 class ControllerNode(ConfiguredNode):
     """The two-loop tracking controller as a node."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any):
         super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
         self._realtime = self.get_parameter('mode').value == 'realtime'
         self._period = self.get_parameter('control_period').value  # read-only
@@ -116,11 +118,9 @@ class ControllerNode(ConfiguredNode):
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
-        recorder = 1 if self.get_parameter('wait_for_recorder').value else 0
-        StartGate(self, [(self._publisher, 1 + recorder)], self._subscribe,
-                  recorder=bool(recorder))
+        self.start_when_matched([(self._publisher, 1)], self._subscribe)
 
-    def on_configuration(self, configuration):
+    def on_configuration(self, configuration: ControllerConfiguration) -> None:
         """Apply changed limits; warn once if the model is not a physical cart."""
         self.warn_once_if_not_physical(configuration.law.params)
         self._shaper.max_torque = configuration.max_torque
@@ -133,34 +133,27 @@ class ControllerNode(ConfiguredNode):
                 guard.horizon = configuration.input_timeout
                 guard.max_lead = configuration.max_clock_skew
 
-    def _subscribe(self):
+    def _subscribe(self) -> None:
         self.create_control_subscription(Odometry, 'odom', self._on_odometry)
         self.create_control_subscription(Odometry, 'reference', self._on_reference)
         if self._realtime:
             self.create_wall_timer(self._period, self._on_timer)
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
-    def _parse(self, data, guard):
-        try:
-            stamp, pose, twist = self._readers[guard.name](data)
-        except ValueError as error:
-            self.diagnostics.drop(guard.name, str(error))
-            return None
-        reason = guard.check(stamp, pose, twist,
-                             self.get_clock().now().nanoseconds if self._realtime else None)
-        if reason:
-            self.diagnostics.drop(guard.name, reason)
-            return None
-        return stamp, pose, twist
+    def _parse(self, data: bytes, guard: InputGuard) -> Optional[Tuple[int, Any, Any]]:
+        """Return (stamp, pose, twist) of an input ``guard`` accepts, or None (dropped)."""
+        now = (lambda: self.get_clock().now().nanoseconds) if self._realtime else (lambda: None)
+        return self.diagnostics.take(guard.name, data, self._readers[guard.name],
+                                     lambda *fields: guard.check(*fields, now()))
 
-    def _on_odometry(self, data):
+    def _on_odometry(self, data: bytes) -> None:
         parsed = self._parse(data, self._odometry_guard)
         if parsed is not None:
             self._odometry = parsed
             if not self._realtime:
                 self._answer_lockstep()
 
-    def _on_reference(self, data):
+    def _on_reference(self, data: bytes) -> None:
         parsed = self._parse(data, self._reference_guard)
         if parsed is None:
             return
@@ -179,7 +172,7 @@ class ControllerNode(ConfiguredNode):
             del self._references[next(iter(self._references))]
         self._answer_lockstep()
 
-    def _answer_lockstep(self):
+    def _answer_lockstep(self) -> None:
         """Publish the torque for the odometry once the reference of its stamp is there."""
         if self._odometry is None:
             return
@@ -197,8 +190,8 @@ class ControllerNode(ConfiguredNode):
         if torque is not None:
             self.diagnostics.report(Diagnostics.OK, 'tracking')
 
-    def _on_timer(self):
-        """Realtime: one control period with the newest inputs, or hold if they are stale."""
+    def _on_timer(self) -> None:
+        """Realtime: run one control period with the newest inputs, or hold if stale."""
         now = self.get_clock().now().nanoseconds
         timeout = self.configuration.input_timeout
         ages = {'odom': self._odometry_guard.age(now),
@@ -226,11 +219,12 @@ class ControllerNode(ConfiguredNode):
         if torque is not None:
             self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * self._period)
 
-    def _report_tracking(self, delay):
+    def _report_tracking(self, delay: float) -> None:
         """
-        Diagnostics of a realtime period, and a warning when the loop is slower than the
-        gains allow: ``delay`` is the odometry's age at use plus half a period of holding the
-        command, a lower bound of the loop's delay, smoothed over some 20 periods.
+        Report a realtime period, with a warning when the loop is slower than the gains allow.
+
+        ``delay`` is the odometry's age at use plus half a period of holding the command, a
+        lower bound of the loop's delay; it is smoothed over some 20 periods.
         """
         smoothed = self._loop_delay = (delay if self._loop_delay is None
                                        else self._loop_delay + 0.05 * (delay - self._loop_delay))
@@ -247,8 +241,8 @@ class ControllerNode(ConfiguredNode):
         self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains allow',
                                 **values)
 
-    def _law_torque(self, reference):
-        """The law's torque for the newest odometry, or None (said) if it is not finite."""
+    def _law_torque(self, reference: ReferenceSample) -> Optional[Tuple[float, float]]:
+        """Return the law's torque for the newest odometry, or None (said) if not finite."""
         _, pose, twist = self._odometry
         torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
         if not all(map(math.isfinite, torque)):
@@ -259,22 +253,22 @@ class ControllerNode(ConfiguredNode):
             return None
         return torque
 
-    def _send(self, torque, dt):
+    def _send(self, torque: Tuple[float, float], dt: float) -> None:
         self._publish(self._shaper.shape(torque, dt))
 
-    def _publish(self, torque):
+    def _publish(self, torque: Tuple[float, float]) -> None:
         first, second = self.configuration.order
         self._publisher.publish(self._command.pack(torque[first], torque[second]))
 
-    def on_exit(self):
-        """The last word on the wheels is zero torque."""
+    def on_exit(self) -> None:
+        """Say the last word on the wheels: zero torque."""
         self._publish(self._shaper.stop())
 
 
-def main(args=None):
-    """Run the controller node."""
-    return run(ControllerNode, args)
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the controller node with ``argv`` (sys.argv[1:] if None); return the exit code."""
+    return run(ControllerNode, argv)
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

@@ -1,5 +1,5 @@
 """
-Conversions between ROS messages and the math core's plain tuples, and the topics' QoS.
+Conversions between ROS messages and the math core's plain tuples.
 
 Odometry follows REP-105: the pose of point c in ``odom``, the twist in the child frame
 (linear.x = v, linear.y = d w, angular.z = w). Torques are std_msgs/Float64MultiArray with
@@ -7,39 +7,36 @@ data = [tau_right, tau_left], as ros2_control's effort forward-command controlle
 """
 
 import math
+from typing import Sequence, Tuple
 
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from tiny_decoupling.bags.cdr import OdometryReader
+# Until every importer takes them from nodes.qos.
+from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS  # noqa: F401, I100
 
-# Reliable and deep enough that a lockstep loop never loses a step.
-CONTROL_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
-# Latched, for paths that RViz and Foxglove show whenever they connect.
-LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# (stamp_ns, (x, y, yaw), (v_x, v_y, w)): a planar odometry as the math core takes it.
+Planar = Tuple[int, Tuple[float, float, float], Tuple[float, float, float]]
 
 
-def time_from_ns(nanoseconds):
-    """builtin_interfaces/Time of an integer count of nanoseconds."""
+def time_from_ns(nanoseconds: int) -> Time:
+    """Return the builtin_interfaces/Time of an integer count of nanoseconds."""
     return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
 
 
-def ns_from_time(stamp):
-    """Integer nanoseconds of a builtin_interfaces/Time."""
+def ns_from_time(stamp: Time) -> int:
+    """Return the integer nanoseconds of a builtin_interfaces/Time."""
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
-def fill_odometry(msg, stamp, pose, twist):
+def fill_odometry(msg: Odometry, stamp: Time, pose: Sequence[float],
+                  twist: Sequence[float]) -> Odometry:
     """
     Write a planar pose (x, y, theta) and body twist (v_x, v_y, w) into ``msg`` in place.
 
     Only the fields that change from step to step are touched, so one message object can be
-    reused for every step.
+    reused for every step; ``msg`` is returned.
     """
     msg.header.stamp = stamp
     position, orientation = msg.pose.pose.position, msg.pose.pose.orientation
@@ -51,17 +48,17 @@ def fill_odometry(msg, stamp, pose, twist):
     return msg
 
 
-def make_odometry(frame_id, child_frame_id):
-    """An Odometry message with its frames set, ready for :func:`fill_odometry`."""
+def make_odometry(frame_id: str, child_frame_id: str) -> Odometry:
+    """Return an Odometry message with its frames set, ready for :func:`fill_odometry`."""
     msg = Odometry()
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
     return msg
 
 
-def planar_from_odometry(msg):
+def planar_from_odometry(msg: Odometry) -> Planar:
     """
-    (stamp_ns, pose, twist) of an Odometry message, or raise ValueError saying what is wrong.
+    Return (stamp_ns, pose, twist) of an Odometry message, or raise ValueError saying why.
 
     The yaw is read from the quaternion of a planar pose; a quaternion that is not of unit
     length, or any non-finite field, is refused.
@@ -78,13 +75,14 @@ class PlanarReader:
     def __init__(self):
         self._read = OdometryReader().read
 
-    def __call__(self, data):
-        """(stamp_ns, pose, twist) of serialized odometry, or raise ValueError."""
+    def __call__(self, data: bytes) -> Planar:
+        """Return (stamp_ns, pose, twist) of serialized odometry, or raise ValueError."""
         return planar_state(*self._read(data))
 
 
-def planar_state(stamp, position, orientation, twist):
-    """(stamp_ns, (x, y, yaw), twist) of odometry fields, or raise ValueError."""
+def planar_state(stamp: int, position: Sequence[float], orientation: Sequence[float],
+                 twist: Sequence[float]) -> Planar:
+    """Return (stamp_ns, (x, y, yaw), twist) of odometry fields, or raise ValueError."""
     qx, qy, qz, qw = orientation
     # A NaN or an infinity in any field makes the sum non-finite (so would finite values
     # near 1e308, which no odometry has).
@@ -97,8 +95,8 @@ def planar_state(stamp, position, orientation, twist):
     return stamp, (position[0], position[1], yaw), twist
 
 
-def wheel_torques(data):
-    """(tau_right, tau_left) of a command array, or raise ValueError saying what is wrong."""
+def wheel_torques(data: Sequence[float]) -> Tuple[float, float]:
+    """Return (tau_right, tau_left) of a command array, or raise ValueError saying why."""
     if len(data) != 2:
         raise ValueError(f'wheel torque array must have 2 entries, got {len(data)}')
     tau_right, tau_left = float(data[0]), float(data[1])

@@ -9,7 +9,9 @@ and goes on with step k + 1. Runs are deterministic and as fast as the loop allo
 
 from dataclasses import dataclass
 import math
+import sys
 import time
+from typing import Any, Dict, List, Optional, Tuple
 
 from nav_msgs.msg import Odometry
 from rclpy.task import Future
@@ -17,12 +19,13 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from tiny_decoupling.bags.cdr import ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp
+from tiny_decoupling.bags.cdr import (
+    ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp)
 from tiny_decoupling.core.closed_loop import divergence
 from tiny_decoupling.core.control import saturate
 from tiny_decoupling.core.guards import implausible, InputGuard
-from tiny_decoupling.nodes.messages import CONTROL_QOS, PlanarReader, wheel_torques
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
+from tiny_decoupling.nodes.messages import PlanarReader, wheel_torques
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
     StartGate, WAIT_FOR_RECORDER)
@@ -52,9 +55,9 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('torque_timeout', 0.1, 'Realtime: apply zero torque when no torque came for '
               'this long (s)', 1e-4, 60.0),
     Parameter('publish_clock', True, 'Own sim time and publish /clock (lockstep); false: '
-              'follow another plant\'s /clock, for several carts in one lockstep run',
+              "follow another plant's /clock, for several carts in one lockstep run",
               read_only=True),
-    Parameter('follower_topics', [], 'Odometry topics of plants that follow this one\'s '
+    Parameter('follower_topics', [], "Odometry topics of plants that follow this one's "
               '/clock; each step waits for all of them', read_only=True),
     Parameter('odom_subscribers', 1, 'Subscribers of odom to wait for before the first step',
               0, 1000, read_only=True),
@@ -72,18 +75,18 @@ class PlantConfiguration:
     """Everything the plant runs with, validated."""
 
     cart: CartParameters
-    initial_state: tuple
+    initial_state: Tuple[float, ...]
     control_period: float
     substeps: int
     mode: str
     steps: int  # 0: unbounded
-    friction: tuple
+    friction: Tuple[float, float]
     max_torque: float
     max_position_error: float
 
     @staticmethod
-    def build(values):
-        """Build and validate from parameter values."""
+    def build(values: Dict[str, Any]) -> 'PlantConfiguration':
+        """Build and validate from parameter values (ValueError names a bad one)."""
         cart = cart_parameters(values)
         pose, velocity = list(values['initial_pose']), list(values['initial_velocity'])
         if len(pose) != 3 or not all(map(math.isfinite, pose)):
@@ -117,11 +120,16 @@ class PlantNode(ConfiguredNode):
     MAX_CATCH_UP = 100  # realtime: control periods integrated at most in one late tick
     STALL_PERIOD = 1.0  # lockstep: s of wall time after which an unanswered step is sent again
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
+        self.on_configuration(self.configuration)
+        self._set_initial_state()
+        self._create_topics()
+        self._gate = self._create_start_gate()
+
+    def _set_initial_state(self) -> None:
+        """Put the cart at its start, at step 0, with no torque yet and no reference."""
         config = self.configuration
-        self.warn_once_if_not_physical(config.cart)
-        self._integrator = CartIntegrator(config.cart, config.substeps, config.friction)
         self.state = config.initial_state
         self.step_index = 0
         self._period_ns = int(round(config.control_period * 1e9))
@@ -143,6 +151,8 @@ class PlantNode(ConfiguredNode):
         self.stop_reason = None  # why the plant stopped a run early
         self.wall_time = None    # s from the first step to the last, once the run is over
 
+    def _create_topics(self) -> None:
+        """Create the publishers, the torque and follower subscriptions, and diagnostics."""
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
         self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
@@ -150,58 +160,60 @@ class PlantNode(ConfiguredNode):
         self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointStateWriter('', list(get('joints').value))
         self._clock_message = ClockWriter()
-        self._clock_publisher = None  # lockstep, owning time only
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_control_publisher(JointState, 'joint_states')
-        torques = self.create_control_subscription(
+        # Lockstep, owning time only.
+        self._clock_publisher = (
+            self.create_control_publisher(Clock, '/clock')
+            if self._owns_clock and self.configuration.mode == 'lockstep' else None)
+        self._torque_subscription = self.create_control_subscription(
             Float64MultiArray, 'wheel_torques', self._on_torque)
         self.diagnostics = Diagnostics(self)
         for topic in self._followers:
-            self.create_subscription(
-                Odometry, topic, lambda data, topic=topic: self._on_follower(topic, data),
-                CONTROL_QOS, raw=True)
+            self.create_control_subscription(
+                Odometry, topic, lambda data, topic=topic: self._on_follower(topic, data))
 
-        recorder = 1 if get('wait_for_recorder').value else 0
-        odom_subscribers = get('odom_subscribers').value
-        needs = [(self._joint_publisher, recorder)]
-        if config.mode == 'realtime':
+    def _create_start_gate(self) -> StartGate:
+        """Wait for the peers of this plant's mode, then start the run."""
+        odom_subscribers = self.get_parameter('odom_subscribers').value
+        realtime = self.configuration.mode == 'realtime'
+        needs = [(self._joint_publisher, 0)]  # a recorder's, if one is waited for
+        if realtime:
             # A simulated cart in real time starts moving once a controller is connected.
-            needs += [(self._odometry_publisher, odom_subscribers + recorder), (torques, 1)]
-            start = self._start_realtime
+            needs += [(self._odometry_publisher, odom_subscribers), (self._torque_subscription, 1)]
         elif self._owns_clock:
-            self._clock_publisher = self.create_control_publisher(Clock, '/clock')
             # The reference and every follower listen to /clock.
-            needs += [(self._clock_publisher, 1 + len(self._followers) + recorder),
-                      (self._odometry_publisher, odom_subscribers + recorder)]
-            start = self._start_lockstep
+            needs += [(self._clock_publisher, 1 + len(self._followers)),
+                      (self._odometry_publisher, odom_subscribers)]
         else:
             # The clock owner listens to this plant's odom too.
-            needs.append((self._odometry_publisher, odom_subscribers + 1 + recorder))
-            start = self._follow_clock
-        self._gate = StartGate(self, needs, start, recorder=bool(recorder))
+            needs.append((self._odometry_publisher, odom_subscribers + 1))
+        return self.start_when_matched(
+            needs, self._start_realtime if realtime else self._start_lockstep)
 
-    def _watch_reference(self):
+    def _watch_reference(self) -> None:
         """
-        Subscribe to reference for max_position_error, once a torque has come: the reference
-        node's start gate counts the readers of reference and must count controllers only,
-        and a first torque means the reference has started.
+        Subscribe to reference for max_position_error, once a torque has come.
+
+        The reference node's start gate counts the readers of reference and must count
+        controllers only, and a first torque means the reference has started.
         """
         if self._reference_subscription is None and self.configuration.max_position_error > 0:
             self._reference_subscription = self.create_control_subscription(
                 Odometry, 'reference', self._on_reference)
 
-    def on_configuration(self, configuration):
+    def on_configuration(self, configuration: PlantConfiguration) -> None:
         """Model parameters changed at run time: integrate with the new cart from now on."""
         self.warn_once_if_not_physical(configuration.cart)
         self._integrator = CartIntegrator(configuration.cart, configuration.substeps,
                                           configuration.friction)
 
     @property
-    def sim_time_ns(self):
-        """Time of the current step in nanoseconds."""
+    def sim_time_ns(self) -> int:
+        """Return the time of the current step in nanoseconds."""
         return self.step_index * self._period_ns
 
-    def _on_torque(self, data):
+    def _on_torque(self, data: bytes) -> None:
         self._watch_reference()
         realtime = self.configuration.mode == 'realtime'
         try:
@@ -239,51 +251,44 @@ class PlantNode(ConfiguredNode):
         elif self._clock_step >= self.step_index:
             self._publish_step()
 
-    def _on_reference(self, data):
-        try:
-            stamp, pose, twist = self._read_reference(data)
-        except ValueError as error:
-            self.diagnostics.drop('reference', str(error))
-            return
-        now = (self.get_clock().now().nanoseconds if self.configuration.mode == 'realtime'
-               else self.sim_time_ns)
-        reason = self._reference_guard.check(stamp, pose, twist, now)
-        if reason:
-            self.diagnostics.drop('reference', reason)
-            return
-        self._reference_position = pose[:2]
+    def _on_reference(self, data: bytes) -> None:
+        reference = self.diagnostics.take(
+            'reference', data, self._read_reference,
+            lambda *fields: self._reference_guard.check(*fields, self._now_ns()))
+        if reference is not None:
+            self._reference_position = reference[1][:2]
 
-    def _on_follower(self, topic, data):
-        try:
-            stamp, pose, twist = self._read_follower[topic](data)
-        except ValueError as error:
-            self.diagnostics.drop(topic, str(error))
+    def _now_ns(self) -> int:
+        """Return the time inputs are judged by: the clock in real time, else the step's."""
+        return (self.get_clock().now().nanoseconds if self.configuration.mode == 'realtime'
+                else self.sim_time_ns)
+
+    def _judge_follower(self, stamp: int, pose: Tuple[float, ...],
+                        twist: Tuple[float, ...]) -> Optional[str]:
+        """Say why a follower's odometry is refused, if it is."""
+        # A follower steps on this plant's clock, never ahead of it.
+        return implausible(pose, twist) or (
+            'stamped ahead of the clock it follows' if stamp > self.sim_time_ns else None)
+
+    def _on_follower(self, topic: str, data: bytes) -> None:
+        odometry = self.diagnostics.take(topic, data, self._read_follower[topic],
+                                         self._judge_follower)
+        if odometry is None:
             return
-        reason = implausible(pose, twist)
-        if reason:
-            self.diagnostics.drop(topic, reason)
-            return
-        if stamp > self.sim_time_ns:  # a follower steps on this plant's clock, never ahead
-            self.diagnostics.drop(topic, 'stamped ahead of the clock it follows')
-            return
-        self._followers[topic] = stamp
+        self._followers[topic] = odometry[0]
         if not self._awaiting_torque and not self.done.done() and self._gate.is_open:
             self._publish_step_when_followers_ready()
 
-    def _on_clock(self, data):
+    def _on_clock(self, data: bytes) -> None:
         """Follower: step up to where /clock has got to (ticks may come bunched or skipped)."""
-        try:
-            stamp = read_stamp(data)
-        except ValueError as error:
-            self.diagnostics.drop('/clock', str(error))
-            return
-        if self.done.done():
+        stamp = self.diagnostics.take('/clock', data, read_stamp)
+        if stamp is None or self.done.done():
             return
         self._clock_step = max(self._clock_step, stamp // self._period_ns)
         if not self._awaiting_torque and self._clock_step >= self.step_index:
             self._publish_step()
 
-    def _advance(self):
+    def _advance(self) -> None:
         """Integrate one control period with the held torque; stop if the run is over."""
         period = self.configuration.control_period
         before = self.state
@@ -306,7 +311,6 @@ class PlantNode(ConfiguredNode):
             self.exit_code = 3
             self.done.set_result('diverged')
         elif steps and self.step_index >= steps:
-            x, y, theta, v, w = self.state
             wall = self.wall_time = time.monotonic() - self._started_at
             self.get_logger().info(
                 f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
@@ -315,19 +319,18 @@ class PlantNode(ConfiguredNode):
             self.diagnostics.report(Diagnostics.OK, f'finished: ran {steps} steps')
             self.done.set_result('finished')
 
-    def _start_lockstep(self):
+    def _start_lockstep(self) -> None:
+        """Publish step 0, or follow /clock (a plant that does not own time)."""
         self._started_at = time.monotonic()
-        self.diagnostics.report(Diagnostics.OK, 'running')
         self._watch_for_stalls()
-        self._publish_step()
+        if self._owns_clock:
+            self.diagnostics.report(Diagnostics.OK, 'running')
+            self._publish_step()
+        else:
+            self.diagnostics.report(Diagnostics.OK, 'running, following /clock')
+            self.create_control_subscription(Clock, '/clock', self._on_clock)
 
-    def _follow_clock(self):
-        self._started_at = time.monotonic()
-        self.diagnostics.report(Diagnostics.OK, 'running, following /clock')
-        self._watch_for_stalls()
-        self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
-
-    def _watch_for_stalls(self):
+    def _watch_for_stalls(self) -> None:
         """
         Lockstep: send a step again that has waited a whole STALL_PERIOD for its torque.
 
@@ -341,7 +344,7 @@ class PlantNode(ConfiguredNode):
         self._unanswered = None  # the step pending at the last tick of the watch
         self.create_wall_timer(self.STALL_PERIOD, self._publish_stalled_step)
 
-    def _publish_stalled_step(self):
+    def _publish_stalled_step(self) -> None:
         if self.done.done() or not self._awaiting_torque:
             self._unanswered = None
             return
@@ -352,21 +355,21 @@ class PlantNode(ConfiguredNode):
             self._publish_state(self.sim_time_ns)
         self._unanswered = self.step_index
 
-    def _publish_step_when_followers_ready(self):
+    def _publish_step_when_followers_ready(self) -> None:
         previous = self.sim_time_ns - self._period_ns
         if all(stamp >= previous for stamp in self._followers.values()):
             self._publish_step()
 
-    def _publish_step(self):
+    def _publish_step(self) -> None:
         """Publish the current step (lockstep) and wait for its torque."""
-        stamp = self.sim_time_ns
         self._awaiting_torque = True
-        self._publish_state(stamp)
+        self._publish_state(self.sim_time_ns)
 
-    def _publish_state(self, stamp):
+    def _publish_state(self, stamp: int) -> None:
         """
-        Publish odom, /clock (lockstep, if this plant owns time) and joint_states at
-        ``stamp`` (ns): odom first, for the controller's answer is what the loop waits for.
+        Publish odom, /clock (lockstep, owning time) and joint_states at ``stamp`` (ns).
+
+        Odom goes first, for the controller's answer is what the loop waits for.
         """
         x, y, theta, v, w = self.state
         cart = self.configuration.cart
@@ -379,7 +382,7 @@ class PlantNode(ConfiguredNode):
         self._joint_publisher.publish(
             self._joint_state.pack(stamp, self._wheel_angles, wheel_rates, self._torque))
 
-    def _start_realtime(self):
+    def _start_realtime(self) -> None:
         self._started_at = time.monotonic()
         self._timed_out = False
         period = self.configuration.control_period
@@ -389,10 +392,29 @@ class PlantNode(ConfiguredNode):
         self._last_tick = time.monotonic()
         self._publish_state(self.get_clock().now().nanoseconds)
 
-    def _realtime_tick(self):
-        """One control period on wall time; zero torque once the torques stop coming."""
+    def _realtime_tick(self) -> None:
+        """Integrate the wall time since the last tick, in control periods; publish."""
         if self.done.done():
             return
+        self._watch_torques()
+        # A late tick catches up.
+        now = time.monotonic()
+        period = self.configuration.control_period
+        periods = min(self.MAX_CATCH_UP, max(1, round((now - self._last_tick) / period)))
+        self._last_tick += periods * period
+        if now - self._last_tick > period:
+            self._last_tick = now  # too far behind: let that time go
+        published = False
+        for _ in range(periods):
+            self._advance()
+            if self.done.done():
+                return
+            published |= self.step_index % self._publish_every == 0
+        if published:
+            self._publish_state(self.get_clock().now().nanoseconds)
+
+    def _watch_torques(self) -> None:
+        """Real time: apply zero torque once the torques stop coming, and say so."""
         timeout = self.get_parameter('torque_timeout').value
         waited = (math.inf if self._torque_received_at is None
                   else time.monotonic() - self._torque_received_at)
@@ -414,27 +436,12 @@ class PlantNode(ConfiguredNode):
                                         reason=self._torque_refused)
             else:
                 self.diagnostics.report(Diagnostics.OK, 'running')
-        # Integrate the wall time that has passed, in control periods: a late tick catches up.
-        now = time.monotonic()
-        periods = min(self.MAX_CATCH_UP, max(1, round((now - self._last_tick)
-                                                       / self.configuration.control_period)))
-        self._last_tick += periods * self.configuration.control_period
-        if now - self._last_tick > self.configuration.control_period:
-            self._last_tick = now  # too far behind: let that time go
-        published = False
-        for _ in range(periods):
-            self._advance()
-            if self.done.done():
-                return
-            published |= self.step_index % self._publish_every == 0
-        if published:
-            self._publish_state(self.get_clock().now().nanoseconds)
 
 
-def main(args=None):
-    """Run the plant node."""
-    return run(PlantNode, args)
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the plant node with ``argv`` (sys.argv[1:] if None); return the exit code."""
+    return run(PlantNode, argv)
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

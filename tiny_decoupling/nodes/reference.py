@@ -13,6 +13,8 @@ passed on as the reference, stamp and all.
 
 from dataclasses import dataclass
 import math
+import sys
+from typing import Any, Dict, List, Optional
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
@@ -20,11 +22,12 @@ from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
 from tiny_decoupling.core.guards import InputGuard
-from tiny_decoupling.nodes.messages import CONTROL_QOS, LATCHED_QOS, PlanarReader, time_from_ns
-from tiny_decoupling.nodes.runtime import (
-    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, StartGate, WAIT_FOR_RECORDER)
-from tiny_decoupling.nodes.session import run
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
+from tiny_decoupling.nodes.messages import PlanarReader, time_from_ns
+from tiny_decoupling.nodes.qos import LATCHED_QOS
+from tiny_decoupling.nodes.runtime import (
+    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, WAIT_FOR_RECORDER)
+from tiny_decoupling.nodes.session import run
 
 PARAMETERS = [
     Parameter('shape', 'circle', 'Reference motion; chase follows target_topic',
@@ -36,9 +39,9 @@ PARAMETERS = [
     Parameter('period', 20.0, 'Period of the figure eight or sinusoid (s)', 0.0, 1e6),
     Parameter('amplitude', 0.5, 'Amplitude of the sinusoid (m)', 0.0, 1e4),
     Parameter('initial_pose', [0.0, 0.0, 0.0],
-              'Start of the reference cart\'s point c and the shape\'s heading '
+              "Start of the reference cart's point c and the shape's heading "
               '[x (m), y (m), theta (rad)]'),
-    Parameter('com_offset', 1.0, 'Distance d of the reference\'s point c ahead of its axle (m)',
+    Parameter('com_offset', 1.0, "Distance d of the reference's point c ahead of its axle (m)",
               0.0, 1e3),
     Parameter('target_topic', 'target/odom', 'Odometry of the cart to chase (shape chase)',
               read_only=True),
@@ -60,12 +63,12 @@ PARAMETERS = [
 class ReferenceConfiguration:
     """The reference motion (None when chasing) and how much of it to draw."""
 
-    trajectory: object
+    trajectory: Any  # a trajectory of tiny_decoupling.core.trajectory, with sample(t)
     path_duration: float
 
     @staticmethod
-    def build(values):
-        """Build and validate from parameter values."""
+    def build(values: Dict[str, Any]) -> 'ReferenceConfiguration':
+        """Build and validate from parameter values (ValueError names a bad one)."""
         shape = values['shape']
         if shape == 'chase':
             return ReferenceConfiguration(None, 0.0)
@@ -85,7 +88,7 @@ class ReferenceNode(ConfiguredNode):
 
     PATH_POINTS = 400
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any):
         super().__init__('reference', PARAMETERS, ReferenceConfiguration.build, **kwargs)
         get = self.get_parameter
         self._frames = (get('frame_id').value, get('child_frame_id').value)
@@ -99,16 +102,14 @@ class ReferenceNode(ConfiguredNode):
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self.diagnostics = Diagnostics(self)
         self._publish_path()
-        recorder = 1 if get('wait_for_recorder').value else 0
-        subscribers = get('reference_subscribers').value
-        StartGate(self, [(self._publisher, subscribers + recorder)], self._subscribe,
-                  recorder=bool(recorder))
+        self.start_when_matched([(self._publisher, get('reference_subscribers').value)],
+                                self._subscribe)
 
-    def on_configuration(self, configuration):
-        """The motion changed at run time: redraw the path."""
+    def on_configuration(self, configuration: ReferenceConfiguration) -> None:
+        """Redraw the path of a motion changed at run time."""
         self._publish_path()
 
-    def _subscribe(self):
+    def _subscribe(self) -> None:
         self.diagnostics.report(Diagnostics.OK, 'publishing')
         if self.configuration.trajectory is None:
             self.create_control_subscription(
@@ -117,30 +118,22 @@ class ReferenceNode(ConfiguredNode):
             self._started_ns = self.get_clock().now().nanoseconds
             self.create_wall_timer(1.0 / self.get_parameter('publish_rate').value, self._on_timer)
         else:
-            self.create_subscription(Clock, '/clock', self._on_clock, CONTROL_QOS, raw=True)
+            self.create_control_subscription(Clock, '/clock', self._on_clock)
 
-    def _on_target(self, data):
-        try:
-            stamp, pose, twist = self._read_target(data)
-        except ValueError as error:
-            self.diagnostics.drop('target odometry', str(error))
-            return
-        reason = self._target_guard.check(stamp, pose, twist)
-        if reason:
-            self.diagnostics.drop('target odometry', reason)
-            return
-        self._publisher.publish(self._message.pack(stamp, pose, twist))
+    def _on_target(self, data: bytes) -> None:
+        target = self.diagnostics.take('target odometry', data, self._read_target,
+                                       self._target_guard.check)
+        if target is not None:
+            self._publisher.publish(self._message.pack(*target))
 
-    def _on_timer(self):
+    def _on_timer(self) -> None:
         """Realtime: the reference at the time since this node started, stamped now."""
         now = self.get_clock().now().nanoseconds
         self._publish_at(now, (now - self._started_ns) * 1e-9)
 
-    def _on_clock(self, data):
-        try:
-            tick = read_stamp(data)
-        except ValueError as error:
-            self.diagnostics.drop('/clock', str(error))
+    def _on_clock(self, data: bytes) -> None:
+        tick = self.diagnostics.take('/clock', data, read_stamp)
+        if tick is None:
             return
         if tick != self._published_ahead:
             self._publish_at(tick, tick * 1e-9)
@@ -150,11 +143,11 @@ class ReferenceNode(ConfiguredNode):
             self._published_ahead = ahead
         self._last_tick = tick
 
-    def _publish_at(self, stamp, t):
+    def _publish_at(self, stamp: int, t: float) -> None:
         sample = self.configuration.trajectory.sample(t)
         self._publisher.publish(self._message.pack(stamp, sample.pose, sample.twist))
 
-    def _publish_path(self):
+    def _publish_path(self) -> None:
         config = self.configuration
         if config.trajectory is None:
             return
@@ -168,15 +161,16 @@ class ReferenceNode(ConfiguredNode):
             pose.header.frame_id = frame
             pose.header.stamp = time_from_ns(int(round(t * 1e9)))
             pose.pose.position.x, pose.pose.position.y = x, y
-            pose.pose.orientation.z, pose.pose.orientation.w = math.sin(theta / 2), math.cos(theta / 2)
+            orientation = pose.pose.orientation
+            orientation.z, orientation.w = math.sin(theta / 2), math.cos(theta / 2)
             path.poses.append(pose)
         self._path_publisher.publish(path)
 
 
-def main(args=None):
-    """Run the reference node."""
-    return run(ReferenceNode, args)
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the reference node with ``argv`` (sys.argv[1:] if None); return the exit code."""
+    return run(ReferenceNode, argv)
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

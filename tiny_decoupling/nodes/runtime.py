@@ -8,6 +8,7 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 """
 
 from dataclasses import dataclass
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
@@ -17,11 +18,14 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
-from rclpy.qos import (
-    DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy)
+from rclpy.publisher import Publisher
+from rclpy.qos import QoSPolicyKind, QoSProfile
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 
 from tiny_decoupling.core.guards import DropCounter
 from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.nodes.qos import control_qos
 
 
 @dataclass(frozen=True)
@@ -29,15 +33,15 @@ class Parameter:
     """One declared ROS parameter: its default (which fixes its type) and its constraints."""
 
     name: str
-    default: object
+    default: Any
     description: str
-    low: float = None
-    high: float = None
-    choices: tuple = None
+    low: Optional[float] = None
+    high: Optional[float] = None
+    choices: Optional[Tuple[str, ...]] = None
     read_only: bool = False
 
-    def descriptor(self):
-        """The ParameterDescriptor that ROS tools show and rclpy enforces."""
+    def descriptor(self) -> ParameterDescriptor:
+        """Return the ParameterDescriptor that ROS tools show and rclpy enforces."""
         descriptor = ParameterDescriptor(
             name=self.name, description=self.description, read_only=self.read_only,
             # Dynamic typing lets any value reach coerce(), whose reason names the parameter;
@@ -53,8 +57,8 @@ class Parameter:
                 IntegerRange(from_value=int(self.low), to_value=int(self.high), step=1)]
         return descriptor
 
-    def coerce(self, value):
-        """The value as the parameter's type, or raise ValueError naming the parameter."""
+    def coerce(self, value: Any) -> Any:
+        """Return ``value`` as the parameter's type, or raise ValueError naming the parameter."""
         if isinstance(self.default, float):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f'{self.name} must be a number, got {value!r}')
@@ -62,22 +66,18 @@ class Parameter:
             if self.low is not None and not self.low <= value <= self.high:
                 raise ValueError(f'{self.name} must be in [{self.low:g}, {self.high:g}], '
                                  f'got {value!r}')
-        return value
-
-    def check(self, value):
-        """Raise ValueError when ``value`` breaks a rule rclpy does not check itself."""
         if self.choices and value not in self.choices:
             raise ValueError(f'{self.name} must be one of {", ".join(self.choices)}, '
                              f'got {value!r}')
+        return value
 
 
 # Parameters every node of the loop has.
 WAIT_FOR_RECORDER = Parameter(
     'wait_for_recorder', False,
-    'Start only once a recorder also subscribes to each of this node\'s topics', read_only=True)
+    "Start only once a recorder also subscribes to each of this node's topics", read_only=True)
 
-
-# The QoS of the control topics (odom, reference, wheel_torques).
+# The QoS of the control topics (odom, reference, wheel_torques, and /clock, joint_states).
 QOS_PARAMETERS = [
     Parameter('qos_reliability', 'reliable', 'Reliability of odom, reference and wheel_torques',
               choices=('reliable', 'best_effort'), read_only=True),
@@ -95,8 +95,8 @@ CART_PARAMETERS = [
 ]
 
 
-def cart_parameters(values):
-    """CartParameters from a node's parameter values (ValueError names the bad one)."""
+def cart_parameters(values: Dict[str, Any]) -> CartParameters:
+    """Return the CartParameters of a node's parameter values (ValueError names a bad one)."""
     return CartParameters(**{spec.name: float(values[spec.name]) for spec in CART_PARAMETERS})
 
 
@@ -108,15 +108,24 @@ class ConfiguredNode(Node):
     """
     A node whose parameters are declared from a table and validated as one configuration.
 
-    Subclasses pass ``parameters`` (a list of :class:`Parameter`) and ``build``, a function
-    from {name: value} to a configuration object that raises ValueError for bad values, and
-    may override :meth:`on_configuration` to apply a changed configuration.
+    Parameters
+    ----------
+    node_name : str
+        The node's name; ``kwargs`` go on to :class:`rclpy.node.Node`.
+    parameters : list of Parameter
+        What the node declares.
+    build : callable
+        From {name: value} to ``self.configuration``, raising ValueError for bad values (a
+        ConfigurationError at start); :meth:`on_configuration` applies a run-time change.
+
     """
 
-    def __init__(self, node_name, parameters, build, **kwargs):
+    def __init__(self, node_name: str, parameters: Sequence[Parameter],
+                 build: Callable[[Dict[str, Any]], Any], **kwargs: Any):
         super().__init__(node_name, **kwargs)
         self._parameter_table = {spec.name: spec for spec in parameters}
         self._build = build
+        self._warned_not_physical = False
         # rclpy reads `-p k0:=1000` and `ros2 param set /controller k0 1000` as integers, and
         # a double declared with dynamic typing would become one: take them as the doubles
         # they mean, at start (the overrides) and at run time (before rclpy sets them).
@@ -129,18 +138,15 @@ class ConfiguredNode(Node):
                 # An empty list says nothing of its type: declare those as string arrays.
                 default = spec.default if spec.default != [] else RclpyParameter.Type.STRING_ARRAY
                 self.declare_parameter(spec.name, default, spec.descriptor())
-        except ParameterException as error:
-            raise ConfigurationError(str(error)) from None
-        try:
             self.configuration = self._build_from(self._current_values())
-        except ValueError as error:
+        except (ParameterException, ValueError) as error:
             raise ConfigurationError(str(error)) from None
         self.add_on_set_parameters_callback(self._validate_change)
         self.add_post_set_parameters_callback(self._apply_change)
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
 
-    def _as_declared_types(self, parameters):
-        """``parameters``, each integer given to a float parameter made a double."""
+    def _as_declared_types(self, parameters: Iterable[RclpyParameter]) -> List[RclpyParameter]:
+        """Return ``parameters``, each integer given to a float parameter made a double."""
         converted = []
         for parameter in parameters:
             spec = self._parameter_table.get(parameter.name)
@@ -150,98 +156,99 @@ class ConfiguredNode(Node):
             converted.append(parameter)
         return converted
 
-    def parameter_value(self, name):
-        """The value of a declared parameter (its default if it is an empty list left unset)."""
+    def parameter_value(self, name: str) -> Any:
+        """Return a declared parameter's value (its default if an empty list left unset)."""
         try:
             return self.get_parameter(name).value
         except ParameterUninitializedException:
             return self._parameter_table[name].default
 
-    def _current_values(self):
+    def _current_values(self) -> Dict[str, Any]:
         return {name: self.parameter_value(name) for name in self._parameter_table}
 
-    def _build_from(self, values):
-        values = {name: self._parameter_table[name].coerce(value)
-                  for name, value in values.items()}
-        for name, value in values.items():
-            self._parameter_table[name].check(value)
-        return self._build(values)
+    def _build_from(self, values: Dict[str, Any]) -> Any:
+        return self._build({name: self._parameter_table[name].coerce(value)
+                            for name, value in values.items()})
 
-    def _validate_change(self, changes):
+    def _validate_change(self, changes: List[RclpyParameter]) -> SetParametersResult:
         values = self._current_values()
-        for parameter in changes:
-            if parameter.name in values:
-                values[parameter.name] = parameter.value
+        values.update((parameter.name, parameter.value) for parameter in changes
+                      if parameter.name in values)
         try:
             self._build_from(values)
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
-    def _apply_change(self, changes):
+    def _apply_change(self, changes: List[RclpyParameter]) -> None:
         if any(parameter.name in self._parameter_table for parameter in changes):
             self.configuration = self._build_from(self._current_values())
             self.on_configuration(self.configuration)
 
-    def on_configuration(self, configuration):
+    def on_configuration(self, configuration: Any) -> None:
         """Apply a configuration changed at run time (default: nothing more to do)."""
 
-    def warn_once_if_not_physical(self, cart):
+    def warn_once_if_not_physical(self, cart: CartParameters) -> None:
         """Say once, as a warning, that a cart with I < m d^2 has an indefinite mass matrix."""
-        if cart.is_physical or getattr(self, '_warned_not_physical', False):
+        if cart.is_physical or self._warned_not_physical:
             return
         self._warned_not_physical = True
         self.get_logger().warning(
             f'inertia < mass*com_offset^2 ({cart.inertia:g} < {cart.mass * cart.com_offset**2:g}):'
             ' the mass matrix is indefinite, this is not a physical cart')
 
-    def control_qos(self):
-        """The QoS of the control topics, from qos_reliability and qos_depth."""
-        reliability = {'reliable': ReliabilityPolicy.RELIABLE,
-                       'best_effort': ReliabilityPolicy.BEST_EFFORT}[
-                           self.get_parameter('qos_reliability').value]
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                          depth=self.get_parameter('qos_depth').value, reliability=reliability,
-                          durability=DurabilityPolicy.VOLATILE)
+    def control_qos(self) -> QoSProfile:
+        """Return the QoS of the control topics, from qos_reliability and qos_depth."""
+        return control_qos(self.parameter_value('qos_reliability'),
+                           self.parameter_value('qos_depth'))
 
-    def create_control_publisher(self, msg_type, topic):
-        """A publisher of a control topic that logs subscribers asking for incompatible QoS."""
+    def create_control_publisher(self, msg_type: type, topic: str) -> Publisher:
+        """Create a publisher of a control topic that logs subscribers of incompatible QoS."""
         return self.create_publisher(
             msg_type, topic, self.control_qos(), event_callbacks=PublisherEventCallbacks(
                 incompatible_qos=lambda event: self._incompatible(topic, 'subscriber', event)))
 
-    def create_control_subscription(self, msg_type, topic, callback, raw=True):
+    def create_control_subscription(self, msg_type: type, topic: str,
+                                    callback: Callable[[Any], None],
+                                    raw: bool = True) -> Subscription:
         """
-        A subscription of a control topic that logs publishers offering incompatible QoS.
+        Create a subscription of a control topic that logs publishers of incompatible QoS.
 
-        The callback gets the serialized message (read it with :mod:`.cdr`) unless ``raw`` is
-        false.
+        The callback gets the serialized message (read it with :mod:`tiny_decoupling.bags.cdr`)
+        unless ``raw`` is false.
         """
         return self.create_subscription(
             msg_type, topic, callback, self.control_qos(), raw=raw,
             event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=lambda event: self._incompatible(topic, 'publisher', event)))
 
-    def _incompatible(self, topic, peer, event):
+    def _incompatible(self, topic: str, peer: str, event: Any) -> None:
         policy = QoSPolicyKind(event.last_policy_kind).name
         self.get_logger().warning(
             f'a {peer} of {topic} has an incompatible QoS ({policy}); no messages pass between '
             f'them ({event.total_count} such so far). Check qos_reliability on both sides.')
 
-    def create_wall_timer(self, period, callback):
-        """A timer on the steady clock, whatever ``use_sim_time`` says."""
+    def create_wall_timer(self, period: float, callback: Callable[[], None]) -> Timer:
+        """Create a timer on the steady clock, whatever ``use_sim_time`` says."""
         return self.create_timer(period, callback, clock=self._steady_clock)
+
+    def start_when_matched(self, requirements: Iterable[Tuple[Any, int]],
+                           start: Callable[[], None]) -> 'StartGate':
+        """Call ``start`` once matched (see :class:`StartGate`), by a recorder too if asked."""
+        return StartGate(self, requirements, start, self.parameter_value('wait_for_recorder'))
 
 
 class Diagnostics:
     """
-    The node's state on /diagnostics (diagnostic_msgs/DiagnosticArray), as rqt and Foxglove
-    show it: published at once when the level or message changes, and once a second.
+    Publish the node's state on /diagnostics (diagnostic_msgs/DiagnosticArray).
+
+    As rqt and Foxglove show it: published at once when the level or message changes, and
+    once a second.
     """
 
     OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
-    def __init__(self, node):
+    def __init__(self, node: ConfiguredNode):
         self._node = node
         self._publisher = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._name, self._hardware_id = node.get_fully_qualified_name(), node.get_name()
@@ -250,21 +257,42 @@ class Diagnostics:
         self.drops = DropCounter(node.get_logger().warning)
         node.create_wall_timer(1.0, self._publish)
 
-    def drop(self, stream, reason):
+    def drop(self, stream: str, reason: str) -> None:
         """Drop one message of ``stream``: counted here, warned about (throttled) in the log."""
         self.drops.drop(stream, reason)
 
-    def report(self, level, message, **values):
+    def take(self, stream: str, data: bytes, read: Callable[[bytes], Any],
+             judge: Optional[Callable[..., Optional[str]]] = None) -> Any:
         """
-        Set the node's state; publishes at once if level or message changed. Cheap enough
-        for every control period: the message is built only when it is published.
+        Return ``read(data)``, or None for a message dropped as one of ``stream``.
+
+        A message is dropped when ``read`` raises ValueError or ``judge``, given what ``read``
+        returned (as arguments), says why it is refused.
+        """
+        try:
+            message = read(data)
+        except ValueError as error:
+            self.drop(stream, str(error))
+            return None
+        reason = judge(*message) if judge is not None else None
+        if reason:
+            self.drop(stream, reason)
+            return None
+        return message
+
+    def report(self, level: int, message: str, **values: Any) -> None:
+        """
+        Set the node's state; publish it at once if the level or the message changed.
+
+        Cheap enough for every control period: the message is built only when it is
+        published.
         """
         changed = (level, message) != (self._level, self._message)
         self._level, self._message, self._values = level, message, values
         if changed:
             self._publish()
 
-    def _publish(self):
+    def _publish(self) -> None:
         status = DiagnosticStatus(
             name=self._name, hardware_id=self._hardware_id, level=self._level,
             message=self._message,
@@ -277,42 +305,51 @@ class Diagnostics:
 
 class StartGate:
     """
-    Call ``start`` once every listed publisher has enough matched subscriptions (and every
-    listed subscription enough matched publishers).
+    Call ``start`` once every listed publisher and subscription is matched enough times.
 
     Matching is seen from the publisher's side, which is the side that decides whether a
     reliable, volatile message reaches a subscriber; a node that starts talking only after
     its own gate has opened therefore loses no message at start-up.
 
-    A count does not say who is subscribed: a stranger (``ros2 topic echo``, a bridge that
-    takes every topic) can stand in for a recorder that is not there yet. With ``recorder``
-    the gate also waits until a node named ``recorder`` subscribes to each listed publisher's
-    topic, so that a recorded run loses nothing of its start to a stranger.
+    Parameters
+    ----------
+    node : Node
+        The node whose ``create_wall_timer`` polls the counts.
+    requirements : list of (Publisher or Subscription, int)
+        Each entity, and how many subscriptions (of a publisher) or publishers (of a
+        subscription) it waits for.
+    recorder : bool
+        Count a recorder among each publisher's subscriptions, and wait until a node named
+        ``recorder`` is one of them: a stranger (``ros2 topic echo``, a bridge that takes
+        every topic) could stand in for a recorder not there yet.
+
     """
 
     POLL_PERIOD = 0.01  # s, wall time
     RECORDER = 'recorder'  # the node name the recorder runs under
 
-    def __init__(self, node, requirements, start, recorder=False):
+    def __init__(self, node: Node, requirements: Iterable[Tuple[Any, int]],
+                 start: Callable[[], None], recorder: bool = False):
         self._node = node
-        self._requirements = [(pub, count) for pub, count in requirements if count > 0]
+        counts = [(entity, count + int(recorder and isinstance(entity, Publisher)))
+                  for entity, count in requirements]
+        self._requirements = [(entity, count) for entity, count in counts if count > 0]
         self._recorded = ([entity.topic_name for entity, _ in self._requirements
-                           if hasattr(entity, 'get_subscription_count')] if recorder else [])
+                           if isinstance(entity, Publisher)] if recorder else [])
         self._start = start
         self._timer = node.create_wall_timer(self.POLL_PERIOD, self._poll)
         self._waited = 0
 
     @property
-    def is_open(self):
-        """True once ``start`` has been called."""
+    def is_open(self) -> bool:
+        """Whether ``start`` has been called."""
         return self._timer is None
 
-    def _poll(self):
-        if self._timer is None:  # a tick queued before the timer was destroyed
-            return
+    def _missing(self) -> List[str]:
+        """Say what the gate still waits for, one entry per topic."""
         missing = []
         for entity, count in self._requirements:
-            have = (entity.get_subscription_count() if hasattr(entity, 'get_subscription_count')
+            have = (entity.get_subscription_count() if isinstance(entity, Publisher)
                     else entity.get_publisher_count())
             if have < count:
                 missing.append(f'{entity.topic_name} {have}/{count}')
@@ -320,6 +357,12 @@ class StartGate:
             if not any(info.node_name == self.RECORDER
                        for info in self._node.get_subscriptions_info_by_topic(topic)):
                 missing.append(f'{topic} (no {self.RECORDER} yet)')
+        return missing
+
+    def _poll(self) -> None:
+        if self._timer is None:  # a tick queued before the timer was destroyed
+            return
+        missing = self._missing()
         if missing:
             self._waited += 1
             if self._waited % int(5.0 / self.POLL_PERIOD) == 0:

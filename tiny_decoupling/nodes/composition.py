@@ -12,14 +12,34 @@ would type them) and the node objects of a composed run on one executor.
 from dataclasses import dataclass, field
 import difflib
 import json
+import os
+from pathlib import Path
 import re
 import subprocess
 import sys
 import time
-
-import yaml
+from typing import Any, Callable, Dict, Iterable, List, Optional, Tuple
 
 from tiny_decoupling import EXECUTABLES
+import yaml
+
+# The topics of a one-cart run with one message each control step.
+STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
+
+
+def config_path(name: str) -> str:
+    """
+    Return the path of a config file of the package, such as ``paper.yaml``.
+
+    It is looked for in the source tree, then in the share/ of the Python prefix the package
+    is installed in (pip, as ``make`` installs it), then in the ament index (colcon).
+    """
+    installed = Path(sys.prefix, 'share', 'tiny_decoupling')
+    for root in (Path(__file__).resolve().parents[2], installed):
+        if (root / 'config' / name).is_file():
+            return str(root / 'config' / name)
+    from ament_index_python.packages import get_package_share_directory
+    return os.path.join(get_package_share_directory('tiny_decoupling'), 'config', name)
 
 
 @dataclass(frozen=True)
@@ -28,39 +48,44 @@ class NodeSpec:
 
     kind: str
     namespace: str = ''
-    parameters: dict = field(default_factory=dict)
-    remaps: tuple = ()  # (from, to) topic pairs
+    parameters: Dict[str, Any] = field(default_factory=dict)
+    remaps: Tuple[Tuple[str, str], ...] = ()  # (from, to) topic pairs
 
     @property
-    def name(self):
-        """Fully qualified node name."""
+    def name(self) -> str:
+        """Return the fully qualified node name."""
         return f'{self.namespace}/{self.kind}'
 
     @property
-    def remap_arguments(self):
-        """The remappings as ROS arguments: ['-r', 'from:=to', ...]."""
+    def remap_arguments(self) -> List[str]:
+        """Return the remappings as ROS arguments: ['-r', 'from:=to', ...]."""
         return [argument for source, target in self.remaps
                 for argument in ('-r', f'{source}:={target}')]
 
     @property
-    def node_arguments(self):
-        """``cli_args`` for a node created in this process (None when there is nothing)."""
+    def node_arguments(self) -> Optional[List[str]]:
+        """Return ``cli_args`` for a node created in this process (None when there is none)."""
         return ['--ros-args', *self.remap_arguments] if self.remaps else None
 
+    def to_json(self) -> str:
+        """Return the spec as JSON, as :meth:`from_json` reads it."""
+        return json.dumps(self.__dict__)
+
     @staticmethod
-    def from_json(text):
-        """The spec of ``json.dumps(spec.__dict__)``."""
+    def from_json(text: str) -> 'NodeSpec':
+        """Return the spec of ``spec.to_json()``."""
         fields = json.loads(text)
         return NodeSpec(**dict(fields, remaps=tuple(map(tuple, fields['remaps']))))
 
 
-def run_nodes(carts=1, duration=None, **parameters):
+def run_nodes(carts: int = 1, duration: Optional[float] = None,
+              **parameters: Any) -> List[NodeSpec]:
     """
-    The nodes of a run of ``carts`` carts; ``parameters`` are given to every node, and the
-    plants stop after ``duration`` seconds of sim time if it is given.
+    Return the nodes of a run of ``carts`` carts.
 
-    The reference node is listed first and the clock-owning plant last, the order in which
-    they are best started.
+    ``parameters`` are given to every node, and the plants stop after ``duration`` seconds
+    of sim time if it is given. The reference node is listed first and the clock-owning plant
+    last, the order in which they are best started.
     """
     if carts < 1:
         raise ValueError('a run needs at least one cart')
@@ -69,8 +94,8 @@ def run_nodes(carts=1, duration=None, **parameters):
                          if spec.kind == 'plant' else spec.parameters, spec.remaps)
                 for spec in run_nodes(carts, **parameters)]
     if carts == 1:
-        return [NodeSpec(kind, '', dict(parameters)) for kind in ('reference', 'controller',
-                                                                   'plant')]
+        return [NodeSpec(kind, '', dict(parameters))
+                for kind in ('reference', 'controller', 'plant')]
     namespaces = [f'/cart{index}' for index in range(carts)]
     shared = (('reference', '/reference'),)
     nodes = [NodeSpec('reference', '', dict(parameters, reference_subscribers=carts))]
@@ -92,9 +117,9 @@ class ParamsFileError(ValueError):
     """A params file that cannot be read; the message is one line that names the file."""
 
 
-def read_params_file(params_file):
+def read_params_file(params_file: str) -> List[Tuple[str, Dict[str, Any]]]:
     """
-    The sections of a ROS 2 params file as rcl reads them: [(node key, {name: value})].
+    Return the sections of a ROS 2 params file as rcl reads them: [(node key, {name: value})].
 
     A node key is the node name the file gives, with the namespaces of nested mappings joined
     and a leading ``/`` (``plant``, ``cart1: {plant: ...}`` and ``/cart1/plant`` are
@@ -123,7 +148,7 @@ def read_params_file(params_file):
             f'(it is {_kind(document)})')
     sections = []
 
-    def walk(namespace, mapping):
+    def walk(namespace: str, mapping: Dict[str, Any]) -> None:
         for key, value in mapping.items():
             if key == 'ros__parameters':
                 if not isinstance(value, dict):
@@ -142,16 +167,16 @@ def read_params_file(params_file):
     return sections
 
 
-def _kind(value):
-    """What a YAML value is, in words."""
+def _kind(value: Any) -> str:
+    """Say what a YAML value is, in words."""
     if value is None:
         return 'empty'
     return {bool: 'a boolean', int: 'a number', float: 'a number', str: 'a string',
             list: 'a list'}.get(type(value), 'a ' + type(value).__name__)
 
 
-def _dotted(parameters, prefix=''):
-    """Nested parameter mappings as rcl names them: {'group.gain': 1} for {group: {gain: 1}}."""
+def _dotted(parameters: Dict[str, Any], prefix: str = '') -> Dict[str, Any]:
+    """Flatten nested parameters as rcl names them: {'group.gain': 1} for {group: {gain: 1}}."""
     flat = {}
     for name, value in parameters.items():
         if isinstance(value, dict):
@@ -161,28 +186,31 @@ def _dotted(parameters, prefix=''):
     return flat
 
 
-def section_matches(key, node_name):
+def section_matches(key: str, node_name: str) -> bool:
     """
-    Whether the params file section ``key`` applies to the node ``node_name`` (fully
-    qualified), as rclpy decides: ``*`` stands for one name of the path, ``**`` for any
-    number of them (none too).
+    Tell whether the params file section ``key`` applies to the node ``node_name``.
+
+    ``node_name`` is fully qualified; rclpy decides so: ``*`` stands for one name of the
+    path, ``**`` for any number of them (none too).
     """
     pattern = ''.join({'**': '(/[^/]+)*', '*': '/[^/]+'}.get(token, '/' + re.escape(token))
                       for token in key.strip('/').split('/'))
     return re.fullmatch(pattern, node_name) is not None
 
 
-def closest_name(name, names):
-    """The one of ``names`` that ``name`` most likely misspells, or None."""
+def closest_name(name: str, names: Iterable[str]) -> Optional[str]:
+    """Return the one of ``names`` that ``name`` most likely misspells, or None."""
     matches = difflib.get_close_matches(name, sorted(names), n=1)
     return matches[0] if matches else None
 
 
-def node_parameters(params_file, node_name):
+def node_parameters(params_file: str, node_name: str) -> Dict[str, Any]:
     """
-    The ros__parameters for ``node_name`` (fully qualified, or bare for the root namespace)
-    in a ROS 2 params file: every section that applies to the node, merged in file order, as
-    rclpy merges them. Raises ParamsFileError for a file that cannot be read.
+    Return the ros__parameters for ``node_name`` in a ROS 2 params file.
+
+    ``node_name`` is fully qualified, or bare for the root namespace. Every section that
+    applies to the node is merged in file order, as rclpy merges them. Raises
+    ParamsFileError for a file that cannot be read.
 
     One addition to rclpy's rules: the section of the node of that name in the root
     namespace (``plant:``) applies in any namespace too, so that one cart's file configures
@@ -197,8 +225,8 @@ def node_parameters(params_file, node_name):
     return merged
 
 
-def command(spec, params_file):
-    """The command line that starts ``spec`` as its own process."""
+def command(spec: NodeSpec, params_file: str) -> List[str]:
+    """Return the command line that starts ``spec`` as its own process."""
     arguments = [sys.executable, '-m', EXECUTABLES[f'{spec.kind}_node'], '--ros-args']
     if spec.namespace:
         arguments += ['-r', f'__ns:={spec.namespace}']
@@ -210,13 +238,23 @@ def command(spec, params_file):
     return arguments
 
 
-def stop_processes(processes, signum, timeout, spin=None):
+def stop_processes(processes: Iterable[Tuple[subprocess.Popen, Any]], signum: int,
+                   timeout: float, spin: Optional[Callable[[], None]] = None) -> None:
     """
-    Send ``signum`` to each running process of ``processes`` ((Popen, log file) pairs), wait
-    up to ``timeout`` seconds for them all, kill those that hang, and close the logs.
+    Stop processes: send ``signum`` to each running one, kill those that hang.
 
-    ``spin``, if given, is called over and over while waiting (an executor's ``spin_once``
-    with a short timeout: a recorder that takes the processes' last messages).
+    Parameters
+    ----------
+    processes : iterable of (Popen, file)
+        The processes and their logs, which are closed.
+    signum : int
+        The signal to send.
+    timeout : float
+        Seconds to wait for them all before the rest is killed.
+    spin : callable, optional
+        Called over and over while waiting (an executor's ``spin_once`` with a short
+        timeout: a recorder that takes the processes' last messages).
+
     """
     processes = list(processes)
     for process, _ in processes:
@@ -234,8 +272,8 @@ def stop_processes(processes, signum, timeout, spin=None):
         log.close()
 
 
-def create_node(spec, params_file, context):
-    """The node of ``spec`` in this process, on ``context``."""
+def create_node(spec: NodeSpec, params_file: str, context: Any) -> Any:
+    """Return the package's node of ``spec`` in this process, on ``context``."""
     from rclpy.parameter import Parameter
 
     from tiny_decoupling.nodes.controller import ControllerNode

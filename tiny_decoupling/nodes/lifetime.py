@@ -21,6 +21,7 @@ import ctypes
 import os
 import signal
 import sys
+from typing import Callable, Dict, Mapping, Optional
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # The environment variable that gives a child its parent's PID.
@@ -42,9 +43,9 @@ class StopSignals:
     in its last moments would end the process with the signal's exit status, its close done.
     """
 
-    def __init__(self, interrupt=False):
-        self.requested = None
-        self.on_signal = None
+    def __init__(self, interrupt: bool = False):
+        self.requested: Optional[str] = None
+        self.on_signal: Optional[Callable[[], None]] = None
         self._interrupt = interrupt
         for number in STOP_SIGNALS:
             if signal.getsignal(number) != signal.SIG_IGN:
@@ -52,12 +53,12 @@ class StopSignals:
         atexit.register(self.ignore)
 
     @staticmethod
-    def ignore():
+    def ignore() -> None:
         """Ignore the stop signals from now on (the kernel drops them)."""
         for number in STOP_SIGNALS:
             signal.signal(number, signal.SIG_IGN)
 
-    def _handle(self, signum, frame):
+    def _handle(self, signum: int, frame: object) -> None:
         # Only a flag is set here: the handler runs between any two bytecodes of the main
         # thread, which may hold a lock (an rclpy Future's) that a handler taking it would
         # wait for forever.
@@ -72,7 +73,7 @@ class StopSignals:
             raise KeyboardInterrupt(name)
 
 
-def _say(text):
+def _say(text: str) -> None:
     # os.write, not print: a handler that prints while the main thread is printing raises
     # "reentrant call"; and after a SIGHUP the terminal may be gone.
     try:
@@ -81,13 +82,13 @@ def _say(text):
         pass
 
 
-def child_environment(environment=None):
-    """``environment`` (default: this process's) naming this process as the parent."""
+def child_environment(environment: Optional[Mapping[str, str]] = None) -> Dict[str, str]:
+    """Return ``environment`` (default: this process's) naming this process as the parent."""
     return dict(os.environ if environment is None else environment,
                 **{PARENT_VARIABLE: str(os.getpid())})
 
 
-def end_with_parent(parent=None, signum=signal.SIGTERM):
+def end_with_parent(parent: Optional[int] = None, signum: int = signal.SIGTERM) -> None:
     """
     Have Linux send ``signum`` to this process when its parent dies.
 
@@ -105,7 +106,7 @@ def end_with_parent(parent=None, signum=signal.SIGTERM):
         return
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0) != 0:
-        _say(f'cannot ask for a signal at the parent\'s death: '
+        _say("cannot ask for a signal at the parent's death: "
              f'{os.strerror(ctypes.get_errno())}\n')
         return
     if os.getppid() != parent:

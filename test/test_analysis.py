@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tiny_decoupling.core.control import wrap_angle
+from tiny_decoupling.core.metrics import settling_time
 from tiny_decoupling.tools.analysis import (
-    fit_circle, resolve_topic, RunData, settling_time, summarize, tracking_error, wrap_angle,
-    yaw_from_quaternion)
+    fit_circle, resolve_topic, RunData, summarize, tracking_error, yaw_from_quaternion)
 
 # The paper's reference cart: v_r = 2.5 m/s, w_r = 1 rad/s from the origin, heading 0.
 SPEED = 2.5

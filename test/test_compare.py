@@ -14,10 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from tiny_decoupling.tools import compare
 from tiny_decoupling.core.closed_loop import ClosedLoopResult
-from tiny_decoupling.tools.compare import (
-    CARTS, default_configurations, main, measure, run_comparison, run_configuration, Settings,
+from tiny_decoupling.tools import comparison
+from tiny_decoupling.tools.compare import main
+from tiny_decoupling.tools.comparison import (
+    CARTS, default_configurations, measure, run_comparison, run_configuration, Settings,
     start_state)
 
 DURATION = 3.0  # s: the paper's law reaches 1 cm after 1.34 s, diverges for I = 15 at 1.36 s
@@ -52,8 +53,8 @@ def test_default_matrix_covers_the_question():
 
 
 def test_every_reference_starts_at_the_origin_and_the_cart_at_the_papers_start():
-    for name in compare.REFERENCES:
-        reference = compare.build_reference(name, 1.0)
+    for name in comparison.REFERENCES:
+        reference = comparison.build_reference(name, 1.0)
         assert reference.sample(0.0).pose == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
         assert start_state(reference, Settings().start_offset) == pytest.approx(
             (0.1, 1.0, 0.0, 0.0, 0.0), abs=1e-12)
@@ -106,7 +107,7 @@ def test_model_mismatch_with_friction_tracks_within_the_friction_error(table):
     """
     outcome, = rows(table, cart='inertia_15', group='model mismatch')
     metrics, configuration = outcome.metrics, outcome.configuration
-    model = compare.controller_model(CARTS['inertia_15'], configuration.model_error)
+    model = comparison.controller_model(CARTS['inertia_15'], configuration.model_error)
     assert model.reduced_inertia == pytest.approx(2.5)  # half the plant's 5 kg m^2
     b_v, b_w = configuration.friction
     predicted = math.hypot(b_v * 2.5 / model.mass, b_w * 1.0 / model.reduced_inertia) / 1000.0
@@ -119,7 +120,7 @@ def test_model_mismatch_with_friction_tracks_within_the_friction_error(table):
 def test_model_mismatch_that_flips_the_sign_of_the_yaw_inertia_diverges(table):
     """10 % off on the cart with I - m d^2 = 0.5 makes the model's I' - m' d^2 negative."""
     outcome, = rows(table, cart='inertia_10.5', group='model mismatch')
-    model = compare.controller_model(CARTS['inertia_10.5'], outcome.configuration.model_error)
+    model = comparison.controller_model(CARTS['inertia_10.5'], outcome.configuration.model_error)
     assert model.reduced_inertia < 0.0 < CARTS['inertia_10.5'].reduced_inertia
     assert outcome.metrics['diverged']
 

@@ -5,13 +5,16 @@ The nodes run exactly this loop over topics; here it is for tests, comparisons a
 measuring the math alone. Time advances in control periods with the torque held (ZOH).
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 import math
 
 import numpy as np
 
 from tiny_decoupling.core.control import saturate, world_velocity
-from tiny_decoupling.core.model import CartIntegrator
+from tiny_decoupling.core.model import CartIntegrator, CartParameters
+
+__all__ = ['ClosedLoopResult', 'divergence', 'run_closed_loop']
 
 
 @dataclass
@@ -26,20 +29,23 @@ class ClosedLoopResult:
     reason: str = ''         # why the run stopped early, if it did
 
     @property
-    def position_error(self):
+    def position_error(self) -> np.ndarray:
         """Distance of the cart's point c from the reference's, m, per row."""
         return np.hypot(*(self.state[:, :2] - self.reference[:, :2]).T)
 
 
-def run_closed_loop(plant_params, law, reference, initial_state, period, duration, substeps=1,
-                    friction=(0.0, 0.0), max_torque=0.0, max_position_error=0.0):
+def run_closed_loop(plant_params: CartParameters, law, reference, initial_state: Sequence[float],
+                    period: float, duration: float, substeps: int = 1,
+                    friction: Sequence[float] = (0.0, 0.0), max_torque: float = 0.0,
+                    max_position_error: float = 0.0) -> ClosedLoopResult:
     """
     Run ``law`` on a cart with ``plant_params`` tracking ``reference`` for ``duration`` s.
 
-    ``friction`` is the plant's viscous friction (b_v, b_w), ``max_torque`` the limit of each
-    wheel's torque (0: none). Returns a :class:`ClosedLoopResult`. Stops early, with
-    ``diverged`` set, when the state or the torque stops being finite, or when the position
-    error exceeds ``max_position_error`` (0: no bound).
+    ``law`` is one of :data:`tiny_decoupling.core.control.LAWS`, ``reference`` anything with
+    a ``sample(t)`` (:mod:`tiny_decoupling.core.trajectory`). ``friction`` is the plant's
+    viscous friction (b_v, b_w), ``max_torque`` the limit of each wheel's torque (0: none).
+    Stops early, with ``diverged`` set, when the state or the torque stops being finite, or
+    when the position error exceeds ``max_position_error`` (0: no bound).
     """
     integrator = CartIntegrator(plant_params, substeps, friction)
     steps = int(round(duration / period))
@@ -68,8 +74,9 @@ def run_closed_loop(plant_params, law, reference, initial_state, period, duratio
         diverged=bool(reason), reason=reason)
 
 
-def divergence(state, reference_pose, max_position_error):
-    """Why a run has blown up ('' if it has not): a non-finite state or too large an error."""
+def divergence(state: Sequence[float], reference_pose: Sequence[float],
+               max_position_error: float) -> str:
+    """Say why a run has blown up ('' if it has not): a non-finite state or too large an error."""
     if not all(math.isfinite(value) for value in state):
         return 'the state is not finite'
     error = math.hypot(state[0] - reference_pose[0], state[1] - reference_pose[1])

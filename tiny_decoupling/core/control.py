@@ -8,37 +8,71 @@ decoupled dynamics (9), the outer loop injects a PD term on the error of q = (x,
     u   = k0 (q_r - q) + k1 (q_dot_r - q_dot)  [+ q_ddot_r, feed-forward, optional]
 
 with the heading error wrapped to (-pi, pi]. Equivalently tau = psi(q) (M u + C q_dot +
-A^T lambda), which is how it is evaluated here, in plain floats.
+A^T lambda), which is how :meth:`PaperLaw.torque` evaluates it, in plain floats; the
+matrices as printed (:mod:`tiny_decoupling.core.decoupling`) only check it in the tests.
 """
 
+from collections.abc import Sequence
 import math
 
+import numpy as np
 
-def wrap_angle(angle):
-    """Wrap an angle to (-pi, pi]."""
-    wrapped = math.remainder(angle, 2.0 * math.pi)
-    return math.pi if wrapped == -math.pi else wrapped
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import ReferenceSample
+
+__all__ = ['delay_margin', 'IoLinearizationLaw', 'LAWS', 'PaperLaw', 'reference_acceleration',
+           'saturate', 'world_velocity', 'wrap_angle']
+
+_TWO_PI = 2.0 * math.pi
 
 
-def saturate(torque, limit):
+def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
+    """
+    Wrap an angle, or each angle of an array, to (-pi, pi].
+
+    Parameters
+    ----------
+    angle : float or array_like
+        Angles in rad.
+
+    Returns
+    -------
+    float or numpy.ndarray
+        angle - 2 pi k in (-pi, pi], computed exactly (a float for a float, so the laws pay
+        no numpy call a step; the same values for an array).
+
+    """
+    if not isinstance(angle, (np.ndarray, list, tuple)):
+        wrapped = math.remainder(angle, _TWO_PI)
+        return math.pi if wrapped == -math.pi else wrapped
+    # fmod is exact, and so is the shift by 2 pi of a remainder beyond pi (Sterbenz).
+    wrapped = np.fmod(np.asarray(angle, dtype=float), _TWO_PI)
+    wrapped = np.where(wrapped > np.pi, wrapped - _TWO_PI, wrapped)
+    return np.where(wrapped <= -np.pi, wrapped + _TWO_PI, wrapped)
+
+
+def saturate(torque: Sequence[float], limit: float | None) -> tuple[float, float]:
     """Clamp each wheel's torque to [-limit, limit] (no limit if ``limit`` is 0 or None)."""
     if not limit:
         return torque
     return (min(limit, max(-limit, torque[0])), min(limit, max(-limit, torque[1])))
 
 
-def world_velocity(pose, twist):
-    """q_dot = (x_dot, y_dot, theta_dot) from a pose and its REP-105 body twist (v_x, v_y, w)."""
+def world_velocity(pose: Sequence[float], twist: Sequence[float]) -> tuple[float, float, float]:
+    """Return q_dot = (x_dot, y_dot, theta_dot) of a pose and its REP-105 body twist."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
     return (twist[0] * c - twist[1] * s, twist[0] * s + twist[1] * c, twist[2])
 
 
-def reference_acceleration(pose, twist, previous, dt):
+def reference_acceleration(pose: Sequence[float], twist: Sequence[float],
+                           previous: Sequence[float] | None,
+                           dt: float) -> tuple[float, float, float]:
     """
-    World-frame q_ddot of a reference from its twist and the twist ``dt`` seconds earlier.
+    Return the world-frame q_ddot of a reference from its twist and the one ``dt`` s earlier.
 
     For a body twist (v_x, v_y, w) with rates (a_x, a_y, alpha):
-    q_ddot = R(theta) (a_x - w v_y, a_y + w v_x), theta_ddot = alpha.
+    q_ddot = R(theta) (a_x - w v_y, a_y + w v_x), theta_ddot = alpha. Without an earlier
+    twist (``previous`` None or ``dt`` <= 0) the rates are taken as zero.
     """
     if previous is None or dt <= 0.0:
         rates = (0.0, 0.0, 0.0)
@@ -49,14 +83,14 @@ def reference_acceleration(pose, twist, previous, dt):
     return (a_x * c - a_y * s, a_x * s + a_y * c, rates[2])
 
 
-def delay_margin(k0, k1):
+def delay_margin(k0: float, k1: float) -> float:
     """
-    The loop delay (s) the outer loop's PD tolerates: the error dynamics e_ddot = -k0 e - k1
-    e_dot, fed back tau seconds late, are unstable for tau above this.
+    Return the loop delay (s) the outer loop's PD tolerates.
 
-    The loop gain (k1 s + k0) / s^2 crosses 1 at w_c, where w^4 = k1^2 w^2 + k0^2; the phase
-    margin there is atan2(k1 w_c, k0), and a delay tau takes w_c tau of it. Infinite when
-    k0 = k1 = 0 (no feedback).
+    The error dynamics e_ddot = -k0 e - k1 e_dot, fed back tau seconds late, are unstable for
+    tau above it. The loop gain (k1 s + k0) / s^2 crosses 1 at w_c, where
+    w^4 = k1^2 w^2 + k0^2; the phase margin there is atan2(k1 w_c, k0), and a delay tau takes
+    w_c tau of it. Infinite when k0 = k1 = 0 (no feedback).
     """
     if k0 <= 0.0 and k1 <= 0.0:
         return math.inf
@@ -76,19 +110,20 @@ class PaperLaw:
         Position and velocity gains (1/s^2, 1/s).
     feedforward : bool
         Add the reference acceleration q_ddot_r to u (the paper omits it).
+
     """
 
     name = 'paper'
 
-    def __init__(self, params, k0, k1, feedforward=False):
+    def __init__(self, params: CartParameters, k0: float, k1: float,
+                 feedforward: bool = False) -> None:
         self.params = params
-        self.k0 = float(k0)
-        self.k1 = float(k1)
-        self.feedforward = bool(feedforward)
+        self.k0, self.k1, self.feedforward = float(k0), float(k1), bool(feedforward)
 
-    def torque(self, q, q_dot, reference):
+    def torque(self, q: Sequence[float], q_dot: Sequence[float],
+               reference: ReferenceSample) -> tuple[float, float]:
         """
-        Wheel torques (tau_r, tau_l) in N m.
+        Return the wheel torques (tau_r, tau_l) in N m: tau = psi (M u + C q_dot + A^T lambda).
 
         Parameters
         ----------
@@ -96,6 +131,12 @@ class PaperLaw:
             The cart's (x, y, theta) and its time derivative.
         reference : ReferenceSample
             The target pose, twist and acceleration.
+
+        See Also
+        --------
+        tiny_decoupling.core.decoupling.m_bar : M_bar as printed; M_bar u + C_bar q_dot +
+            A_bar lambda (with c_bar, a_bar and model.constraint_force) is what this inlines.
+
         """
         p = self.params
         m, d, inertia = p.mass, p.com_offset, p.inertia
@@ -131,22 +172,28 @@ class IoLinearizationLaw:
     (det J = d), D = S^T M S = diag(m, I - m d^2) and B = S^T E = [[1, 1], [R, -R]] / rho.
     Inverting it makes p_ddot = a for any a. Outer loop: a = k0 e + k1 e_dot [+ p_ddot_r],
     so the position error obeys e_ddot + k1 e_dot + k0 e = 0 exactly; the heading is left
-    as internal dynamics. Needs d > 0.
+    as internal dynamics. Needs d > 0. Parameters as for :class:`PaperLaw`, except that
+    feed-forward is on by default.
+
+    See Also
+    --------
+    tiny_decoupling.core.model.body_acceleration : nu_dot = D^-1 B tau, which this inverts.
+
     """
 
     name = 'io_linearization'
 
-    def __init__(self, params, k0, k1, feedforward=True):
+    def __init__(self, params: CartParameters, k0: float, k1: float,
+                 feedforward: bool = True) -> None:
         if params.com_offset <= 0.0:
             raise ValueError('com_offset must be > 0 for law io_linearization: the position '
                              'of point c is not controllable through the torques when d = 0')
         self.params = params
-        self.k0 = float(k0)
-        self.k1 = float(k1)
-        self.feedforward = bool(feedforward)
+        self.k0, self.k1, self.feedforward = float(k0), float(k1), bool(feedforward)
 
-    def torque(self, q, q_dot, reference):
-        """Wheel torques (tau_r, tau_l) in N m; arguments as for :meth:`PaperLaw.torque`."""
+    def torque(self, q: Sequence[float], q_dot: Sequence[float],
+               reference: ReferenceSample) -> tuple[float, float]:
+        """Return the wheel torques (tau_r, tau_l) in N m; arguments as for PaperLaw.torque."""
         p = self.params
         d = p.com_offset
         q_r = reference.pose

@@ -9,11 +9,15 @@ drops what it refuses: a throttled warning per stream and a count on /diagnostic
 No ROS here: the nodes feed these with stamps in nanoseconds and plain tuples.
 """
 
+from collections.abc import Callable, Sequence
 import math
 import time
 
 from tiny_decoupling.core.control import saturate, world_velocity
 from tiny_decoupling.core.trajectory import ReferenceSample
+
+__all__ = ['DropCounter', 'extrapolate', 'implausible', 'InputGuard', 'MAX_PLAUSIBLE_POSITION',
+           'MAX_PLAUSIBLE_SPEED', 'MAX_PLAUSIBLE_TURN_RATE', 'TorqueShaper']
 
 # What no odometry or reference of a cart can say, whatever the cart: beyond these a value is
 # a fault (a unit error, a corrupted message, a state that has blown up), not a motion.
@@ -22,8 +26,8 @@ MAX_PLAUSIBLE_SPEED = 1e3      # m/s, each linear component of the twist
 MAX_PLAUSIBLE_TURN_RATE = 1e3  # rad/s
 
 
-def implausible(pose, twist):
-    """Why a planar pose and body twist cannot describe a cart ('' if they can)."""
+def implausible(pose: Sequence[float], twist: Sequence[float]) -> str:
+    """Say why a planar pose and body twist cannot describe a cart ('' if they can)."""
     if not (abs(pose[0]) <= MAX_PLAUSIBLE_POSITION and abs(pose[1]) <= MAX_PLAUSIBLE_POSITION):
         return (f'position ({pose[0]:.3g}, {pose[1]:.3g}) m is beyond '
                 f'{MAX_PLAUSIBLE_POSITION:g} m of the origin')
@@ -50,7 +54,8 @@ class InputGuard:
     held by then), so that refused messages cannot lock the stream out for good.
     """
 
-    def __init__(self, name, max_jump=0.0, horizon=0.1, max_lead=0.05, ordered=True):
+    def __init__(self, name: str, max_jump: float = 0.0, horizon: float = 0.1,
+                 max_lead: float = 0.05, ordered: bool = True) -> None:
         self.name = name
         self.max_jump = max_jump
         self.horizon = horizon
@@ -58,15 +63,16 @@ class InputGuard:
         self.ordered = ordered
         self.latest = None  # (stamp_ns, pose, twist)
 
-    def check(self, stamp_ns, pose, twist, now_ns=None):
-        """The reason to refuse this message, or '' to accept it (and remember it)."""
+    def check(self, stamp_ns: int, pose: Sequence[float], twist: Sequence[float],
+              now_ns: int | None = None) -> str:
+        """Return the reason to refuse this message, or '' to accept it (and remember it)."""
         reason = implausible(pose, twist)
         if reason:
             return f'{self.name} {reason}'
         if now_ns is not None:
             lead = (stamp_ns - now_ns) * 1e-9
             if lead > self.max_lead:
-                return f'{self.name} stamp is {lead:.3f} s ahead of this node\'s clock'
+                return f"{self.name} stamp is {lead:.3f} s ahead of this node's clock"
             if -lead > self.horizon:
                 return f'{self.name} stamp is {-lead:.3f} s old'
         if self.latest is not None:
@@ -85,25 +91,26 @@ class InputGuard:
         self.latest = (stamp_ns, pose, twist)
         return ''
 
-    def age(self, now_ns):
-        """Seconds since the newest accepted stamp (infinite if none yet)."""
+    def age(self, now_ns: int) -> float:
+        """Return the seconds since the newest accepted stamp (infinite if none yet)."""
         return math.inf if self.latest is None else (now_ns - self.latest[0]) * 1e-9
 
 
 class DropCounter:
     """
-    What a node refused, per input stream: counted, and warned about at most once a period per
-    stream (with how many more were dropped since), so a flood of bad messages on one topic
-    neither floods the log nor hides another topic's first one.
+    Count what a node refused, per input stream, and warn about it at most once a period.
+
+    The warnings are per stream (with how many more were dropped since), so a flood of bad
+    messages on one topic neither floods the log nor hides another topic's first one.
     """
 
-    def __init__(self, warn, period=1.0):
+    def __init__(self, warn: Callable[[str], None], period: float = 1.0) -> None:
         self._warn = warn
         self._period = period
         self.counts = {}
         self._warned = {}  # stream: (monotonic time of its last warning, count then)
 
-    def drop(self, stream, reason):
+    def drop(self, stream: str, reason: str) -> None:
         """Count one refused message of ``stream`` and warn if its period has passed."""
         count = self.counts[stream] = self.counts.get(stream, 0) + 1
         now = time.monotonic()
@@ -114,13 +121,13 @@ class DropCounter:
             self._warn(f'dropped {stream}: {reason}{more}')
             self._warned[stream] = (now, count)
 
-    def values(self):
-        """The counts as diagnostics key-values: ``dropped_<stream>``."""
+    def values(self) -> dict[str, int]:
+        """Return the counts as diagnostics key-values: ``dropped_<stream>``."""
         return {f'dropped_{stream}': count for stream, count in self.counts.items()}
 
 
-def extrapolate(sample, dt):
-    """The reference ``dt`` seconds later, at constant acceleration of point c (dt may be < 0)."""
+def extrapolate(sample: ReferenceSample, dt: float) -> ReferenceSample:
+    """Return the reference ``dt`` s later (or earlier), at point c's constant acceleration."""
     if dt == 0.0:
         return sample
     q_dot = world_velocity(sample.pose, sample.twist)
@@ -133,13 +140,13 @@ def extrapolate(sample, dt):
 class TorqueShaper:
     """Saturate each wheel's torque at ``max_torque`` and its rate at ``max_torque_rate`` N m/s."""
 
-    def __init__(self, max_torque=0.0, max_torque_rate=0.0):
+    def __init__(self, max_torque: float = 0.0, max_torque_rate: float = 0.0) -> None:
         self.max_torque = max_torque
         self.max_torque_rate = max_torque_rate
         self.last = (0.0, 0.0)
 
-    def shape(self, torque, dt):
-        """The command to send after ``dt`` seconds since the last one."""
+    def shape(self, torque: Sequence[float], dt: float) -> tuple[float, float]:
+        """Return the command to send ``dt`` seconds after the last one."""
         torque = saturate(torque, self.max_torque)
         if self.max_torque_rate and dt > 0.0:
             step = self.max_torque_rate * dt
@@ -148,7 +155,7 @@ class TorqueShaper:
         self.last = torque
         return torque
 
-    def stop(self):
-        """Zero torque at once (a watchdog stop is not rate limited); returns it."""
+    def stop(self) -> tuple[float, float]:
+        """Zero the command at once (a watchdog stop is not rate limited) and return it."""
         self.last = (0.0, 0.0)
         return self.last

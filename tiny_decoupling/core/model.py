@@ -4,25 +4,31 @@ Lagrangian model of the nonholonomic differential-drive platform (paper, section
 Generalised coordinates q = (x, y, theta): (x, y) is the point c at distance d ahead of the
 wheel axle, theta the heading. The wheels roll without slipping, A(q) q_dot = 0 with
 A = [-sin theta, cos theta, -d], so q_dot = S(q) (v, w) where v is the forward speed of the
-axle and w the yaw rate. The matrices below are the paper's M, C, E, A, S and lambda, as
-printed (friction F neglected).
-
-Multiplying the equation of motion (5) by S^T removes the constraint force and leaves the
-reduced dynamics
+axle and w the yaw rate. Multiplying the equation of motion (5) by S^T removes the
+constraint force and leaves the reduced dynamics
 
     m v_dot = (tau_r + tau_l) / rho
     (I - m d^2) w_dot = R (tau_r - tau_l) / rho
 
-which this module integrates on the state (x, y, theta, v, w). M is positive definite only
-if I > m d^2; the paper's numbers (m = 10, I = 5, d = 1) are not a physical cart.
+which :class:`CartIntegrator` integrates on the state (x, y, theta, v, w), inlined. M is
+positive definite only if I > m d^2; the paper's numbers (m = 10, I = 5, d = 1) are not a
+physical cart.
 
-Everything here is numpy or plain floats: no ROS.
+The paper's printed forms, M, C, E, A, S and lambda (friction F neglected), and the reduced
+model lifted back to q (:func:`generalized_velocity`, :func:`generalized_acceleration`,
+:func:`body_acceleration`) are used only by the tests, to check the fast form against the
+paper's equation (5). Everything here is numpy or plain floats: no ROS.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 import math
 
 import numpy as np
+
+__all__ = ['body_acceleration', 'CartIntegrator', 'CartParameters', 'constraint_force',
+           'constraint_matrix', 'coriolis_matrix', 'generalized_acceleration',
+           'generalized_velocity', 'input_matrix', 'kinematics_matrix', 'mass_matrix']
 
 
 @dataclass(frozen=True)
@@ -42,6 +48,7 @@ class CartParameters:
         R, distance from the cart's centre line to each wheel, m.
     com_offset : float
         d, distance of point c ahead of the wheel axle, m.
+
     """
 
     mass: float = 10.0
@@ -64,18 +71,27 @@ class CartParameters:
                 ' (the mass matrix is singular there)')
 
     @property
-    def reduced_inertia(self):
+    def reduced_inertia(self) -> float:
         """I - m d^2: the yaw inertia of the reduced dynamics (about the wheel axle)."""
         return self.inertia - self.mass * self.com_offset ** 2
 
     @property
-    def is_physical(self):
-        """True when the mass matrix M is positive definite (I > m d^2)."""
+    def is_physical(self) -> bool:
+        """Say whether the mass matrix M is positive definite (I > m d^2)."""
         return self.reduced_inertia > 0.0
 
 
-def mass_matrix(q, params):
-    """Paper's M(q), 3x3."""
+# The paper's printed forms: the tests check the fast forms against these.
+
+def mass_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
+    """
+    Return the paper's M(q), 3x3.
+
+    See Also
+    --------
+    body_acceleration : the reduced dynamics, with S^T M S = diag(m, I - m d^2).
+
+    """
     m, d, s, c = params.mass, params.com_offset, math.sin(q[2]), math.cos(q[2])
     return np.array([
         [m, 0.0, m * d * s],
@@ -84,8 +100,9 @@ def mass_matrix(q, params):
     ])
 
 
-def coriolis_matrix(q, q_dot, params):
-    """Paper's C(q, q_dot), 3x3."""
+def coriolis_matrix(q: Sequence[float], q_dot: Sequence[float],
+                    params: CartParameters) -> np.ndarray:
+    """Return the paper's C(q, q_dot), 3x3."""
     md_w = params.mass * params.com_offset * q_dot[2]
     return np.array([
         [0.0, 0.0, md_w * math.cos(q[2])],
@@ -94,37 +111,46 @@ def coriolis_matrix(q, q_dot, params):
     ])
 
 
-def input_matrix(q, params):
-    """Paper's E(q), 3x2: generalised forces of (tau_r, tau_l)."""
+def input_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
+    """
+    Return the paper's E(q), 3x2: the generalised forces of (tau_r, tau_l).
+
+    See Also
+    --------
+    body_acceleration : the reduced dynamics, with S^T E = [[1, 1], [R, -R]] / rho.
+
+    """
     c, s, rho, r = math.cos(q[2]), math.sin(q[2]), params.wheel_radius, params.half_track
     return np.array([[c, c], [s, s], [r, -r]]) / rho
 
 
-def constraint_matrix(q, params):
-    """Paper's A(q), 1x3: A q_dot = 0 is the no-side-slip constraint (1)."""
+def constraint_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
+    """Return the paper's A(q), 1x3: A q_dot = 0 is the no-side-slip constraint (1)."""
     return np.array([[-math.sin(q[2]), math.cos(q[2]), -params.com_offset]])
 
 
-def kinematics_matrix(q, params):
-    """Paper's S(q), 3x2: q_dot = S(q) (v, w), eq. (7). Spans the null space of A(q)."""
+def kinematics_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
+    """Return the paper's S(q), 3x2, with q_dot = S(q) (v, w) (7): the null space of A(q)."""
     c, s, d = math.cos(q[2]), math.sin(q[2]), params.com_offset
     return np.array([[c, -d * s], [s, d * c], [0.0, 1.0]])
 
 
-def constraint_force(q, q_dot, params):
-    """Paper's lambda = -m (x_dot cos theta + y_dot sin theta) theta_dot: the lateral wheel force."""
+def constraint_force(q: Sequence[float], q_dot: Sequence[float],
+                     params: CartParameters) -> float:
+    """Return the paper's lambda = -m (x_dot cos + y_dot sin) theta_dot: the wheels' side force."""
     c, s = math.cos(q[2]), math.sin(q[2])
     return -params.mass * (q_dot[0] * c + q_dot[1] * s) * q_dot[2]
 
 
-def generalized_velocity(state, params):
-    """q_dot = S(q) (v, w) of a state (x, y, theta, v, w), as a numpy 3-vector."""
+def generalized_velocity(state: Sequence[float], params: CartParameters) -> np.ndarray:
+    """Return q_dot = S(q) (v, w) of a state (x, y, theta, v, w), as a numpy 3-vector."""
     return kinematics_matrix(state, params) @ np.asarray(state[3:5], dtype=float)
 
 
-def generalized_acceleration(state, torque, params):
+def generalized_acceleration(state: Sequence[float], torque: Sequence[float],
+                             params: CartParameters) -> np.ndarray:
     """
-    q_ddot of the reduced dynamics: d/dt (S(q) nu) = S_dot nu + S nu_dot.
+    Return q_ddot of the reduced dynamics: d/dt (S(q) nu) = S_dot nu + S nu_dot.
 
     Used to check the reduced model against the full equation of motion (5).
     """
@@ -139,11 +165,18 @@ def generalized_acceleration(state, torque, params):
     ])
 
 
-def body_acceleration(v, w, torque, params, friction=(0.0, 0.0)):
+def body_acceleration(v: float, w: float, torque: Sequence[float], params: CartParameters,
+                      friction: Sequence[float] = (0.0, 0.0)) -> tuple[float, float]:
     """
-    (v_dot, w_dot) of the reduced dynamics S^T M S nu_dot = S^T E tau.
+    Return (v_dot, w_dot) of the reduced dynamics S^T M S nu_dot = S^T E tau.
 
     ``friction`` holds viscous coefficients (b_v, b_w) acting on v and w (0 in the paper).
+
+    See Also
+    --------
+    CartIntegrator.step : integrates these, inlined.
+    mass_matrix, input_matrix : the printed M and E, whose S^T M S and S^T E these invert.
+
     """
     tau_r, tau_l = torque
     rho = params.wheel_radius
@@ -166,20 +199,28 @@ class CartIntegrator:
         RK4 steps per call of :meth:`step` (the torque is held over all of them).
     friction : tuple of float
         Viscous coefficients (b_v, b_w) in N s and N m s (0 in the paper).
+
     """
 
-    def __init__(self, params, substeps=1, friction=(0.0, 0.0)):
+    def __init__(self, params: CartParameters, substeps: int = 1,
+                 friction: Sequence[float] = (0.0, 0.0)) -> None:
         if substeps < 1:
             raise ValueError(f'substeps must be >= 1, got {substeps!r}')
         self.params = params
         self.substeps = int(substeps)
         self.friction = (float(friction[0]), float(friction[1]))
 
-    def step(self, state, torque, period):
+    def step(self, state: Sequence[float], torque: Sequence[float],
+             period: float) -> tuple[float, float, float, float, float]:
         """
-        Advance state (x, y, theta, v, w) by ``period`` seconds; returns a new tuple.
+        Advance a state (x, y, theta, v, w) by ``period`` seconds; return the new one.
 
         A state that blows up comes back as NaNs rather than raising.
+
+        See Also
+        --------
+        body_acceleration : the reduced dynamics this integrates, written out.
+
         """
         p = self.params
         d = p.com_offset

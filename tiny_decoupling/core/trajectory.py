@@ -15,6 +15,9 @@ from functools import cached_property
 import math
 from typing import NamedTuple
 
+__all__ = ['AxleCurve', 'Circle', 'FigureEight', 'Line', 'make_reference', 'ReferenceSample',
+           'SHAPES', 'Sinusoid']
+
 _TWO_PI = 2.0 * math.pi
 
 
@@ -42,8 +45,8 @@ class Circle:
     initial_pose: tuple = (0.0, 0.0, 0.0)
     com_offset: float = 1.0
 
-    def sample(self, t):
-        """The reference at time t (s)."""
+    def sample(self, t: float) -> ReferenceSample:
+        """Return the reference at time t (s)."""
         x0, y0, th0 = self.initial_pose
         v, w, d = self.linear_velocity, self.angular_velocity, self.com_offset
         th = th0 + w * t
@@ -62,8 +65,8 @@ class Circle:
         )
 
 
-def _as_pose(value):
-    """``initial_pose`` as a tuple of 3 finite floats, or raise ValueError."""
+def _as_pose(value) -> tuple:
+    """Return ``initial_pose`` as a tuple of 3 finite floats, or raise ValueError."""
     try:
         pose = tuple(float(item) for item in value)
     except (TypeError, ValueError):
@@ -71,22 +74,6 @@ def _as_pose(value):
     if len(pose) != 3 or not all(map(math.isfinite, pose)):
         raise ValueError(f'initial_pose must be 3 finite numbers [x, y, theta], got {value!r}')
     return pose
-
-
-def _curve_rates(curve, t, vx, vy, acx, acy, jx, jy):
-    """
-    (|a_dot|, w, theta_ddot) of a curve from its first three derivatives at t.
-
-    w = (a_dot x a_ddot) / |a_dot|^2 and its derivative
-    theta_ddot = ((a_dot x a_dddot) - 2 w (a_dot . a_ddot)) / |a_dot|^2.
-    """
-    speed_sq = vx * vx + vy * vy
-    if not speed_sq > 0.0:
-        raise ValueError(f'the axle of {type(curve).__name__} stops at t = {t!r} s: its heading '
-                         'is undefined there (curves with a_dot = 0 are not allowed)')
-    w = (vx * acy - vy * acx) / speed_sq
-    theta_ddot = ((vx * jy - vy * jx) - 2.0 * w * (vx * acx + vy * acy)) / speed_sq
-    return math.sqrt(speed_sq), w, theta_ddot
 
 
 class AxleCurve:
@@ -137,26 +124,22 @@ class AxleCurve:
     _CELL_TURN = math.pi / 2.0   # largest heading excursion allowed within a table cell, rad
     _MAX_CELLS = 1 << 20
 
-    def axle(self, t):
+    def axle(self, t: float) -> tuple:
         """
-        The axle centre and its derivatives at time t (s), in the curve's local frame.
+        Return the axle centre and its derivatives at time t (s), in the curve's local frame.
 
         Returns
         -------
         tuple of float
             (a_x, a_y, a_x_dot, a_y_dot, a_x_ddot, a_y_ddot, a_x_dddot, a_y_dddot) in m and
             m/s^k.
+
         """
         raise NotImplementedError
 
-    def sample(self, t):
-        """The reference at time t (s): a :class:`ReferenceSample`."""
-        ax, ay, vx, vy, acx, acy, jx, jy = self.axle(t)
-        speed, w, theta_ddot = _curve_rates(self, t, vx, vy, acx, acy, jx, jy)
-        if self.reversing:
-            v, angle = -speed, math.atan2(-vy, -vx)
-        else:
-            v, angle = speed, math.atan2(vy, vx)
+    def sample(self, t: float) -> ReferenceSample:
+        """Return the reference at time t (s)."""
+        ax, ay, acx, acy, v, angle, w, theta_ddot = self._driving(t)
         origin_x, origin_y, start_x, start_y, cos0, sin0, theta0 = self._placement
         d = self.com_offset
         ax, ay = ax - start_x, ay - start_y
@@ -175,15 +158,31 @@ class AxleCurve:
 
     # The heading, made continuous.
 
+    def _driving(self, t):
+        """
+        Return (a_x, a_y, a_x_ddot, a_y_ddot, v, heading angle, w, theta_ddot) at t, locally.
+
+        The heading angle is the atan2 of the driving direction, w = (a_dot x a_ddot) /
+        |a_dot|^2 and theta_ddot = ((a_dot x a_dddot) - 2 w (a_dot . a_ddot)) / |a_dot|^2.
+        """
+        ax, ay, vx, vy, acx, acy, jx, jy = self.axle(t)
+        speed_sq = vx * vx + vy * vy
+        if not speed_sq > 0.0:
+            raise ValueError(f'the axle of {type(self).__name__} stops at t = {t!r} s: its '
+                             'heading is undefined there (curves with a_dot = 0 are not allowed)')
+        w = (vx * acy - vy * acx) / speed_sq
+        theta_ddot = ((vx * jy - vy * jx) - 2.0 * w * (vx * acx + vy * acy)) / speed_sq
+        if self.reversing:
+            return ax, ay, acx, acy, -math.sqrt(speed_sq), math.atan2(-vy, -vx), w, theta_ddot
+        return ax, ay, acx, acy, math.sqrt(speed_sq), math.atan2(vy, vx), w, theta_ddot
+
     def _heading_rates(self, t):
-        """(atan2 of the driving direction, w, theta_ddot) at t, in the local frame."""
-        _, _, vx, vy, acx, acy, jx, jy = self.axle(t)
-        _, w, theta_ddot = _curve_rates(self, t, vx, vy, acx, acy, jx, jy)
-        return (math.atan2(-vy, -vx) if self.reversing else math.atan2(vy, vx)), w, theta_ddot
+        """Return (atan2 of the driving direction, w, theta_ddot) at t, in the local frame."""
+        return self._driving(t)[5:]
 
     def _track(self, t_start, heading, t_end, max_step):
         """
-        The continuous heading at t_end, from its value at t_start, and its largest excursion.
+        Return the continuous heading at t_end, from its value at t_start, and its excursion.
 
         Steps of at most ``max_step`` s, each short enough that the heading predicted from w
         and theta_ddot turns by about _STEP_TURN at most; after each step the heading is
@@ -224,7 +223,7 @@ class AxleCurve:
             cells *= 4
 
     def _continuous_heading(self, t, angle):
-        """``angle`` (the atan2 of the driving direction at t) plus the right multiple of 2 pi."""
+        """Return ``angle`` (the atan2 of the driving direction at t) plus k 2 pi."""
         if self.velocity_period is None:
             estimate = self._track(0.0, self._heading_rates(0.0)[0], t, 1.0)[0]
         else:
@@ -236,7 +235,7 @@ class AxleCurve:
 
     @cached_property
     def _placement(self):
-        """World offsets: where the local frame's axle start goes, and the frame's rotation."""
+        """Return where the local frame's axle start goes in the world, and its rotation."""
         x0, y0, theta0 = self.initial_pose
         start_x, start_y = self.axle(0.0)[:2]
         heading = theta0 + self._continuous_heading(0.0, self._heading_rates(0.0)[0])
@@ -265,12 +264,12 @@ class Line(AxleCurve):
         _validate(self)
 
     @property
-    def reversing(self):
-        """True when the cart drives backwards (``linear_velocity`` < 0)."""
+    def reversing(self) -> bool:
+        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
         return self.linear_velocity < 0.0
 
-    def axle(self, t):
-        """The axle (v t, 0) and its derivatives; see :meth:`AxleCurve.axle`."""
+    def axle(self, t: float) -> tuple:
+        """Return a(t) = (v t, 0) and its derivatives; see :meth:`AxleCurve.axle`."""
         v = self.linear_velocity
         return (v * t, 0.0, v, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -298,12 +297,12 @@ class FigureEight(AxleCurve):
         _validate(self)
 
     @property
-    def velocity_period(self):
-        """The velocity repeats every lap."""
+    def velocity_period(self) -> float:
+        """Return the period of the velocity: one lap."""
         return self.period
 
-    def axle(self, t):
-        """The lemniscate and its derivatives; see :meth:`AxleCurve.axle`."""
+    def axle(self, t: float) -> tuple:
+        """Return the lemniscate and its derivatives; see :meth:`AxleCurve.axle`."""
         rate = _TWO_PI / self.period
         a = self.size
         s1, c1 = math.sin(rate * t), math.cos(rate * t)
@@ -338,17 +337,17 @@ class Sinusoid(AxleCurve):
         _validate(self)
 
     @property
-    def reversing(self):
-        """True when the cart drives backwards (``linear_velocity`` < 0)."""
+    def reversing(self) -> bool:
+        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
         return self.linear_velocity < 0.0
 
     @property
-    def velocity_period(self):
-        """The velocity repeats every ``period``."""
+    def velocity_period(self) -> float:
+        """Return the period of the velocity: ``period``."""
         return self.period
 
-    def axle(self, t):
-        """The sinusoid and its derivatives; see :meth:`AxleCurve.axle`."""
+    def axle(self, t: float) -> tuple:
+        """Return the sinusoid and its derivatives; see :meth:`AxleCurve.axle`."""
         rate = _TWO_PI / self.period
         a = self.amplitude
         s, c = math.sin(rate * t), math.cos(rate * t)
@@ -365,7 +364,7 @@ _CONDITIONS = {'> 0': lambda x: x > 0.0, '>= 0': lambda x: x >= 0.0, '!= 0': lam
 
 
 def _checked(shape_class, values, limits):
-    """``values`` of a shape's fields as floats (and a pose tuple), or raise ValueError."""
+    """Return ``values`` of a shape's fields as floats (and a pose tuple), or raise ValueError."""
     checked = {}
     for name, value in values.items():
         if name == 'initial_pose':
@@ -391,7 +390,7 @@ def _validate(shape):
         object.__setattr__(shape, name, value)
 
 
-def make_reference(shape, /, **values):
+def make_reference(shape: str, /, **values) -> Circle | Line | FigureEight | Sinusoid:
     """
     Build a reference cart by shape name from parameter values.
 
@@ -418,6 +417,7 @@ def make_reference(shape, /, **values):
         For an unknown shape, or naming the parameter that is not finite or out of range:
         size > 0, period > 0, amplitude >= 0, com_offset >= 0, linear_velocity != 0 for a
         line or sinusoid, initial_pose 3 finite numbers.
+
     """
     if shape not in SHAPES:
         raise ValueError(f'shape must be one of {", ".join(SHAPES)}, got {shape!r}')

@@ -9,18 +9,25 @@ A run is a rosbag2 bag with the topics (under an optional namespace such as ``/c
 - ``wheel_torques``: ``std_msgs/msg/Float64MultiArray``, ``data = [tau_right, tau_left]``.
 
 `load_run` turns it into a `RunData` of numpy arrays, `tracking_error` pairs the cart's
-samples with the reference's, and `summarize` reduces a run to a few numbers. `load_run`
-reads the messages' CDR bytes in place (:mod:`.cdr`); only a message that reader does not
-take sends it to rclpy, which it imports then.
+samples with the reference's, and `summarize` reduces a run to a few numbers, those of
+`tiny_decoupling.core.metrics`. `load_run` reads the messages' CDR bytes in place
+(:mod:`tiny_decoupling.bags.cdr`); only a message that reader does not take sends it to
+rclpy, which it imports then.
 """
 
 from dataclasses import dataclass, field
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
 from tiny_decoupling.bags.cdr import OdometryReader, read_float64_array
+from tiny_decoupling.core.control import wrap_angle
+from tiny_decoupling.core.metrics import SETTLE_THRESHOLD_M, tracking_metrics
+
+__all__ = ['fit_circle', 'load_run', 'ODOM_TOPIC', 'REFERENCE_TOPIC', 'resolve_topic', 'RunData',
+           'summarize', 'TORQUE_TOPIC', 'tracking_error', 'TrackingError', 'yaw_from_quaternion']
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 TORQUE_TYPE = 'std_msgs/msg/Float64MultiArray'
@@ -64,6 +71,7 @@ class RunData:
         Namespace of the cart's topics in that bag ('' for the root).
     notes : list of str
         What the loader noticed: missing topics, how torques were timed, skipped messages.
+
     """
 
     odom_time: np.ndarray = field(default_factory=_empty)
@@ -95,23 +103,23 @@ class RunData:
                 raise ValueError(f'{group} arrays differ in length: {lengths}')
 
     @property
-    def has_odom(self):
-        """Whether the run holds at least one sample of the cart."""
+    def has_odom(self) -> bool:
+        """Say whether the run holds at least one sample of the cart."""
         return self.odom_time.size > 0
 
     @property
-    def has_reference(self):
-        """Whether the run holds at least one sample of the reference cart."""
+    def has_reference(self) -> bool:
+        """Say whether the run holds at least one sample of the reference cart."""
         return self.reference_time.size > 0
 
     @property
-    def has_torque(self):
-        """Whether the run holds at least one wheel torque command."""
+    def has_torque(self) -> bool:
+        """Say whether the run holds at least one wheel torque command."""
         return self.torque_time.size > 0
 
     @property
-    def start_time(self):
-        """Earliest time of any sample in s, or 0.0 for an empty run."""
+    def start_time(self) -> float:
+        """Return the earliest time of any sample in s, or 0.0 for an empty run."""
         firsts = [t[0] for t in (self.odom_time, self.reference_time, self.torque_time)
                   if t.size]
         return float(min(firsts)) if firsts else 0.0
@@ -141,6 +149,7 @@ class TrackingError:
     method : str
         'stamp' (equal stamps), 'interpolated' (reference interpolated at the cart's stamps)
         or 'none' (nothing to pair).
+
     """
 
     time: np.ndarray
@@ -149,26 +158,9 @@ class TrackingError:
     method: str
 
 
-def wrap_angle(angle):
+def yaw_from_quaternion(z: np.ndarray | float, w: np.ndarray | float) -> np.ndarray | float:
     """
-    Wrap angles to (-pi, pi].
-
-    Parameters
-    ----------
-    angle : array_like
-        Angles in rad.
-
-    Returns
-    -------
-    numpy.ndarray or float
-        angle + 2 pi k in (-pi, pi].
-    """
-    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
-
-
-def yaw_from_quaternion(z, w):
-    """
-    Heading of a planar pose from its quaternion, wrapped to (-pi, pi].
+    Return the heading of a planar pose from its quaternion, wrapped to (-pi, pi].
 
     Parameters
     ----------
@@ -180,13 +172,14 @@ def yaw_from_quaternion(z, w):
     -------
     numpy.ndarray or float
         theta = 2 atan2(z, w), wrapped.
+
     """
     return wrap_angle(2.0 * np.arctan2(z, w))
 
 
-def resolve_topic(namespace, name):
+def resolve_topic(namespace: str, name: str) -> str:
     """
-    Fully qualified name of a relative topic under a namespace.
+    Return the fully qualified name of a relative topic under a namespace.
 
     Parameters
     ----------
@@ -199,12 +192,13 @@ def resolve_topic(namespace, name):
     -------
     str
         E.g. '/cart1/odom', or '/odom' for the root namespace.
+
     """
     parts = [part for part in namespace.split('/') if part]
     return '/' + '/'.join(parts + [name.strip('/')])
 
 
-def tracking_error(run):
+def tracking_error(run: RunData) -> TrackingError:
     """
     Pair the cart's samples with the reference's and compute the errors.
 
@@ -223,6 +217,7 @@ def tracking_error(run):
     -------
     TrackingError
         Errors at the paired samples, empty with method 'none' if there are none.
+
     """
     none = TrackingError(_empty(), _empty(), _empty(), 'none')
     if not (run.has_odom and run.has_reference):
@@ -255,48 +250,9 @@ def tracking_error(run):
     return TrackingError(time, position_error, heading_error, method)
 
 
-def settling_time(time, error, threshold):
+def fit_circle(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float] | None:
     """
-    First time after which an error stays below a threshold for the rest of the series.
-
-    Parameters
-    ----------
-    time : array_like
-        Sample times, increasing, s.
-    error : array_like
-        Non-negative error at those times; NaN counts as not below the threshold.
-    threshold : float
-        Threshold, same unit as the error.
-
-    Returns
-    -------
-    float or None
-        Time since ``time[0]`` in s: 0.0 if every sample is below the threshold, None if the
-        last one is not (or the series is empty). Otherwise, with j the last sample not
-        below the threshold, the crossing between samples j and j + 1, linearly
-        interpolated in the error (sample j + 1 itself if error j is not finite).
-    """
-    time = np.asarray(time, dtype=float)
-    error = np.asarray(error, dtype=float)
-    if error.size == 0:
-        return None
-    below = error < threshold  # False for NaN
-    if not below[-1]:
-        return None
-    above = np.flatnonzero(~below)
-    if above.size == 0:
-        return 0.0
-    j = int(above[-1])
-    fraction = 1.0  # not interpolable (error j is NaN or infinite): take sample j + 1
-    if np.isfinite(error[j]):
-        fraction = (error[j] - threshold) / (error[j] - error[j + 1])
-    crossing = time[j] + fraction * (time[j + 1] - time[j])
-    return float(crossing - time[0])
-
-
-def fit_circle(x, y):
-    """
-    Least-squares circle through planar points (algebraic fit of Kasa).
+    Fit a circle through planar points by least squares (the algebraic fit of Kasa).
 
     Solves 2 a x + 2 b y + c = x^2 + y^2 in the least-squares sense; the centre is (a, b)
     and the radius sqrt(c + a^2 + b^2).
@@ -311,6 +267,7 @@ def fit_circle(x, y):
     tuple of float or None
         (x_centre, y_centre, radius, rms_residual), the residual being the rms of
         |distance to centre| - radius; None if the points do not determine a circle.
+
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -332,15 +289,12 @@ def fit_circle(x, y):
             float(np.sqrt(np.mean(residual ** 2))))
 
 
-def _optional_float(value):
-    return None if value is None else float(value)
-
-
-def summarize(run, *, settle_threshold_m=0.01):
+def summarize(run: RunData, *, settle_threshold_m: float = SETTLE_THRESHOLD_M) -> dict:
     """
     Reduce a run to the numbers that say whether the cart tracked the reference.
 
-    Errors are taken at the samples paired by `tracking_error` (equal stamps in lockstep).
+    These are what sim writes to ``summary.json``. Errors are taken at the samples paired by
+    `tracking_error` (equal stamps in lockstep).
 
     Parameters
     ----------
@@ -359,72 +313,28 @@ def summarize(run, *, settle_threshold_m=0.01):
         ``paired_samples``, ``pairing``
             Number of cart/reference pairs and how they were paired ('stamp',
             'interpolated' or 'none').
-        ``final_position_error_m``
-            |p_r - p| at the last paired sample, m.
-        ``final_heading_error_rad``
-            theta_r - theta wrapped to (-pi, pi] at the last paired sample, rad.
-        ``rms_position_error_m``
-            sqrt(mean |p_r - p|^2) over every paired sample of the run, start transient
-            included, m.
-        ``tail_rms_position_error_m``
-            The same over the paired samples in the second half of the paired time span
-            (t >= (t_first + t_last) / 2): the steady-state error, m.
-        ``max_position_error_m``
-            Largest |p_r - p| over the paired samples, m.
-        ``time_to_1cm_s``
-            `settling_time` of the position error with ``settle_threshold_m``: seconds since
-            the first paired sample after which the error stays below the threshold to
-            the end of the run; None if it never does.
-        ``settle_threshold_m``
-            The threshold used, m.
-        ``max_abs_torque_nm``
-            max(|tau_right|, |tau_left|) over all commands, N m; None without torques.
+        ``final_position_error_m`` ... ``max_abs_torque_nm``
+            The metrics of `tiny_decoupling.core.metrics.tracking_metrics` of the paired
+            samples and every torque command: None when nothing could be paired (or no
+            torque was), NaN where the cart's state is NaN.
         ``torque_samples``
             Number of torque commands.
         ``finite``
             Whether every recorded state and torque is finite (False after a divergence).
 
-        Errors are None when nothing could be paired; NaN where the cart's state is NaN.
     """
     error = tracking_error(run)
-    summary = {
+    return {
         'steps': int(run.odom_time.size),
-        'sim_duration_s': (float(run.odom_time[-1] - run.odom_time[0]) if run.has_odom
-                           else None),
+        'sim_duration_s': float(run.odom_time[-1] - run.odom_time[0]) if run.has_odom else None,
         'paired_samples': int(error.time.size),
         'pairing': error.method,
-        'final_position_error_m': None,
-        'final_heading_error_rad': None,
-        'rms_position_error_m': None,
-        'tail_rms_position_error_m': None,
-        'max_position_error_m': None,
-        'time_to_1cm_s': None,
-        'settle_threshold_m': float(settle_threshold_m),
-        'max_abs_torque_nm': None,
+        **tracking_metrics(error.time, error.position_error, (run.tau_right, run.tau_left),
+                           error.heading_error, settle_threshold_m),
         'torque_samples': int(run.torque_time.size),
         'finite': all(bool(np.all(np.isfinite(getattr(run, name))))
                       for names in _GROUPS.values() for name in names),
     }
-    if error.time.size:
-        tail = error.time >= 0.5 * (error.time[0] + error.time[-1])
-        summary.update({
-            'final_position_error_m': float(error.position_error[-1]),
-            'final_heading_error_rad': float(error.heading_error[-1]),
-            'rms_position_error_m': float(np.sqrt(np.mean(error.position_error ** 2))),
-            'tail_rms_position_error_m': float(
-                np.sqrt(np.mean(error.position_error[tail] ** 2))),
-            'max_position_error_m': float(np.max(error.position_error)),
-            'time_to_1cm_s': _optional_float(
-                settling_time(error.time, error.position_error, settle_threshold_m)),
-        })
-    if run.has_torque:
-        summary['max_abs_torque_nm'] = float(
-            np.max(np.abs(np.concatenate([run.tau_right, run.tau_left]))))
-    return summary
-
-
-def _stamp_seconds(stamp):
-    return stamp.sec + stamp.nanosec * 1e-9
 
 
 def _odometry_row(stamp_seconds, position, orientation, v_x, w):
@@ -436,8 +346,10 @@ def _odometry_row(stamp_seconds, position, orientation, v_x, w):
 
 def _read_odometry(reader, data):
     """
-    The row of a serialized Odometry: read in place (:mod:`.cdr`), or through rclpy for
-    anything the CDR reader does not take (another encapsulation, say).
+    Return the row of a serialized Odometry.
+
+    It is read in place (:mod:`tiny_decoupling.bags.cdr`), or through rclpy for anything
+    the CDR reader does not take (another encapsulation, say).
     """
     try:
         stamp_ns, position, orientation, (v_x, _, w) = reader.read(data)
@@ -445,17 +357,16 @@ def _read_odometry(reader, data):
         from nav_msgs.msg import Odometry
         from rclpy.serialization import deserialize_message
         message = deserialize_message(data, Odometry)
-        pose, twist = message.pose.pose, message.twist.twist
+        pose, twist, stamp = message.pose.pose, message.twist.twist, message.header.stamp
         q = pose.orientation
-        return _odometry_row(_stamp_seconds(message.header.stamp),
-                             (pose.position.x, pose.position.y), (q.x, q.y, q.z, q.w),
-                             twist.linear.x, twist.angular.z)
+        return _odometry_row(stamp.sec + stamp.nanosec * 1e-9, (pose.position.x, pose.position.y),
+                             (q.x, q.y, q.z, q.w), twist.linear.x, twist.angular.z)
     sec, nanosec = divmod(stamp_ns, 1_000_000_000)
     return _odometry_row(sec + nanosec * 1e-9, position, orientation, v_x, w)
 
 
 def _read_torques(data):
-    """The data of a serialized Float64MultiArray, in place or through rclpy."""
+    """Return the data of a serialized Float64MultiArray, read in place or through rclpy."""
     try:
         return read_float64_array(data)
     except ValueError:
@@ -482,7 +393,42 @@ def _torque_times(odom_log_ns, odom_time, torque_log_ns, notes):
     return np.asarray(odom_time, dtype=float)[order][np.clip(index, 0, None)]
 
 
-def load_run(bag_dir, namespace=''):
+def _read_rows(messages, topics):
+    """
+    Sort a bag's messages into rows of each group (odom, reference, torque).
+
+    Returns the rows, the log times of the odom and torque messages, and notes of the
+    messages skipped and the topics without any.
+    """
+    rows = {'odom': [], 'reference': [], 'torque': []}
+    log_ns = {'odom': [], 'torque': []}
+    skipped = {}
+    readers = {topic: OdometryReader() for topic, (group, _) in topics.items()
+               if group != 'torque'}
+    for topic, type_name, log_time_ns, data in messages:
+        if topic not in topics:
+            continue
+        group, expected_type = topics[topic]
+        if type_name != expected_type:
+            skipped[topic] = f'type {type_name}, expected {expected_type}'
+            continue
+        if group == 'torque':
+            values = _read_torques(data)
+            if len(values) != 2:
+                skipped[topic] = f'{len(values)} values, expected [tau_right, tau_left]'
+                continue
+            rows[group].append((values[0], values[1]))
+        else:
+            rows[group].append(_read_odometry(readers[topic], data))
+        if group in log_ns:
+            log_ns[group].append(log_time_ns)
+    notes = [f'skipped messages on {topic}: {reason}' for topic, reason in skipped.items()]
+    notes += [f'no usable messages on {topic}' for topic, (group, _) in topics.items()
+              if not rows[group]]
+    return rows, log_ns, notes
+
+
+def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
     """
     Read a run from a rosbag2 bag directory.
 
@@ -501,6 +447,7 @@ def load_run(bag_dir, namespace=''):
     -------
     RunData
         The run.
+
     """
     from tiny_decoupling.bags.bag import read_messages
 
@@ -509,39 +456,12 @@ def load_run(bag_dir, namespace=''):
         resolve_topic(namespace, REFERENCE_TOPIC): ('reference', ODOM_TYPE),
         resolve_topic(namespace, TORQUE_TOPIC): ('torque', TORQUE_TYPE),
     }
-    rows = {'odom': [], 'reference': [], 'torque': []}
-    log_ns = {'odom': [], 'torque': []}
-    skipped = {}
-    readers = {topic: OdometryReader() for topic, (group, _) in topics.items()
-               if group != 'torque'}
-    for topic, type_name, log_time_ns, data in read_messages(bag_dir, topics=list(topics)):
-        if topic not in topics:
-            continue
-        group, expected_type = topics[topic]
-        if type_name != expected_type:
-            skipped[topic] = f'type {type_name}, expected {expected_type}'
-            continue
-        if group == 'torque':
-            values = _read_torques(data)
-            if len(values) != 2:
-                skipped[topic] = f'{len(values)} values, expected [tau_right, tau_left]'
-                continue
-            rows[group].append((values[0], values[1]))
-        else:
-            rows[group].append(_read_odometry(readers[topic], data))
-        if group in log_ns:
-            log_ns[group].append(log_time_ns)
-
-    notes = [f'skipped messages on {topic}: {reason}' for topic, reason in skipped.items()]
-    for topic, (group, _) in topics.items():
-        if not rows[group]:
-            notes.append(f'no usable messages on {topic}')
+    rows, log_ns, notes = _read_rows(read_messages(bag_dir, topics=list(topics)), topics)
     arrays = {}
     for group in ('odom', 'reference'):
         values = np.array(rows[group], dtype=float).reshape(-1, 6)
         values[:, 3] = wrap_angle(values[:, 3])
-        for name, column in zip(_GROUPS[group], values.T):
-            arrays[name] = column
+        arrays.update(zip(_GROUPS[group], values.T))
     torques = np.array(rows['torque'], dtype=float).reshape(-1, 2)
     arrays['tau_right'], arrays['tau_left'] = torques[:, 0], torques[:, 1]
     arrays['torque_time'] = (

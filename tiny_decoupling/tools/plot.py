@@ -1,14 +1,16 @@
 """
 Figures of a recorded run: the paper's figures 3 to 5, the position error and the torques.
 
-``plot BAG [--out DIR] [--namespace NS]`` reads a bag with `tiny_decoupling.tools.analysis.load_run`
-and writes PNGs next to it. Figures are drawn on `matplotlib.figure.Figure` objects with the
-Agg canvas, so no display and no pyplot state are involved.
+``plot BAG [--out DIR] [--namespace NS] [--summary]`` reads a bag with
+`tiny_decoupling.tools.analysis.load_run` and writes PNGs next to it. Figures are drawn on
+`matplotlib.figure.Figure` objects with the Agg canvas, so no display and no pyplot state
+are involved.
 """
 
 import argparse
 import json
 import logging
+import os
 from pathlib import Path
 import sys
 
@@ -16,8 +18,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 import numpy as np
 
-from tiny_decoupling.tools.analysis import fit_circle, settling_time, summarize, tracking_error
+from tiny_decoupling.core.metrics import SETTLE_THRESHOLD_M, settling_time, tracking_metrics
 from tiny_decoupling.nodes.lifetime import StopSignals
+from tiny_decoupling.tools.analysis import (
+    fit_circle, load_run, RunData, summarize, tracking_error)
+
+__all__ = ['FIGURES', 'figure_position_error', 'figure_reference_path', 'figure_tracking_path',
+           'figure_velocity', 'figure_wheel_torques', 'main', 'make_figures']
 
 LOGGER = logging.getLogger(__name__)
 
@@ -63,8 +70,8 @@ def _title_suffix(run):
     return f'\n{label}' if label else ''
 
 
-def figure_reference_path(run):
-    """Paper fig. 3: the reference cart's x-y path."""
+def figure_reference_path(run: RunData) -> Figure:
+    """Draw paper fig. 3: the reference cart's x-y path."""
     figure, axes = _new_figure(6.5, 6.0)
     x, y = run.reference_x, run.reference_y
     axes.plot(x, y, color=REFERENCE_COLOR, linewidth=1.8, label='reference cart (point c)')
@@ -93,15 +100,12 @@ def _legend_with_notes(axes, lines):
 
 
 def _convergence_window(run, error):
-    """Bounding box of both paths from the start until the cart has converged, or None."""
-    summary_time = None
-    if error.time.size:
-        settle = settling_time(error.time, error.position_error, 0.01)
-        if settle is not None:
-            summary_time = error.time[0] + settle
-    if summary_time is None:
+    """Return the box of both paths from the start until the cart has converged, or None."""
+    settle = settling_time(error.time, error.position_error, SETTLE_THRESHOLD_M)
+    if settle is None:
         return None
-    t_end = summary_time + 0.1 * (summary_time - run.start_time) + 1e-9
+    settled = error.time[0] + settle
+    t_end = settled + 0.1 * (settled - run.start_time) + 1e-9
     cart = run.odom_time <= t_end
     reference = run.reference_time <= t_end
     xs = np.concatenate([run.odom_x[cart], run.reference_x[reference]])
@@ -128,9 +132,9 @@ def _draw_paths(axes, run, marker_size):
     axes.set_ylabel('y [m]')
 
 
-def figure_tracking_path(run):
+def figure_tracking_path(run: RunData) -> Figure:
     """
-    Paper fig. 4: the cart's path from its start onto the reference path.
+    Draw paper fig. 4: the cart's path from its start onto the reference path.
 
     When the start transient is small next to the whole path, a second panel zooms on it.
     """
@@ -158,8 +162,8 @@ def figure_tracking_path(run):
     return figure
 
 
-def figure_velocity(run):
-    """Paper fig. 5: the cart's v and w over time, the reference's dashed."""
+def figure_velocity(run: RunData) -> Figure:
+    """Draw paper fig. 5: the cart's v and w over time, the reference's dashed."""
     figure, (speed_axes, rate_axes) = _new_figure(7.5, 6.0, rows=2, sharex=True)
     t0 = run.start_time
     speed_axes.plot(run.odom_time - t0, run.odom_v, color=CART_COLOR, label='cart v')
@@ -177,8 +181,8 @@ def figure_velocity(run):
     return figure
 
 
-def figure_position_error(run, settle_threshold_m=0.01):
-    """Position error |p_r - p| over time on a log scale, with the settling threshold."""
+def figure_position_error(run: RunData, settle_threshold_m: float = SETTLE_THRESHOLD_M) -> Figure:
+    """Draw the position error |p_r - p| over time on a log scale, with the threshold."""
     figure, axes = _new_figure(7.5, 4.5)
     error = tracking_error(run)
     t0 = run.start_time
@@ -186,14 +190,15 @@ def figure_position_error(run, settle_threshold_m=0.01):
     axes.semilogy(error.time - t0, shown, color=CART_COLOR, label='|p_r - p|')
     axes.axhline(settle_threshold_m, color='tab:red', linestyle=':', linewidth=1.5,
                  label=f'{settle_threshold_m * 100:g} cm')
-    summary = summarize(run, settle_threshold_m=settle_threshold_m)
-    settle = summary['time_to_1cm_s']
+    metrics = tracking_metrics(error.time, error.position_error,
+                               settle_threshold_m=settle_threshold_m)
+    settle = metrics['time_to_1cm_s']
     if settle is not None:
         axes.axvline(error.time[0] - t0 + settle, color='gray', linestyle='--', linewidth=1.0,
                      label=f'below {settle_threshold_m * 100:g} cm from {settle:.3f} s')
-    lines = [f'final error {summary["final_position_error_m"]:.3g} m',
-             f'rms over the run {summary["rms_position_error_m"]:.3g} m',
-             f'{summary["paired_samples"]} samples paired by {summary["pairing"]}']
+    lines = [f'final error {metrics["final_position_error_m"]:.3g} m',
+             f'rms over the run {metrics["rms_position_error_m"]:.3g} m',
+             f'{error.time.size} samples paired by {error.method}']
     not_finite = np.flatnonzero(~np.isfinite(error.position_error))
     if not_finite.size:
         lines.append(f'not finite from {error.time[not_finite[0]] - t0:.3f} s')
@@ -204,8 +209,8 @@ def figure_position_error(run, settle_threshold_m=0.01):
     return figure
 
 
-def figure_wheel_torques(run):
-    """Right and left wheel torque commands over time."""
+def figure_wheel_torques(run: RunData) -> Figure:
+    """Draw the right and left wheel torque commands over time."""
     figure, axes = _new_figure(7.5, 4.5)
     t0 = run.start_time
     axes.plot(run.torque_time - t0, run.tau_right, color=RIGHT_COLOR, linewidth=1.2,
@@ -254,13 +259,13 @@ def _missing(run, needs):
     return missing
 
 
-def make_figures(run, out_dir):
+def make_figures(run: RunData, out_dir: str | os.PathLike) -> list[Path]:
     """
     Write the figures of a run as PNGs; skip (and log) those whose data is missing.
 
     Parameters
     ----------
-    run : tiny_decoupling.tools.analysis.RunData
+    run : RunData
         The run.
     out_dir : str or os.PathLike
         Directory for the PNGs, created if needed.
@@ -269,6 +274,7 @@ def make_figures(run, out_dir):
     -------
     list of pathlib.Path
         The files written, in the order of `FIGURES`.
+
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -285,7 +291,7 @@ def make_figures(run, out_dir):
 
 
 def _topics_hint(bag_dir):
-    """Name the bag's topics, to help choose --namespace; '' if they cannot be read."""
+    """Return the names of the bag's topics, to help choose --namespace; '' if unreadable."""
     from mcap.exceptions import McapError
 
     from tiny_decoupling.bags.bag import read_metadata
@@ -298,8 +304,21 @@ def _topics_hint(bag_dir):
     return f' (the bag has {", ".join(names)})' if names else ' (the bag has no topics)'
 
 
-def main(args=None):
-    """Command line: ``plot BAG [--out DIR] [--namespace NS] [--summary]``."""
+def main(argv: list[str] | None = None) -> int:
+    """
+    Run the command line ``plot BAG [--out DIR] [--namespace NS] [--summary]``.
+
+    Parameters
+    ----------
+    argv : list of str or None
+        The arguments, without the program name; None reads ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        The exit code: 0, or 1 when the bag cannot be read or holds no usable data.
+
+    """
     parser = argparse.ArgumentParser(
         prog='plot', description='Draw the figures of a recorded tiny_decoupling run.')
     parser.add_argument('bag', type=Path, help='rosbag2 bag directory of the run')
@@ -309,7 +328,7 @@ def main(args=None):
                         help="namespace of the cart's topics, e.g. /cart1 (default: none)")
     parser.add_argument('--summary', action='store_true',
                         help='also print the run summary as JSON')
-    options = parser.parse_args(args)
+    options = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format='%(message)s', stream=sys.stderr)
     # A stop signal raises KeyboardInterrupt: plot stops where it is, with exit code 0.
     signals = StopSignals(interrupt=True)
@@ -323,8 +342,6 @@ def main(args=None):
 def _plot(options):
     """Draw the figures that ``options`` ask for; return the exit code."""
     from mcap.exceptions import McapError
-
-    from tiny_decoupling.tools.analysis import load_run
 
     try:
         run = load_run(options.bag, namespace=options.namespace)

@@ -1,0 +1,354 @@
+"""
+The runs of ``compare``: tracking laws on several carts and references, the math core only.
+
+The project's question is whether the paper's law holds for physical carts (I > m d^2) and
+whether the io_linearization law does. `default_configurations` lists the runs that answer
+it: every law on the paper's cart, on physical carts and on a small cart, for every
+reference shape, with and without feed-forward; then a model-mismatch row (the controller's
+mass and inertia 10 % off the plant's, plant friction on) and a torque-limit row.
+`run_comparison` runs them with `tiny_decoupling.core.closed_loop.run_closed_loop`, in parallel
+processes, and `measure` reduces each run to the numbers of `tiny_decoupling.core.metrics`.
+"""
+
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+import math
+import os
+import signal
+import time
+
+import numpy as np
+
+from tiny_decoupling.core.closed_loop import ClosedLoopResult, run_closed_loop
+from tiny_decoupling.core.control import LAWS
+from tiny_decoupling.core.metrics import tracking_metrics
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import Circle, FigureEight, make_reference
+from tiny_decoupling.nodes.lifetime import end_with_parent, STOP_SIGNALS
+
+__all__ = ['build_reference', 'CARTS', 'Configuration', 'controller_model',
+           'default_configurations', 'default_jobs', 'measure', 'Outcome', 'PLOT_SAMPLES',
+           'REFERENCES', 'run_comparison', 'run_configuration', 'Settings', 'start_state']
+
+# Carts, by name. The small cart is 25 kg with a yaw inertia of I - m d^2 = 1.75 kg m^2
+# about its axle, i.e. about 0.65 m across: a half track R of 0.25 m fits it, 0.5 m does not.
+CARTS = {
+    'paper': CartParameters(mass=10.0, inertia=5.0, wheel_radius=0.05, half_track=0.5,
+                            com_offset=1.0),
+    'inertia_10.5': CartParameters(mass=10.0, inertia=10.5, wheel_radius=0.05, half_track=0.5,
+                                   com_offset=1.0),
+    'inertia_15': CartParameters(mass=10.0, inertia=15.0, wheel_radius=0.05, half_track=0.5,
+                                 com_offset=1.0),
+    'inertia_50': CartParameters(mass=10.0, inertia=50.0, wheel_radius=0.05, half_track=0.5,
+                                 com_offset=1.0),
+    'small': CartParameters(mass=25.0, inertia=4.0, wheel_radius=0.05, half_track=0.25,
+                            com_offset=0.3),
+}
+
+# Reference shapes, by name: the values given to `make_reference` (the reference cart's
+# com_offset is the tracked cart's, so that the reference is a motion that cart can make).
+# Both start with point c at the origin, heading 0: the figure eight's axle leaves its
+# crossing at pi/4 in its own frame, so that frame is turned by -pi/4.
+REFERENCES = {
+    'circle': {'linear_velocity': 2.5, 'angular_velocity': 1.0, 'initial_pose': (0.0, 0.0, 0.0)},
+    'figure_eight': {'size': 2.0, 'period': 20.0, 'initial_pose': (0.0, 0.0, -math.pi / 4.0)},
+}
+
+# At most this many samples of each error series are kept for the plot.
+PLOT_SAMPLES = 4000
+
+
+@dataclass(frozen=True)
+class Settings:
+    """
+    What every run of a comparison shares.
+
+    Attributes
+    ----------
+    period : float
+        Control period, s (the torque is held over it).
+    duration : float
+        Simulated time of each run, s.
+    k0, k1 : float
+        Position and velocity gains, 1/s^2 and 1/s.
+    start_offset : tuple of float
+        The cart's start pose (x, y, theta) in the frame of the reference's start pose; the
+        cart starts at rest.
+    max_position_error : float
+        A run whose position error exceeds this stops and is reported diverged, m.
+    substeps : int
+        RK4 steps of the plant per control period.
+
+    """
+
+    period: float = 1e-3
+    duration: float = 20.0
+    k0: float = 1000.0
+    k1: float = 100.0
+    start_offset: tuple = (0.1, 1.0, 0.0)
+    max_position_error: float = 5.0
+    substeps: int = 1
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """
+    One run of the comparison.
+
+    Attributes
+    ----------
+    law : str
+        A key of `tiny_decoupling.core.control.LAWS`.
+    cart : str
+        A key of `CARTS`: the plant.
+    reference : str
+        A key of `REFERENCES`.
+    feedforward : bool
+        Whether the law adds the reference's acceleration.
+    model_error : tuple of float
+        Relative error of the controller's (mass, inertia) against the plant's: (0.1, -0.1)
+        gives the controller a mass 10 % high and an inertia 10 % low.
+    friction : tuple of float
+        The plant's viscous friction (b_v, b_w), N s/m and N m s; the controller ignores it.
+    max_torque : float
+        Limit of each wheel's torque, N m (0: none).
+    group : str
+        'matrix' for the runs of the main table, else what the row is for.
+
+    """
+
+    law: str
+    cart: str
+    reference: str
+    feedforward: bool
+    model_error: tuple = (0.0, 0.0)
+    friction: tuple = (0.0, 0.0)
+    max_torque: float = 0.0
+    group: str = 'matrix'
+
+    @property
+    def conditions(self) -> str:
+        """Say what differs from the ideal run, in words ('' if nothing)."""
+        parts = []
+        if any(self.model_error):
+            parts.append('model m {:+.0%}, I {:+.0%}'.format(*self.model_error))
+        if any(self.friction):
+            parts.append('friction b_v {:g} N s/m, b_w {:g} N m s'.format(*self.friction))
+        if self.max_torque:
+            parts.append(f'torque limit {self.max_torque:g} N m')
+        return '; '.join(parts)
+
+
+@dataclass
+class Outcome:
+    """
+    The result of one run, reduced.
+
+    Attributes
+    ----------
+    configuration : Configuration
+        What was run.
+    metrics : dict
+        See `measure`.
+    time, position_error : numpy.ndarray
+        The position error of point c (m) against time (s), thinned to at most
+        `PLOT_SAMPLES` samples (the last one kept); for the plot.
+    wall_time : float
+        Wall time of the run, s.
+
+    """
+
+    configuration: Configuration
+    metrics: dict
+    time: np.ndarray
+    position_error: np.ndarray
+    wall_time: float
+
+
+def default_configurations(references: Sequence[str] = tuple(REFERENCES)) -> list[Configuration]:
+    """
+    List the runs that answer the project's question.
+
+    Every law x cart x reference (keys of `REFERENCES`) x feed-forward (off, on), then the
+    model-mismatch rows (io_linearization, circle: the controller's mass 10 % high and
+    inertia 10 % low, which halves its I - m d^2 for the cart with I = 15 and flips its sign
+    for the cart with I = 10.5; plant friction b_v = 2 N s/m, b_w = 1 N m s) and the
+    torque-limit row (io_linearization on the cart with the largest torques, limited to
+    50 N m a wheel).
+    """
+    configurations = [
+        Configuration(law, cart, reference, feedforward)
+        for law in LAWS for cart in CARTS for reference in references
+        for feedforward in (False, True)]
+    mismatch = {'model_error': (0.1, -0.1), 'friction': (2.0, 1.0), 'group': 'model mismatch'}
+    configurations += [
+        Configuration('io_linearization', 'inertia_15', 'circle', True, **mismatch),
+        Configuration('io_linearization', 'inertia_10.5', 'circle', True, **mismatch),
+        Configuration('io_linearization', 'inertia_50', 'circle', True, max_torque=50.0,
+                      group='torque limit'),
+    ]
+    return configurations
+
+
+def build_reference(name: str, com_offset: float) -> Circle | FigureEight:
+    """Build the reference cart `REFERENCES` [``name``] of a tracked cart with d = com_offset."""
+    return make_reference(name, com_offset=com_offset, **REFERENCES[name])
+
+
+def start_state(reference: Circle | FigureEight, offset: Sequence[float]) -> tuple:
+    """Return the state (x, y, theta, 0, 0) of a cart at rest ``offset`` from the reference."""
+    x, y, theta = reference.sample(0.0).pose
+    c, s = math.cos(theta), math.sin(theta)
+    return (x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1],
+            theta + offset[2], 0.0, 0.0)
+
+
+def controller_model(plant: CartParameters, model_error: Sequence[float]) -> CartParameters:
+    """Return the controller's model of a cart: its (mass, inertia) off by ``model_error``."""
+    return replace(plant, mass=plant.mass * (1.0 + model_error[0]),
+                   inertia=plant.inertia * (1.0 + model_error[1]))
+
+
+def measure(result: ClosedLoopResult, period: float, max_torque: float = 0.0) -> dict:
+    """
+    Reduce a closed-loop run to the numbers of the comparison.
+
+    Parameters
+    ----------
+    result : ClosedLoopResult
+        The run.
+    period : float
+        Its control period, s.
+    max_torque : float
+        The run's torque limit, N m (0: none).
+
+    Returns
+    -------
+    dict
+        ``steps``
+            Control periods run.
+        ``stopped_at_s``
+            Time at which a diverged run stopped (its first sample not recorded), s; None
+            for a run that went to the end.
+        ``final_position_error_m``, ``rms_position_error_m``, ``time_to_1cm_s``
+            Those of `tiny_decoupling.core.metrics.tracking_metrics` over every sample
+            recorded (for a diverged run, up to the last one before it stopped, and no time
+            to 1 cm).
+        ``peak_torque_nm``
+            Its ``max_abs_torque_nm``: the largest |tau| of either wheel, N m.
+        ``torque_limit_respected``
+            Whether every torque sample is within ``max_torque``; None without a limit.
+        ``saturated_fraction``
+            Fraction of the steps with a wheel at the limit; None without a limit.
+        ``diverged``, ``reason``
+            Whether the run stopped early, and why.
+        ``outcome``
+            'tracks' (the error ends below 1 cm and stays there), 'does not track' (it
+            does not, but the run went to the end) or 'diverged'.
+
+    """
+    metrics = tracking_metrics(result.time, result.position_error, result.torque)
+    torque = np.abs(result.torque)
+    steps = int(result.time.size)
+    diverged = bool(result.diverged)
+    settle = None if diverged else metrics['time_to_1cm_s']
+    limited = bool(max_torque)
+    return {
+        'steps': steps,
+        'stopped_at_s': steps * period if diverged else None,
+        'final_position_error_m': metrics['final_position_error_m'],
+        'rms_position_error_m': metrics['rms_position_error_m'],
+        'time_to_1cm_s': settle,
+        'peak_torque_nm': metrics['max_abs_torque_nm'],
+        'torque_limit_respected': bool(np.all(torque <= max_torque)) if limited else None,
+        'saturated_fraction': (float(np.mean(torque.max(axis=1) >= max_torque))
+                               if limited and steps else None),
+        'diverged': diverged,
+        'reason': result.reason,
+        'outcome': ('diverged' if diverged else 'does not track' if settle is None
+                    else 'tracks'),
+    }
+
+
+def run_configuration(configuration: Configuration, settings: Settings = Settings()) -> Outcome:
+    """Run one configuration with what the runs share, and measure it."""
+    plant = CARTS[configuration.cart]
+    model = controller_model(plant, configuration.model_error)
+    law = LAWS[configuration.law](model, settings.k0, settings.k1, configuration.feedforward)
+    reference = build_reference(configuration.reference, plant.com_offset)
+    started = time.perf_counter()
+    result = run_closed_loop(
+        plant, law, reference, start_state(reference, settings.start_offset), settings.period,
+        settings.duration, substeps=settings.substeps, friction=configuration.friction,
+        max_torque=configuration.max_torque, max_position_error=settings.max_position_error)
+    wall_time = time.perf_counter() - started
+    error = result.position_error
+    keep = _thinned(error.size, PLOT_SAMPLES)
+    return Outcome(configuration, measure(result, settings.period, configuration.max_torque),
+                   result.time[keep], error[keep], wall_time)
+
+
+def _thinned(size, samples):
+    """Return the indices of at most about ``samples`` evenly spaced samples, the last kept."""
+    if size == 0:
+        return np.arange(0)
+    stride = max(1, math.ceil(size / samples))
+    return np.unique(np.append(np.arange(0, size, stride), size - 1))
+
+
+def _run(arguments):
+    return run_configuration(*arguments)
+
+
+def _start_worker(parent):
+    """
+    Set up a worker process: it leaves the stop signals to the parent, and dies with it.
+
+    Ctrl-C reaches the whole process group, but the parent alone answers it; the worker has
+    nothing to close.
+    """
+    for number in STOP_SIGNALS:
+        signal.signal(number, signal.SIG_IGN)
+    end_with_parent(parent, signal.SIGKILL)
+
+
+def default_jobs() -> int:
+    """Count the CPUs this process may use: the default number of processes."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_comparison(configurations: Sequence[Configuration], settings: Settings = Settings(),
+                   jobs: int | None = None) -> list[Outcome]:
+    """
+    Run configurations, in parallel processes when ``jobs`` > 1.
+
+    Parameters
+    ----------
+    configurations : sequence of Configuration
+        The runs.
+    settings : Settings
+        What the runs share.
+    jobs : int or None
+        Processes to use; None: `default_jobs`. 1 runs everything in this process.
+
+    Returns
+    -------
+    list of Outcome
+        In the order of ``configurations``.
+
+    """
+    jobs = default_jobs() if jobs is None else max(1, int(jobs))
+    tasks = [(configuration, settings) for configuration in configurations]
+    if jobs == 1 or len(tasks) < 2:
+        return [_run(task) for task in tasks]
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), initializer=_start_worker,
+                               initargs=(os.getpid(),))
+    try:
+        return list(pool.map(_run, tasks))
+    finally:
+        # Interrupted, the runs not started are dropped; those under way end first.
+        pool.shutdown(cancel_futures=True)

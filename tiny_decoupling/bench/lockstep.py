@@ -25,356 +25,112 @@ import argparse
 import json
 import os
 from pathlib import Path
-import re
 import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from tiny_decoupling.nodes.composition import command, create_node, NodeSpec, run_nodes, stop_processes
-from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.task import Future
+
+from tiny_decoupling.bench.floor import FLOOR_KINDS, floor_node
+from tiny_decoupling.bench.sim_run import run_sim
+from tiny_decoupling.nodes.composition import (
+    config_path, create_node, NodeSpec, run_nodes, stop_processes)
+from tiny_decoupling.nodes.lifetime import StopSignals
+from tiny_decoupling.nodes.session import isolated_environment, ros_session
 
 PAPER = 'paper.yaml'
-LOOP_KINDS = ('floor', 'bytes floor', 'lean', 'package')
+LOOP_KINDS = (*FLOOR_KINDS, 'package')
 COMPOSITIONS = ('processes', 'composed')
-RAN = re.compile(r'ran (\d+) steps in ([0-9.]+) s wall time')
+RUN_TIMEOUT = 900.0  # s of wall time a loop's run may take
+NODE_TIMEOUT = 600.0  # s a node's process runs at most
 
 
-def config_path(name):
+def loop_node(spec: NodeSpec, kind: str, steps: int, context: Optional[Context]) -> Node:
+    """Return the node of ``spec`` in a loop of ``kind``: the package's own, or a floor's."""
+    if kind == 'package':
+        return create_node(spec, config_path(PAPER), context)
+    return floor_node(spec, steps, context, kind)
+
+
+def _is_clock_owner(spec: NodeSpec) -> bool:
+    return spec.kind == 'plant' and spec.parameters.get('publish_clock', True)
+
+
+def node_process(spec_json: str, steps: int, kind: str) -> int:
     """
-    A config file of the package: from the source tree, the share/ of the Python prefix it is
-    installed in (pip, as ``make`` installs it), or the ament index (colcon).
+    Run one node of a loop as its own process; return the exit code.
+
+    The clock owner ends by itself, once done, and prints its result as one JSON line:
+    ``{"steps": N, "wall_time_s": T}``, its own measure from its first step to its last,
+    without the start-up. The other nodes run until SIGTERM, logging warnings only.
     """
-    installed = Path(sys.prefix, 'share', 'tiny_decoupling')
-    for root in (Path(__file__).resolve().parents[1], installed):
-        if (root / 'config' / name).is_file():
-            return str(root / 'config' / name)
-    from ament_index_python.packages import get_package_share_directory
-    return os.path.join(get_package_share_directory('tiny_decoupling'), 'config', name)
-
-
-# -- the floor ------------------------------------------------------------------------------
-
-def floor_node(spec, steps, context=None, kind='bytes floor'):
-    """
-    A bare rclpy node in the place of ``spec``: same name, namespace, topics, subscriptions
-    and start gate as the package's node, forwarding prepared messages, counting instead of
-    reading stamps. A clock-owning plant completes ``node.done`` with its seconds a step.
-
-    ``kind`` is one of:
-
-    - ``'floor'``: bare rclpy nodes as they are usually written, taking and publishing
-      message objects, in the three-hop shape of a step (plant -> /clock -> reference ->
-      controller -> plant: the reference answers each tick for that tick);
-    - ``'bytes floor'``: the least rclpy and DDS cost for the package's own shape: raw
-      subscriptions, bytes, the reference a step ahead (two hops);
-    - ``'lean'``: the bytes floor doing the least a Python node must: read each message it
-      gets, compute (the plant's RK4 period, the reference's sample, the law) and pack what
-      it sends; still no checks, stamps or anything else the package's nodes do.
-    """
-    import rclpy.node
-    from nav_msgs.msg import Odometry
-    from rclpy.task import Future
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
-
-    from tiny_decoupling.bags.cdr import (
-        ClockWriter, Float64PairWriter, JointStateWriter, OdometryReader, OdometryWriter,
-        read_float64_array, read_stamp)
-    from tiny_decoupling.core.control import PaperLaw, reference_acceleration, world_velocity
-    from tiny_decoupling.nodes.messages import CONTROL_QOS, make_odometry, planar_state
-    from tiny_decoupling.core.model import CartIntegrator, CartParameters
-    from tiny_decoupling.nodes.runtime import StartGate
-    from tiny_decoupling.core.trajectory import Circle, ReferenceSample
-
-    class FloorNode(rclpy.node.Node):
-        def create_wall_timer(self, period, callback):
-            return self.create_timer(period, callback)
-
-    node = FloorNode(spec.kind, namespace=spec.namespace or None, context=context,
-                     cli_args=spec.node_arguments)
-    node.done = Future()
-    parameters = spec.parameters
-    typed, work = kind == 'floor', kind == 'lean'
-    count = {'step': 0, 'torque': 0, 'clock': 0, 'odom': 0, 'reference': 0, 'answered': 0}
-
-    def subscribe(msg_type, topic, callback):
-        return node.create_subscription(msg_type, topic, callback, CONTROL_QOS, raw=not typed)
-
-    cart = CartParameters()
-    if spec.kind == 'plant':
-        odometry_writer, clock_writer = OdometryWriter('odom', 'base_link'), ClockWriter()
-        joints_writer = JointStateWriter('', ['right_wheel_joint', 'left_wheel_joint'])
-        if typed:
-            odometry = make_odometry('odom', 'base_link')
-            joints = JointState(name=['right_wheel_joint', 'left_wheel_joint'],
-                                position=[0.0] * 2, velocity=[0.0] * 2, effort=[0.0] * 2)
-            clock = Clock()
-        else:
-            odometry = odometry_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3)
-            joints = joints_writer.pack(0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
-            clock = clock_writer.pack(0)
-        integrator, plant = CartIntegrator(cart), {'state': (0.1, 1.0, 0.0, 0.0, 0.0)}
-        read_reference = OdometryReader().read
-        odometry_publisher = node.create_publisher(Odometry, 'odom', CONTROL_QOS)
-        joint_publisher = node.create_publisher(JointState, 'joint_states', CONTROL_QOS)
-
-        def integrate(data):
-            if work:
-                torque = read_float64_array(data)
-                plant['state'] = integrator.step(plant['state'], (torque[0], torque[1]), 1e-3)
-            on_torque()
-        subscribe(Float64MultiArray, 'wheel_torques', integrate)
-        followers = {topic: 0 for topic in parameters.get('follower_topics', [])}
-        for topic in followers:
-            subscribe(Odometry, topic, lambda data, topic=topic: on_follower(topic))
-        owner = parameters.get('publish_clock', True)
-
-        watching = []
-
-        def watch_reference():
-            # As the plant: reference is read from the first torque on.
-            if not watching:
-                watching.append(subscribe(
-                    Odometry, 'reference', read_reference if work else lambda data: None))
-
-        def publish_state(clock_publisher=None):
-            if not work:
-                odometry_publisher.publish(odometry)
-                if clock_publisher is not None:
-                    clock_publisher.publish(clock)
-                joint_publisher.publish(joints)
-                return
-            x, y, theta, v, w = plant['state']
-            stamp = count['step'] * 1_000_000
-            odometry_publisher.publish(odometry_writer.pack(
-                stamp, (x, y, theta), (v, cart.com_offset * w, w)))
-            if clock_publisher is not None:
-                clock_publisher.publish(clock_writer.pack(stamp))
-            joint_publisher.publish(joints_writer.pack(stamp, (0.0, 0.0), (v, w), (0.0, 0.0)))
-
-        if owner:
-            clock_publisher = node.create_publisher(Clock, '/clock', CONTROL_QOS)
-
-            def try_step():
-                # Step k + 1 once the torque of step k and every follower's odom k are in.
-                k = count['step']
-                if count['torque'] > k and all(n > k for n in followers.values()):
-                    count['step'] += 1
-                    if count['step'] == steps:
-                        node.done.set_result((time.monotonic() - count['start']) / steps)
-                    else:
-                        publish_state(clock_publisher)
-
-            def on_torque():
-                watch_reference()
-                count['torque'] += 1
-                try_step()
-
-            def on_follower(topic):
-                followers[topic] += 1
-                try_step()
-
-            def start():
-                count['start'] = time.monotonic()
-                publish_state(clock_publisher)
-            needs = [(clock_publisher, 1 + len(followers)), (odometry_publisher, 1)]
-        else:
-            def try_publish():
-                # Step k when /clock has reached it and the torque of step k - 1 is in.
-                k = count['step']
-                if count['clock'] > k and count['torque'] >= k and k < steps:
-                    count['step'] += 1
-                    publish_state()
-
-            def on_torque():
-                watch_reference()
-                count['torque'] += 1
-                try_publish()
-
-            def on_clock():
-                count['clock'] += 1
-                try_publish()
-
-            def start():
-                subscribe(Clock, '/clock', lambda data: on_clock())
-            needs = [(odometry_publisher, 2)]
-    elif spec.kind == 'reference':
-        reference_writer, circle = OdometryWriter('odom', 'reference'), Circle()
-        reference = (make_odometry('odom', 'reference') if typed
-                     else reference_writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3))
-        reference_publisher = node.create_publisher(Odometry, 'reference', CONTROL_QOS)
-
-        def publish_reference(tick, ahead):
-            if work:
-                stamp = read_stamp(tick) + 1_000_000 * ahead
-                sample = circle.sample(stamp * 1e-9)
-                reference_publisher.publish(reference_writer.pack(stamp, sample.pose,
-                                                                  sample.twist))
-            else:
-                reference_publisher.publish(reference)
-
-        def on_clock(data):
-            # As the reference node: the first tick answered for itself, the second for
-            # itself and a step ahead, every later one a step ahead.
-            count['clock'] += 1
-            if typed:  # three hops: each tick answered for itself
-                publish_reference(data, False)
-                return
-            publish_reference(data, count['clock'] > 1)
-            if count['clock'] == 2:
-                publish_reference(data, False)
-
-        def start():
-            subscribe(Clock, '/clock', on_clock)
-        needs = [(reference_publisher, parameters.get('reference_subscribers', 1))]
-    else:
-        command_writer, law = Float64PairWriter(), PaperLaw(cart, 1000.0, 100.0)
-        command_message = (Float64MultiArray(data=[0.0, 0.0]) if typed
-                           else command_writer.pack(0.0, 0.0))
-        torque_publisher = node.create_publisher(Float64MultiArray, 'wheel_torques',
-                                                 CONTROL_QOS)
-        readers = {'odom': OdometryReader().read, 'reference': OdometryReader().read}
-        latest = {'odom': None, 'reference': None, 'sample': None}
-
-        def read(topic, data):
-            stamp, pose, twist = latest[topic] = planar_state(*readers[topic](data))
-            if topic == 'reference':
-                previous = latest['sample']
-                latest['sample'] = ReferenceSample(pose, twist, reference_acceleration(
-                    pose, twist, previous and previous.twist, 1e-3))
-
-        def answer(topic, data):
-            count[topic] += 1
-            if work:
-                read(topic, data)
-            if count['answered'] < count['odom'] <= count['reference']:
-                count['answered'] += 1
-                if not work:
-                    torque_publisher.publish(command_message)
-                    return
-                _, pose, twist = latest['odom']
-                torque = law.torque(pose, world_velocity(pose, twist), latest['sample'])
-                torque_publisher.publish(command_writer.pack(*torque))
-
-        def start():
-            subscribe(Odometry, 'odom', lambda data: answer('odom', data))
-            subscribe(Odometry, 'reference', lambda data: answer('reference', data))
-        needs = [(torque_publisher, 1)]
-    node.gate = StartGate(node, needs, start)
-    return node
-
-
-def floor_process(spec_json, steps, kind):
-    """The body of one floor (or lean) process; a clock owner prints its microseconds a step."""
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    from tiny_decoupling.nodes.session import make_executor
     spec = NodeSpec.from_json(spec_json)
-    end_with_parent()
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = floor_node(spec, steps, kind=kind)
-    executor = make_executor()
-    executor.add_node(node)
-    try:
-        # The clock owner ends by itself; the others run until SIGTERM.
-        deadline = time.monotonic() + 600.0
-        while not node.done.done() and time.monotonic() < deadline:
-            executor.spin_until_future_complete(node.done, timeout_sec=0.5)
-        if node.done.done():
-            print(f'{node.done.result() * 1e6:.2f}', flush=True)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        executor.remove_node(node)
-        executor.shutdown(timeout_sec=5.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+    owner = _is_clock_owner(spec)
+    quiet = None if owner else ['bench', '--ros-args', '--log-level', 'warn']
+    with ros_session(quiet) as session:
+        node = session.add(loop_node(spec, kind, steps, session.context))
+        # Slices of half a second: the stop signal's KeyboardInterrupt is raised between them.
+        session.spin_until_done(getattr(node, 'done', Future()), timeout=NODE_TIMEOUT,
+                                slice_sec=0.5)
+        if owner and node.wall_time is not None:
+            print(json.dumps({'steps': steps, 'wall_time_s': node.wall_time}), flush=True)
+    return 0
 
 
-# -- the measurements -----------------------------------------------------------------------
-
-def _owner_last(specs):
-    """The clock-owning plant is the last node of a run; start it last."""
-    assert specs[-1].kind == 'plant' and specs[-1].parameters.get('publish_clock', True)
+def _owner_last(specs: List[NodeSpec]) -> List[NodeSpec]:
+    """Check that the clock-owning plant is the last node of a run, started last."""
+    assert _is_clock_owner(specs[-1])
     return specs
 
 
-def in_processes(kind, carts, steps, environment):
-    """Microseconds a step of a run whose nodes are each a process of their own."""
-    params = config_path(PAPER)
+def in_processes(kind: str, carts: int, steps: int, environment: Dict[str, str]) -> float:
+    """Return microseconds a step of a run whose nodes are each a process of their own."""
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     processes = []
     with tempfile.TemporaryDirectory() as logs:
         try:
             for index, spec in enumerate(specs):
-                if kind != 'package':
-                    arguments = [sys.executable, '-m', 'tiny_decoupling.bench.lockstep', '--floor-node',
-                                 json.dumps(spec.__dict__), '--steps', str(steps),
-                                 '--floor-kind', kind]
-                else:
-                    arguments = command(spec, params) + ['--log-level', 'warn'] * (
-                        index < len(specs) - 1)
                 log = open(os.path.join(logs, f'{index}.log'), 'w+')
-                processes.append((subprocess.Popen(arguments, env=environment, stdout=log,
-                                                   stderr=subprocess.STDOUT), log))
+                # The clock owner's stdout is its result, the others' goes to their logs.
+                processes.append((subprocess.Popen(
+                    [sys.executable, '-m', 'tiny_decoupling.bench.lockstep', '--loop-node',
+                     spec.to_json(), '--steps', str(steps), '--loop-kind', kind],
+                    env=environment, stderr=log, text=True,
+                    stdout=subprocess.PIPE if spec is specs[-1] else log), log))
             owner, log = processes[-1]
-            owner.wait(timeout=900)
+            output, _ = owner.communicate(timeout=RUN_TIMEOUT)
             log.seek(0)
-            output = log.read()
+            errors = log.read()
         finally:
             stop_processes(processes, signal.SIGTERM, timeout=20)
-    if kind != 'package':
-        return float(output.strip().splitlines()[-1])
-    # The plant logs 'ran N steps in T s wall time (...)': its own measure, from the first
-    # step to the last, without the start-up.
-    match = RAN.search(output)
-    if match is None:
-        raise RuntimeError(f'the plant did not finish: {output[-500:]}')
-    return float(match.group(2)) / int(match.group(1)) * 1e6
+    if not output:
+        raise RuntimeError(f'the {kind} plant did not finish: {errors[-500:]}')
+    run = json.loads(output)
+    return run['wall_time_s'] / run['steps'] * 1e6
 
 
-def composed(kind, carts, steps):
-    """Microseconds a step of a run composed in this process on one EventsExecutor."""
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    from tiny_decoupling.nodes.session import make_executor
-    params = config_path(PAPER)
+def composed(kind: str, carts: int, steps: int) -> float:
+    """Return microseconds a step of a run composed in this process on one EventsExecutor."""
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    nodes = []
-    executor = make_executor(context)
-    try:
-        for spec in specs:
-            node = (create_node(spec, params, context) if kind == 'package'
-                    else floor_node(spec, steps, context, kind))
-            nodes.append(node)
-            executor.add_node(node)
-        owner = nodes[-1]
-        deadline = time.monotonic() + 900.0
-        while not owner.done.done():
-            if time.monotonic() > deadline:
-                raise RuntimeError(f'{kind} of {carts} carts composed did not finish')
-            executor.spin_until_future_complete(owner.done, timeout_sec=1.0)
-        seconds = owner.wall_time / steps if kind == 'package' else owner.done.result()
-    finally:
-        executor.shutdown(timeout_sec=5.0)
-        for node in nodes:
-            node.destroy_node()
-        context.try_shutdown()
-    return seconds * 1e6
+    with ros_session() as session:
+        nodes = [session.add(loop_node(spec, kind, steps, session.context)) for spec in specs]
+        if not session.spin_until_done(nodes[-1].done, timeout=RUN_TIMEOUT, slice_sec=1.0):
+            raise RuntimeError(f'{kind} of {carts} carts composed did not finish')
+        return nodes[-1].wall_time / steps * 1e6
 
 
-def math_core(steps):
+def math_core(steps: int) -> float:
     """
-    Microseconds of the math of one control period, no ROS: what the nodes compute each
-    step (the reference sample, the law with its world velocity, one RK4 period).
+    Return microseconds of the math of one control period, no ROS.
+
+    That is what the nodes compute each step: the reference sample, the law with its world
+    velocity, one RK4 period.
     """
     from tiny_decoupling.core.control import PaperLaw, world_velocity
     from tiny_decoupling.core.model import CartIntegrator, CartParameters
@@ -391,37 +147,33 @@ def math_core(steps):
     return (time.perf_counter() - start) / steps * 1e6
 
 
-def paper_run(composition, environment):
+def paper_run(composition: str, environment: Dict[str, str]) -> Tuple[Optional[float], Any]:
     """
-    The real-time factor of sim's 20 s paper run, recorded, and its final error; or None and
-    sim's last line when the run failed.
+    Run sim's 20 s paper run, recorded, in processes or composed.
+
+    Returns
+    -------
+    float or None
+        The run's real-time factor; None if it failed.
+    float or str
+        Its final position error (m); sim's last line if it failed.
+
     """
     with tempfile.TemporaryDirectory() as out:
-        arguments = [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
-                     config_path(PAPER), '--duration', '20', '--out', out]
-        log = open(Path(out, 'sim.log'), 'w+')
-        process = subprocess.Popen(arguments + ['--in-process'] * (composition == 'composed'),
-                                   env=environment, stdout=subprocess.DEVNULL, stderr=log)
-        try:
-            process.wait(timeout=900)
-            log.seek(0)
-            errors = log.read()
-        finally:
-            # Interrupted, sim too is asked to stop: it stops its nodes and closes its bag.
-            stop_processes([(process, log)], signal.SIGTERM, timeout=30)
-        if process.returncode != 0:
-            return None, errors.strip().splitlines()[-1]
-        summary = json.loads(Path(out, 'summary.json').read_text())
-    return summary['real_time_factor'], summary['final_position_error_m']
+        run = run_sim(config_path(PAPER), 20.0, Path(out), environment,
+                      *['--in-process'] * (composition == 'composed'), timeout=RUN_TIMEOUT)
+    if run.exit_code != 0:
+        return None, run.last_error
+    return run.summary['real_time_factor'], run.summary['final_position_error_m']
 
 
-def fleet_steps(steps, carts):
-    """Steps of a run of ``carts`` carts: fewer for bigger fleets, 500 at least."""
+def fleet_steps(steps: int, carts: int) -> int:
+    """Return the steps of a run of ``carts`` carts: fewer for bigger fleets, 500 at least."""
     return max(500, steps // carts)
 
 
-def measure(options, environment):
-    """Every measurement, ``options.repeat`` times interleaved; returns the raw runs."""
+def measure(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[str, Any]:
+    """Take every measurement, ``options.repeat`` times interleaved; return the raw runs."""
     runs = {'loops': {}, 'math core': [], 'paper': {}}
     for _ in range(options.repeat):
         for carts in options.carts:
@@ -451,8 +203,8 @@ def measure(options, environment):
     return runs
 
 
-def table(runs, carts_list):
-    """Rows of medians: one a fleet size and composition, then the math core and paper runs."""
+def table(runs: Dict[str, Any], carts_list: Sequence[int]) -> List[Dict[str, Any]]:
+    """Return rows of medians, one a fleet size and composition."""
     rows = []
     single = {}
     for carts in carts_list:
@@ -476,8 +228,9 @@ def table(runs, carts_list):
     return rows
 
 
-def print_report(rows, runs, options):
-    """The table as text."""
+def print_report(rows: List[Dict[str, Any]], runs: Dict[str, Any],
+                 options: argparse.Namespace) -> None:
+    """Print the table, the lean loop, the math core and the paper runs as text."""
     print(f'{"carts":>5} {"nodes in":10} {"floor us":>9} {"bytes us":>9} {"us/step":>9} '
           f'{"steps/s":>8} {"RTF@1kHz":>8} {"vs floor":>8} {"vs bytes":>8} {"us/cart":>8} '
           f'{"vs 1 cart":>9}')
@@ -488,7 +241,7 @@ def print_report(rows, runs, options):
               f'{row["vs_floor"]:8.2f} {row["vs_bytes_floor"]:8.2f} '
               f'{row["us_per_cart_step"]:8.1f} {row["per_cart_vs_single"]:9.2f}')
     print('(floor: bare rclpy nodes with message objects, three hops a step; bytes: bare '
-          'nodes with raw bytes in the package\'s two-hop shape)')
+          "nodes with raw bytes in the package's two-hop shape)")
     for row in rows:
         if 'lean_us_per_step' in row:
             print(f'lean loop, 1 cart, {row["composition"]}: {row["lean_us_per_step"]:.1f} us a '
@@ -509,8 +262,8 @@ def print_report(rows, runs, options):
           f'{options.steps} / carts, at least 500, for fleets)')
 
 
-def main(args=None):
-    """Command line of ``bench``."""
+def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
+    """Return the options of ``bench``'s command line (without the program name)."""
     parser = argparse.ArgumentParser(prog='bench', description=__doc__.split('\n\n')[0])
     parser.add_argument('--steps', type=int, default=5000, help='lockstep steps of one cart')
     parser.add_argument('--repeat', type=int, default=3, help='runs of each measurement')
@@ -519,20 +272,31 @@ def main(args=None):
     parser.add_argument('--no-paper', dest='paper', action='store_false',
                         help='skip the 20 s paper runs through sim')
     parser.add_argument('--out', help='write the results as JSON here')
-    parser.add_argument('--floor-node', help=argparse.SUPPRESS)
-    parser.add_argument('--floor-kind', default='bytes floor', choices=LOOP_KINDS[:3],
+    # One node of a loop in a process of its own (internal).
+    parser.add_argument('--loop-node', help=argparse.SUPPRESS)
+    parser.add_argument('--loop-kind', default='bytes floor', choices=LOOP_KINDS,
                         help=argparse.SUPPRESS)
-    options = parser.parse_args(args)
+    return parser.parse_args(argv)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """
+    Run ``bench``; return its exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments, without the program name; ``sys.argv[1:]`` if None.
+
+    """
+    options = parse_arguments(argv)
     # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
     signals = StopSignals(interrupt=True)
-    if options.floor_node:
-        floor_process(options.floor_node, options.steps, options.floor_kind)
-        return 0
+    if options.loop_node:
+        return node_process(options.loop_node, options.steps, options.loop_kind)
     if 1 not in options.carts:
         options.carts.insert(0, 1)  # the fleet's per-cart cost is against one cart's
-    domain = str(220 + os.getpid() % 10)
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain)
-    environment = child_environment()
+    environment = isolated_environment(220 + os.getpid() % 10)
     try:
         runs = measure(options, environment)
     except KeyboardInterrupt:
@@ -548,4 +312,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

@@ -31,7 +31,6 @@ import argparse
 import json
 import os
 from pathlib import Path
-import queue
 import re
 import shutil
 import signal
@@ -39,212 +38,53 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
+from typing import Any, Dict, List, Optional, Sequence, TextIO
 
-from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
+import rclpy
+from rclpy.context import Context
+from rclpy.task import Future
 
-SCENARIOS = {
-    'odometry': 'nav_msgs/msg/Odometry',
-    'blob64k': 'std_msgs/msg/UInt8MultiArray',
-    'paced': 'nav_msgs/msg/Odometry',
-}
-# Messages per second of the 'paced' scenario: a fast control loop, not a flood.
-PACED_RATE = 10000.0
+from tiny_decoupling.bags.bag import read_metadata
+from tiny_decoupling.bench.flood import (
+    FLOOD_QOS, FloodPublisher, PACED_RATE, publish, PUBLISHER_DEPTH, RUN_TIMEOUT, SCENARIOS)
+from tiny_decoupling.bench.sim_run import run_sim
+from tiny_decoupling.nodes.composition import config_path, STEP_TOPICS
+from tiny_decoupling.nodes.lifetime import StopSignals
+from tiny_decoupling.nodes.session import isolated_environment, ros_session, Session
+
 MODES = ('floor', 'inprocess', 'cli')
-BLOB_BYTES = 64 * 1024
-PUBLISHER_DEPTH = 1000
-# How long each wait may take, in seconds of wall time.
-MATCH_TIMEOUT = 30.0
-ACK_TIMEOUT = 10.0
-RUN_TIMEOUT = 120.0
 SIM_TIMEOUT = 300.0
 # A subscriber is done once nothing new arrived for this long after the publisher finished.
 IDLE_SECONDS = 1.0
 # The CLI recorder's flush period: its bag file grows at least this often while it records.
 CLI_FLUSH_PERIOD = 0.5
-STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
 _REPORT_LINE = re.compile(r'(/\S+): (\d+) recorded, (?:(\d+) dropped|drops not known)')
 _NANOSECONDS = 1e9
 
 
-def _environment(domain_id):
-    """
-    Set and return the environment every process of the benchmark runs with.
-    """
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ['ROS_DOMAIN_ID'] = str(domain_id)
-    environment = child_environment()
-    source = str(Path(__file__).resolve().parents[1])
-    paths = [p for p in environment.get('PYTHONPATH', '').split(os.pathsep) if p]
-    if (Path(source) / 'tiny_decoupling').is_dir() and source not in paths:
-        environment['PYTHONPATH'] = os.pathsep.join([source] + paths)
-    return environment
-
-
-def _payload(scenario):
-    """
-    Serialize the message the publisher sends, over and over.
-    """
-    from rclpy.serialization import serialize_message
-    if scenario in ('odometry', 'paced'):
-        from nav_msgs.msg import Odometry
-        message = Odometry()
-        message.header.frame_id = 'odom'
-        message.child_frame_id = 'base_link'
-        message.pose.pose.position.x = 1.0
-        message.twist.twist.linear.x = 2.5
-        return serialize_message(message)
-    from std_msgs.msg import UInt8MultiArray
-    return serialize_message(UInt8MultiArray(data=bytes(BLOB_BYTES)))
-
-
-def _reliable_qos(depth):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE)
+def _reported_drops(text: str) -> Dict[str, Optional[int]]:
+    """Return the drop count of each topic in the recorder's report lines (None: not known)."""
+    return {match[1]: None if match[3] is None else int(match[3])
+            for match in _REPORT_LINE.finditer(text)}
 
 
 # ----------------------------------------------------------------------------------------------
-# The publisher process
-
-def publish(scenario, topic, duration, rate=PACED_RATE):
-    """
-    Flood ``topic`` for ``duration`` s once a subscriber is matched and stdin says 'go'.
-
-    The 'paced' scenario sends ``rate`` messages per second instead, in bursts of what is
-    due every half millisecond. Prints 'matched', then one JSON line: published count,
-    bytes, seconds, acked.
-    """
-    import rclpy
-    from rclpy.duration import Duration
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
-    from tiny_decoupling.tools.recorder import message_class
-
-    end_with_parent()
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    try:
-        node = rclpy.create_node('bench_publisher', context=context)
-        publisher = node.create_publisher(
-            message_class(SCENARIOS[scenario]), topic, _reliable_qos(PUBLISHER_DEPTH))
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        deadline = time.monotonic() + MATCH_TIMEOUT
-        while publisher.get_subscription_count() < 1:
-            if time.monotonic() > deadline:
-                print(json.dumps({'error': 'no subscriber matched'}), flush=True)
-                return 1
-            executor.spin_once(timeout_sec=0.05)
-        print('matched', flush=True)
-        if sys.stdin.readline().strip() != 'go':
-            return 1
-        data = _payload(scenario)
-        published = 0
-        start = time.monotonic()
-        end = start + duration
-        if scenario == 'paced':
-            while (now := time.monotonic()) < end:
-                while published < (now - start) * rate:
-                    publisher.publish(data)
-                    published += 1
-                time.sleep(0.0005)
-        else:
-            while time.monotonic() < end:
-                for _ in range(32):
-                    publisher.publish(data)
-                published += 32
-        seconds = time.monotonic() - start
-        acked = publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
-        print(json.dumps({
-            'published': published, 'bytes': published * len(data), 'seconds': seconds,
-            'acked': bool(acked)}), flush=True)
-        executor.shutdown()
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
-
-
-class _Publisher:
-    """
-    The publisher process and the lines it prints, read by a thread.
-    """
-
-    def __init__(self, scenario, topic, duration, environment, rate=PACED_RATE):
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', 'tiny_decoupling.bench.recorder', '--publish', scenario,
-             '--topic', topic, '--duration', repr(duration), '--paced-rate', repr(rate)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-            text=True, env=environment)
-        self.lines = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-        self.matched = False
-        self.result = None
-
-    def _read(self):
-        for line in self.process.stdout:
-            self.lines.put(line.strip())
-        self.lines.put(None)
-
-    def poll(self):
-        """
-        Take the lines printed so far; raise if the process failed.
-        """
-        while True:
-            try:
-                line = self.lines.get_nowait()
-            except queue.Empty:
-                return
-            if line is None:
-                if self.result is None:
-                    raise RuntimeError('the publisher exited without a result')
-                return
-            if line == 'matched':
-                self.matched = True
-            elif line.startswith('{'):
-                result = json.loads(line)
-                if 'error' in result:
-                    raise RuntimeError(f'publisher: {result["error"]}')
-                self.result = result
-
-    def go(self):
-        self.process.stdin.write('go\n')
-        self.process.stdin.flush()
-
-    def stop(self):
-        if self.process.poll() is None:
-            try:
-                if self.result is None:  # a run cut short: no point flooding on
-                    self.process.send_signal(signal.SIGTERM)
-                self.process.stdin.close()
-                self.process.wait(timeout=ACK_TIMEOUT + 5.0)
-            except (OSError, subprocess.TimeoutExpired):
-                self.process.kill()
-                self.process.wait()
-
-
-# ----------------------------------------------------------------------------------------------
-# Subscribers
+# Subscribers in this process
 
 class _Floor:
-    """
-    A raw subscription that only counts what arrives and when.
-    """
+    """A raw subscription that only counts what arrives and when."""
 
-    def __init__(self, node, topic, message_type):
-        self.count = 0
-        self.bytes = 0
-        self.first = None
-        self.last = None
-        self.subscription = node.create_subscription(
-            message_type, topic, self._receive, _reliable_qos(PUBLISHER_DEPTH), raw=True)
+    def __init__(self, context: Context, topic: str, scenario: str, bag_dir: Path):
+        from tiny_decoupling.tools.recorder import message_class
 
-    def _receive(self, data):
+        self.count = self.bytes = 0
+        self.first = self.last = None
+        self.node = rclpy.create_node('bench_floor', context=context)
+        self.subscription = self.node.create_subscription(
+            message_class(SCENARIOS[scenario]), topic, self._receive, FLOOD_QOS, raw=True)
+
+    def _receive(self, data: bytes) -> None:
         now = time.time_ns()
         if self.first is None:
             self.first = now
@@ -252,19 +92,47 @@ class _Floor:
         self.count += 1
         self.bytes += len(data)
 
-    def matched(self):
+    def matched(self) -> bool:
+        """Tell whether the publisher is matched."""
         return self.subscription.get_publisher_count() >= 1
 
-    def received(self):
+    def received(self) -> int:
+        """Return the count of messages received so far."""
         return self.count
 
+    def numbers(self) -> Dict[str, Any]:
+        """Return what was received: count, bytes, first and last receive times."""
+        return {'recorded': self.count, 'bytes_received': self.bytes, 'first_ns': self.first,
+                'last_ns': self.last}
 
-def _bag_numbers(bag_dir, topic):
-    """
-    Count, bytes, receive span and sequence numbers of what a bag holds on ``topic``.
-    """
+
+class _InProcessRecorder:
+    """The Recorder node, recording the topic into a bag."""
+
+    def __init__(self, context: Context, topic: str, scenario: str, bag_dir: Path):
+        from tiny_decoupling.tools.recorder import Recorder
+
+        self.topic, self.bag_dir = topic, bag_dir
+        self.node = Recorder(bag_dir, {topic: SCENARIOS[scenario]}, context=context)
+
+    def matched(self) -> bool:
+        """Tell whether the publisher is matched."""
+        return self.node.matched_publishers()[self.topic] >= 1
+
+    def received(self) -> int:
+        """Return the count of messages taken so far."""
+        return self.node.message_counts[self.topic]
+
+    def numbers(self) -> Dict[str, Any]:
+        """Close the bag; return what it holds and the drops the recorder counted."""
+        dropped = self.node.drop_counts[self.topic]
+        self.node.close()
+        return dict(_bag_numbers(self.bag_dir, self.topic), reported_dropped=dropped)
+
+
+def _bag_numbers(bag_dir: Path, topic: str) -> Dict[str, Any]:
+    """Return count, bytes, receive span and sequence numbers of a bag's ``topic``."""
     from mcap.reader import make_reader
-    from tiny_decoupling.bags.bag import read_metadata
 
     count = size = 0
     first = last = None
@@ -287,117 +155,74 @@ def _bag_numbers(bag_dir, topic):
     }
 
 
-def _run_in_process(mode, scenario, topic, duration, environment, work_dir, rate):
-    """
-    One run with the floor or the Recorder node as the subscriber in this process.
-    """
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-    from rclpy.task import Future
-    from tiny_decoupling.nodes.session import make_executor
-    from tiny_decoupling.tools.recorder import message_class, Recorder
+# ----------------------------------------------------------------------------------------------
+# One run
 
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = executor = publisher = None
+def _run_in_process(mode: str, scenario: str, topic: str, duration: float,
+                    environment: Dict[str, str], work_dir: str, rate: float) -> Dict[str, Any]:
+    """Run once with the floor or the Recorder node as the subscriber in this process."""
     bag_dir = Path(work_dir) / f'{mode}_{scenario}'
+    subscriber_class = _Floor if mode == 'floor' else _InProcessRecorder
     try:
-        if mode == 'floor':
-            node = rclpy.create_node('bench_floor', context=context)
-            subscriber = _Floor(node, topic, message_class(SCENARIOS[scenario]))
-            matched = subscriber.matched
-            received = subscriber.received
-        else:
-            node = Recorder(bag_dir, {topic: SCENARIOS[scenario]}, context=context)
-            matched = lambda: node.matched_publishers()[topic] >= 1  # noqa: E731
-            received = lambda: node.message_counts[topic]  # noqa: E731
-        executor = make_executor(context)
-        executor.add_node(node)
-        publisher = _Publisher(scenario, topic, duration, environment, rate)
-        deadline = time.monotonic() + MATCH_TIMEOUT
-        while not (publisher.matched and matched()):
-            if time.monotonic() > deadline:
-                raise RuntimeError('publisher and subscriber did not match')
-            executor.spin_once(timeout_sec=0.05)
-            publisher.poll()
-        publisher.go()
-        deadline = time.monotonic() + duration + RUN_TIMEOUT
-        seen, changed = received(), time.monotonic()
-        never = Future()
-        while publisher.result is None or time.monotonic() - changed < IDLE_SECONDS:
-            if time.monotonic() > deadline:
-                raise RuntimeError('the run did not end in time')
-            # Let the executor run its own loop for a while, as `recorder` does, rather than
-            # coming back to Python after every message.
-            executor.spin_until_future_complete(never, timeout_sec=0.1)
-            publisher.poll()
-            if received() != seen:
-                seen, changed = received(), time.monotonic()
-        result = dict(publisher.result)
-        if mode == 'floor':
-            result.update({
-                'recorded': subscriber.count, 'bytes_received': subscriber.bytes,
-                'first_ns': subscriber.first, 'last_ns': subscriber.last})
-        else:
-            result['reported_dropped'] = node.drop_counts[topic]
-            node.close()
-            result.update(_bag_numbers(bag_dir, topic))
-        return result
+        with ros_session() as session:
+            subscriber = subscriber_class(session.context, topic, scenario, bag_dir)
+            session.add(subscriber.node)
+            publisher = FloodPublisher(scenario, topic, duration, environment, rate)
+            try:
+                publisher.wait_until(
+                    lambda: publisher.matched and subscriber.matched(),
+                    lambda: session.executor.spin_once(timeout_sec=0.05),
+                    'publisher and subscriber did not match')
+                publisher.go()
+                publisher.wait_until_idle(subscriber.received, IDLE_SECONDS,
+                                          _spinning(session))
+                return dict(publisher.result, **subscriber.numbers())
+            finally:
+                publisher.stop()
     finally:
-        if publisher is not None:
-            publisher.stop()
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        context.try_shutdown()
         shutil.rmtree(bag_dir, ignore_errors=True)
 
 
-def _bag_size(bag_dir):
+def _spinning(session: Session) -> Any:
+    """Return a wait that lets the executor run its own loop for a while, as `recorder` does."""
+    never = Future()
+    return lambda: session.executor.spin_until_future_complete(never, timeout_sec=0.1)
+
+
+def _bag_size(bag_dir: Path) -> int:
     return sum(p.stat().st_size for p in Path(bag_dir).glob('*.mcap'))
 
 
-def _run_cli(scenario, topic, duration, environment, work_dir, rate):
-    """
-    One run with the ``recorder`` executable as the subscriber.
-    """
+def _run_cli(scenario: str, topic: str, duration: float, environment: Dict[str, str],
+             work_dir: str, rate: float) -> Dict[str, Any]:
+    """Run once with the ``recorder`` executable as the subscriber."""
     bag_dir = Path(work_dir) / f'cli_{scenario}'
     recorder = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', topic, '--out',
          str(bag_dir), '--ros-args', '-p', f'flush_period:={CLI_FLUSH_PERIOD}'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=environment)
     publisher = None
+
+    def matched() -> bool:
+        if recorder.poll() is not None:
+            raise RuntimeError('the recorder did not match the publisher')
+        return publisher.matched
+
     try:
-        publisher = _Publisher(scenario, topic, duration, environment, rate)
-        deadline = time.monotonic() + MATCH_TIMEOUT
-        while not publisher.matched:
-            if time.monotonic() > deadline or recorder.poll() is not None:
-                raise RuntimeError('the recorder did not match the publisher')
-            time.sleep(0.05)
-            publisher.poll()
+        publisher = FloodPublisher(scenario, topic, duration, environment, rate)
+        publisher.wait_until(matched, lambda: time.sleep(0.05),
+                             'the recorder did not match the publisher')
         publisher.go()
         # The recorder hands its chunk to the OS at least every flush period: once the files
         # stop growing for a few periods after the publisher is done, it has it all.
-        deadline = time.monotonic() + duration + RUN_TIMEOUT
-        size, changed = _bag_size(bag_dir), time.monotonic()
-        while publisher.result is None or time.monotonic() - changed < 3 * CLI_FLUSH_PERIOD:
-            if time.monotonic() > deadline:
-                raise RuntimeError('the run did not end in time')
-            time.sleep(0.1)
-            publisher.poll()
-            if _bag_size(bag_dir) != size:
-                size, changed = _bag_size(bag_dir), time.monotonic()
+        publisher.wait_until_idle(lambda: _bag_size(bag_dir), 3 * CLI_FLUSH_PERIOD,
+                                  lambda: time.sleep(0.1))
         recorder.send_signal(signal.SIGTERM)  # SIGINT is ignored in a background job
         output, _ = recorder.communicate(timeout=RUN_TIMEOUT)
         if recorder.returncode != 0:
             raise RuntimeError(f'recorder exited with {recorder.returncode}: {output[-500:]}')
-        result = dict(publisher.result)
-        result.update(_bag_numbers(bag_dir, topic))
-        report = {m.group(1): m.group(3) for m in _REPORT_LINE.finditer(output)}
-        dropped = report.get(topic)
-        result['reported_dropped'] = int(dropped) if dropped is not None else None
-        return result
+        return dict(publisher.result, **_bag_numbers(bag_dir, topic),
+                    reported_dropped=_reported_drops(output).get(topic))
     finally:
         if publisher is not None:
             publisher.stop()
@@ -407,10 +232,8 @@ def _run_cli(scenario, topic, duration, environment, work_dir, rate):
         shutil.rmtree(bag_dir, ignore_errors=True)
 
 
-def _summarise(mode, result):
-    """
-    Add the loss split and the sustained rates to one run's numbers.
-    """
+def _summarise(mode: str, result: Dict[str, Any]) -> Dict[str, Any]:
+    """Add the loss split and the sustained rates to one run's numbers; return them."""
     published = result['published']
     recorded = result['recorded']
     span = (result['last_ns'] - result['first_ns']) / _NANOSECONDS if recorded > 1 else 0.0
@@ -429,68 +252,31 @@ def _summarise(mode, result):
 # ----------------------------------------------------------------------------------------------
 # The lockstep run
 
-def _default_params_file():
-    """
-    config/paper.yaml from the source tree, else from the installed share directory.
-    """
-    candidates = [Path(__file__).resolve().parents[1] / 'config' / 'paper.yaml']
-    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    for prefix in prefixes + [sys.prefix]:
-        candidates.append(Path(prefix) / 'share' / 'tiny_decoupling' / 'config' / 'paper.yaml')
-    return next((c for c in candidates if c.is_file()), None)
-
-
-def lockstep(params_file, duration, environment, work_dir):
-    """
-    Run ``sim`` and count what its recorder recorded on each step topic.
-    """
-    from tiny_decoupling.bags.bag import read_metadata
-
+def lockstep(params_file: str, duration: float, environment: Dict[str, str],
+             work_dir: str) -> Dict[str, Any]:
+    """Run ``sim`` and count what its recorder recorded on each step topic."""
     out = Path(work_dir) / 'lockstep'
     started = time.monotonic()
-    process = subprocess.Popen(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params_file),
-         '--duration', repr(duration), '--out', str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=environment)
-    try:
-        stdout, stderr = process.communicate(timeout=SIM_TIMEOUT)
-    except (KeyboardInterrupt, subprocess.TimeoutExpired):
-        # Asked to stop, sim stops its nodes and closes its bag (SIGKILL would leave both).
-        process.terminate()
-        try:
-            process.communicate(timeout=60.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.communicate()
-        raise
-    finished = subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
-    wall = time.monotonic() - started
-    expected = int(round(duration / 0.001))
-    result = {'exit_code': finished.returncode, 'wall_s': wall, 'expected_steps': expected}
-    text = finished.stdout
-    if '{' in text:
-        try:
-            summary, _ = json.JSONDecoder().raw_decode(text[text.index('{'):])
-            result['sim_summary'] = {
-                key: summary.get(key) for key in (
-                    'steps', 'expected_steps', 'wall_time_s', 'real_time_factor',
-                    'step_time_us', 'final_position_error_m')}
-            result['expected_steps'] = summary.get('expected_steps', expected)
-        except ValueError:
-            pass
+    run = run_sim(params_file, duration, out, environment, timeout=SIM_TIMEOUT)
+    result = {'exit_code': run.exit_code, 'wall_s': time.monotonic() - started,
+              'expected_steps': int(round(duration / 0.001))}
+    if run.summary is not None:
+        result['sim_summary'] = {key: run.summary.get(key) for key in (
+            'steps', 'expected_steps', 'wall_time_s', 'real_time_factor', 'step_time_us',
+            'final_position_error_m')}
+        result['expected_steps'] = run.summary.get('expected_steps', result['expected_steps'])
     if (out / 'bag').is_dir():
-        info = read_metadata(out / 'bag')
         counts = {t['topic_metadata']['name']: t['message_count']
-                  for t in info['topics_with_message_count']}
+                  for t in read_metadata(out / 'bag')['topics_with_message_count']}
         result['recorded'] = {topic: counts.get(topic, 0) for topic in STEP_TOPICS}
-    report = {m.group(1): m.group(3) for m in _REPORT_LINE.finditer(finished.stderr)}
-    result['reported_dropped'] = {
-        topic: (int(report[topic]) if report.get(topic) is not None else None)
-        for topic in STEP_TOPICS if topic in report}
+    drops = _reported_drops(run.errors)
+    result['reported_dropped'] = {topic: drops[topic] for topic in STEP_TOPICS if topic in drops}
+    # The reference runs a step ahead: it has also sent the step after the last.
     result['every_step_recorded'] = bool(result.get('recorded')) and all(
-        count == result['expected_steps'] for count in result['recorded'].values())
-    if finished.returncode != 0:
-        result['error'] = finished.stderr.strip().splitlines()[-1:] or ['']
+        count == result['expected_steps'] + (topic == '/reference')
+        for topic, count in result['recorded'].items())
+    if run.exit_code != 0:
+        result['error'] = [run.last_error]
     shutil.rmtree(out, ignore_errors=True)
     return result
 
@@ -498,15 +284,13 @@ def lockstep(params_file, duration, environment, work_dir):
 # ----------------------------------------------------------------------------------------------
 # Report
 
-def _median(values):
+def _median(values: List[float]) -> float:
     values = [v for v in values if v == v]
     return statistics.median(values) if values else float('nan')
 
 
-def summarise_runs(runs):
-    """
-    Medians per scenario and mode, and the ratio of each recorder to the floor.
-    """
+def summarise_runs(runs: List[Dict[str, Any]]) -> Dict[tuple, Dict[str, Any]]:
+    """Return medians per scenario and mode, and the ratio of each recorder to the floor."""
     table = {}
     for scenario in SCENARIOS:
         for mode in MODES:
@@ -540,13 +324,15 @@ def summarise_runs(runs):
     return table
 
 
-def _format(value, digits=0):
+def _format(value: Optional[float], digits: int = 0) -> str:
     if value is None or value != value:
         return '—'
     return f'{value:,.{digits}f}'
 
 
-def print_table(table, lockstep_result, stream=sys.stdout):
+def print_table(table: Dict[tuple, Dict[str, Any]], lockstep_result: Optional[Dict[str, Any]],
+                stream: TextIO = sys.stdout) -> None:
+    """Print the medians as a table, then the lockstep run."""
     header = ('scenario', 'mode', 'runs', 'published', 'pub/s', 'recorded', 'recorded %',
               'lost', 'gaps', 'reported', 'msg/s', 'MB/s', 'vs floor')
     rows = [header]
@@ -578,33 +364,48 @@ def print_table(table, lockstep_result, stream=sys.stdout):
                   f'{dropped if dropped is not None else "?"} dropped', file=stream)
 
 
-def run_benchmark(options):
-    environment = _environment(options.domain_id)
-    load_before = os.getloadavg()
-    runs = []
-    work_dir = tempfile.mkdtemp(prefix='recorder_bench_')
+def _paper_params_file() -> Optional[str]:
+    """Return config/paper.yaml of the package, or None where there is none."""
     try:
-        for repetition in range(options.repeat):
-            for scenario in options.scenarios:
-                topic = f'/bench/{scenario}'
-                for mode in options.modes:
-                    if mode == 'cli':
-                        result = _run_cli(scenario, topic, options.duration, environment,
-                                          work_dir, options.paced_rate)
-                    else:
-                        result = _run_in_process(
-                            mode, scenario, topic, options.duration, environment, work_dir,
-                            options.paced_rate)
-                    result = _summarise(mode, result)
-                    result.update({'scenario': scenario, 'mode': mode, 'repetition': repetition})
-                    runs.append(result)
-                    print(f'[{repetition + 1}/{options.repeat}] {scenario:8s} {mode:9s} '
-                          f'published {result["published"]:7d}  recorded {result["recorded"]:7d}'
-                          f'  {result["messages_per_second"]:9.0f} msg/s '
-                          f'{result["mb_per_second"]:7.1f} MB/s', file=sys.stderr, flush=True)
-        lockstep_result = None
+        return config_path('paper.yaml')
+    except (LookupError, OSError):  # not in the source tree, share/ or the ament index
+        return None
+
+
+def _measure(options: argparse.Namespace, environment: Dict[str, str],
+             work_dir: str) -> List[Dict[str, Any]]:
+    """Run every scenario in every mode, ``options.repeat`` times; return the runs."""
+    runs = []
+    for repetition in range(options.repeat):
+        for scenario in options.scenarios:
+            topic = f'/bench/{scenario}'
+            for mode in options.modes:
+                if mode == 'cli':
+                    result = _run_cli(scenario, topic, options.duration, environment,
+                                      work_dir, options.paced_rate)
+                else:
+                    result = _run_in_process(mode, scenario, topic, options.duration,
+                                             environment, work_dir, options.paced_rate)
+                result = _summarise(mode, result)
+                result.update({'scenario': scenario, 'mode': mode, 'repetition': repetition})
+                runs.append(result)
+                print(f'[{repetition + 1}/{options.repeat}] {scenario:8s} {mode:9s} '
+                      f'published {result["published"]:7d}  recorded {result["recorded"]:7d}'
+                      f'  {result["messages_per_second"]:9.0f} msg/s '
+                      f'{result["mb_per_second"]:7.1f} MB/s', file=sys.stderr, flush=True)
+    return runs
+
+
+def run_benchmark(options: argparse.Namespace) -> Dict[str, Any]:
+    """Run the floods and the lockstep run, print the table; return the report."""
+    environment = isolated_environment(options.domain_id)
+    load_before = os.getloadavg()
+    work_dir = tempfile.mkdtemp(prefix='recorder_bench_')
+    lockstep_result = None
+    try:
+        runs = _measure(options, environment, work_dir)
         if options.lockstep_duration > 0:
-            params_file = options.params_file or _default_params_file()
+            params_file = options.params_file or _paper_params_file()
             if params_file is None:
                 print('no config/paper.yaml found: lockstep run skipped', file=sys.stderr)
             else:
@@ -634,7 +435,8 @@ def run_benchmark(options):
     return report
 
 
-def parse_arguments(argv):
+def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
+    """Return the options of ``recorder_bench``'s command line (without the program name)."""
     parser = argparse.ArgumentParser(
         prog='recorder_bench',
         description='Flood the recorder with messages and report what it holds, against a '
@@ -664,11 +466,17 @@ def parse_arguments(argv):
     return options
 
 
-def main(args=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """
-    Command line of ``recorder_bench``.
+    Run ``recorder_bench``; return its exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments, without the program name; ``sys.argv[1:]`` if None.
+
     """
-    options = parse_arguments(sys.argv[1:] if args is None else args)
+    options = parse_arguments(argv)
     # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
     signals = StopSignals(interrupt=True)
     try:

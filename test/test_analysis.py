@@ -1,6 +1,4 @@
-"""
-Tests of the run analysis and the figures, on synthetic runs whose answers are known.
-"""
+"""Tests of the run analysis and the figures, on synthetic runs whose answers are known."""
 
 import logging
 import math
@@ -21,9 +19,7 @@ STEP = 1e-3
 
 
 def circle_reference(time):
-    """
-    Point c of the paper's reference cart (d = 1 m ahead of the axle) at the given times.
-    """
+    """Return point c of the paper's reference cart (d = 1 m ahead of the axle) at ``time``."""
     theta = YAW_RATE * time
     radius = SPEED / YAW_RATE
     x = radius * np.sin(theta) + np.cos(theta) - 1.0
@@ -33,9 +29,7 @@ def circle_reference(time):
 
 def decaying_run(duration=4.0, initial_error=0.5, time_constant=0.4, direction=0.7,
                  with_torque=True):
-    """
-    A cart that follows the circle with an offset e0 exp(-t / tau) in a fixed direction.
-    """
+    """Make a run of a cart on the circle with an offset e0 exp(-t / tau) in one direction."""
     time = np.arange(int(round(duration / STEP)) + 1) * STEP
     x_r, y_r, theta_r = circle_reference(time)
     offset = initial_error * np.exp(-time / time_constant)
@@ -303,9 +297,7 @@ def lockstep_messages(run, namespace='', drop_last_torques=0):
 
 
 def write_bag(bag_dir, messages):
-    """
-    Write (topic, message, log_time_ns) tuples as a rosbag2 bag through tiny_decoupling.bags.bag.
-    """
+    """Write (topic, message, log_time_ns) tuples as a rosbag2 bag through bags.bag."""
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
 
@@ -323,9 +315,7 @@ def write_bag(bag_dir, messages):
 
 
 def write_plain_mcap(path, messages, chunk_size=4096):
-    """
-    Write (topic, message, log_time_ns) tuples with the mcap library alone, no metadata.yaml.
-    """
+    """Write (topic, message, log_time_ns) tuples with the mcap library alone, no metadata."""
     from mcap.writer import Writer
     from rclpy.serialization import serialize_message
 

@@ -27,7 +27,7 @@ PHYSICAL = [name for name, cart in CARTS.items() if cart.is_physical]
 
 @pytest.fixture(scope='module')
 def table():
-    """The default matrix, 3 s a run: outcomes by (law, cart, reference, feed-forward, group)."""
+    """Run the default matrix, 3 s a run: outcomes by (law, cart, reference, ff, group)."""
     configurations = default_configurations()
     outcomes = run_comparison(configurations, Settings(duration=DURATION))
     return {(c.law, c.cart, c.reference, c.feedforward, c.group): outcome
@@ -35,7 +35,7 @@ def table():
 
 
 def rows(table, law=None, cart=None, reference=None, feedforward=None, group='matrix'):
-    """The outcomes of the rows that match every given field."""
+    """Return the outcomes of the rows that match every given field."""
     wanted = (law, cart, reference, feedforward, group)
     return [outcome for key, outcome in table.items()
             if all(value is None or value == field for value, field in zip(wanted, key))]

@@ -2,7 +2,8 @@
 
 import pytest
 
-from tiny_decoupling.core.guards import DropCounter, extrapolate, implausible, InputGuard, TorqueShaper
+from tiny_decoupling.core.guards import (
+    DropCounter, extrapolate, implausible, InputGuard, TorqueShaper)
 from tiny_decoupling.core.trajectory import Circle
 
 MS = 1_000_000

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tiny_decoupling.core.closed_loop import run_closed_loop
-from tiny_decoupling.core.control import delay_margin, IoLinearizationLaw, world_velocity, wrap_angle
+from tiny_decoupling.core.control import (
+    delay_margin, IoLinearizationLaw, world_velocity, wrap_angle)
 from tiny_decoupling.core.model import CartParameters, generalized_acceleration
 from tiny_decoupling.core.trajectory import Circle
 
@@ -100,7 +101,7 @@ def test_point_on_the_axle_is_refused():
 
 
 def test_torque_grows_as_point_c_approaches_the_axle():
-    """det J = d: the same manoeuvre needs more yaw torque as d shrinks."""
+    """Det J = d: the same manoeuvre needs more yaw torque as d shrinks."""
     peaks = []
     for d in (1.0, 0.3, 0.1):
         params = CartParameters(mass=10.0, inertia=15.0, com_offset=d)

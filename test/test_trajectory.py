@@ -16,12 +16,12 @@ from tiny_decoupling.core.trajectory import (
 POSES = [(0.0, 0.0, 0.0), (1.5, -2.0, 0.7), (-3.0, 4.0, -2.5), (0.2, 0.1, 3.1)]
 COM_OFFSETS = [0.0, 0.3, 1.0]
 VARIANTS = {
-    'circle': [dict(linear_velocity=2.5, angular_velocity=1.0),
-               dict(linear_velocity=-1.5, angular_velocity=0.4)],
-    'line': [dict(linear_velocity=2.5), dict(linear_velocity=-0.8)],
-    'figure_eight': [dict(size=2.0, period=20.0), dict(size=0.5, period=4.0)],
-    'sinusoid': [dict(linear_velocity=1.0, amplitude=0.5, period=5.0),
-                 dict(linear_velocity=-2.0, amplitude=1.5, period=3.0)],
+    'circle': [{'linear_velocity': 2.5, 'angular_velocity': 1.0},
+               {'linear_velocity': -1.5, 'angular_velocity': 0.4}],
+    'line': [{'linear_velocity': 2.5}, {'linear_velocity': -0.8}],
+    'figure_eight': [{'size': 2.0, 'period': 20.0}, {'size': 0.5, 'period': 4.0}],
+    'sinusoid': [{'linear_velocity': 1.0, 'amplitude': 0.5, 'period': 5.0},
+                 {'linear_velocity': -2.0, 'amplitude': 1.5, 'period': 3.0}],
 }
 CASES = [pytest.param(shape, values, pose, d, id=f'{shape}{i}-pose{j}-d{d}')
          for shape in SHAPES for i, values in enumerate(VARIANTS[shape])
@@ -35,7 +35,7 @@ FD_TOLERANCE = 1e-6
 
 
 def build(shape, values, pose, d):
-    """The reference of one case."""
+    """Build the reference of one case."""
     return make_reference(shape, initial_pose=pose, com_offset=d, **values)
 
 
@@ -52,7 +52,7 @@ def start_heading(shape, values, pose):
 
 
 def axle(sample, d):
-    """The axle centre of a reference cart, d behind its point c."""
+    """Return the axle centre of a reference cart, d behind its point c."""
     x, y, theta = sample.pose
     return np.array([x - d * math.cos(theta), y - d * math.sin(theta)])
 
@@ -108,9 +108,11 @@ def test_acceleration_matches_finite_differences_of_the_world_velocity(shape, va
 @pytest.mark.parametrize('shape, values, pose, d', CASES)
 def test_the_acceleration_is_recovered_from_two_twists_a_period_apart(shape, values, pose, d):
     """
-    The controller gets twists only: its q_ddot_r from the twist now and one period earlier
-    is exact where the body twist is constant (circle, line) and first order in the period
-    elsewhere (a tenth of the period, a tenth of the error).
+    Recover q_ddot_r from twists alone, as the controller does: exact or first order.
+
+    Its q_ddot_r from the twist now and one period earlier is exact where the body twist is
+    constant (circle, line) and first order in the period elsewhere (a tenth of the period,
+    a tenth of the error).
     """
     reference = build(shape, values, pose, d)
 
@@ -235,9 +237,9 @@ def test_figure_eight_closes_after_one_period_and_has_its_size(pose, d, size, pe
 
 @pytest.mark.parametrize('shape', SHAPES)
 def test_make_reference_builds_each_shape_and_ignores_other_keys(shape):
-    node_values = dict(shape=shape, linear_velocity=2, angular_velocity=0.5, size=3,
-                       period=10, amplitude=1, initial_pose=[1, 2, 3], com_offset=0.5,
-                       path_duration=0.0, frame_id='odom', wait_for_recorder=False)
+    node_values = {'shape': shape, 'linear_velocity': 2, 'angular_velocity': 0.5, 'size': 3,
+                   'period': 10, 'amplitude': 1, 'initial_pose': [1, 2, 3], 'com_offset': 0.5,
+                   'path_duration': 0.0, 'frame_id': 'odom', 'wait_for_recorder': False}
     reference = make_reference(shape, **node_values)
     expected = {
         'circle': Circle(2.0, 0.5, (1.0, 2.0, 3.0), 0.5),
@@ -253,23 +255,23 @@ def test_make_reference_builds_each_shape_and_ignores_other_keys(shape):
 
 @pytest.mark.parametrize('shape, values, message', [
     ('square', {}, 'shape must be one of circle, line, figure_eight, sinusoid'),
-    ('figure_eight', dict(size=0.0), 'size of FigureEight must be a finite number > 0'),
-    ('figure_eight', dict(size=-2.0), 'size'),
-    ('figure_eight', dict(size=math.inf), 'size'),
-    ('figure_eight', dict(period=0.0), 'period of FigureEight must be a finite number > 0'),
-    ('sinusoid', dict(period=math.nan), 'period of Sinusoid must be a finite number > 0'),
-    ('sinusoid', dict(amplitude=-0.1), 'amplitude of Sinusoid must be a finite number >= 0'),
-    ('sinusoid', dict(linear_velocity=0.0), 'linear_velocity of Sinusoid must be a finite '
-                                            'number != 0'),
-    ('line', dict(linear_velocity=0.0), 'linear_velocity of Line must be a finite number != 0'),
-    ('line', dict(linear_velocity=-math.inf), 'linear_velocity of Line'),
-    ('line', dict(com_offset=-1.0), 'com_offset of Line must be a finite number >= 0'),
-    ('circle', dict(com_offset=-0.5), 'com_offset of Circle must be a finite number >= 0'),
-    ('circle', dict(angular_velocity=math.nan), 'angular_velocity of Circle must be a finite'),
-    ('circle', dict(linear_velocity='fast'), 'linear_velocity of Circle'),
-    ('circle', dict(initial_pose=(0.0, 0.0)), 'initial_pose must be 3 finite numbers'),
-    ('sinusoid', dict(initial_pose=(0.0, math.nan, 0.0)), 'initial_pose must be 3 finite'),
-    ('line', dict(initial_pose=None), 'initial_pose must be 3 finite numbers'),
+    ('figure_eight', {'size': 0.0}, 'size of FigureEight must be a finite number > 0'),
+    ('figure_eight', {'size': -2.0}, 'size'),
+    ('figure_eight', {'size': math.inf}, 'size'),
+    ('figure_eight', {'period': 0.0}, 'period of FigureEight must be a finite number > 0'),
+    ('sinusoid', {'period': math.nan}, 'period of Sinusoid must be a finite number > 0'),
+    ('sinusoid', {'amplitude': -0.1}, 'amplitude of Sinusoid must be a finite number >= 0'),
+    ('sinusoid', {'linear_velocity': 0.0}, 'linear_velocity of Sinusoid must be a finite '
+                                           'number != 0'),
+    ('line', {'linear_velocity': 0.0}, 'linear_velocity of Line must be a finite number != 0'),
+    ('line', {'linear_velocity': -math.inf}, 'linear_velocity of Line'),
+    ('line', {'com_offset': -1.0}, 'com_offset of Line must be a finite number >= 0'),
+    ('circle', {'com_offset': -0.5}, 'com_offset of Circle must be a finite number >= 0'),
+    ('circle', {'angular_velocity': math.nan}, 'angular_velocity of Circle must be a finite'),
+    ('circle', {'linear_velocity': 'fast'}, 'linear_velocity of Circle'),
+    ('circle', {'initial_pose': (0.0, 0.0)}, 'initial_pose must be 3 finite numbers'),
+    ('sinusoid', {'initial_pose': (0.0, math.nan, 0.0)}, 'initial_pose must be 3 finite'),
+    ('line', {'initial_pose': None}, 'initial_pose must be 3 finite numbers'),
 ])
 def test_bad_values_are_refused_naming_the_parameter(shape, values, message):
     with pytest.raises(ValueError, match=message):

@@ -28,19 +28,10 @@ _TWO_PI = 2.0 * math.pi
 
 def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
     """
-    Wrap an angle, or each angle of an array, to (-pi, pi].
+    Wrap an angle, or each angle of an array or sequence, to (-pi, pi]: angle - 2 pi k, exact.
 
-    Parameters
-    ----------
-    angle : float or array_like
-        Angles in rad.
-
-    Returns
-    -------
-    float or numpy.ndarray
-        angle - 2 pi k in (-pi, pi], computed exactly (a float for a float, so the laws pay
-        no numpy call a step; the same values for an array).
-
+    A float for a float, so that the laws pay no numpy call a step; an array gets the very
+    same values.
     """
     if not isinstance(angle, (np.ndarray, list, tuple)):
         wrapped = math.remainder(angle, _TWO_PI)

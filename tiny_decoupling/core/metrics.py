@@ -61,18 +61,9 @@ def tracking_metrics(time: np.ndarray, position_error: np.ndarray, torque: np.nd
     """
     Reduce a run's errors and torques to the numbers that say whether the cart tracked.
 
-    Parameters
-    ----------
-    time : array_like
-        Times of the error samples, increasing, s.
-    position_error : array_like
-        |p_r - p| of point c at those times, m (NaN where the cart's state is NaN).
-    torque : array_like
-        Every wheel torque command of the run, any shape, N m.
-    heading_error : array_like or None
-        theta_r - theta wrapped to (-pi, pi] at the same times, rad, if known.
-    settle_threshold_m : float
-        Position error threshold of ``time_to_1cm_s``, m (1 cm by default).
+    ``position_error`` is |p_r - p| of point c at ``time`` (s, increasing), m, NaN where the
+    cart's state is; ``heading_error``, if known, theta_r - theta wrapped to (-pi, pi] at the
+    same times, rad; ``torque`` every wheel torque command of the run, any shape, N m.
 
     Returns
     -------
@@ -89,9 +80,9 @@ def tracking_metrics(time: np.ndarray, position_error: np.ndarray, torque: np.nd
         ``max_position_error_m``
             Largest |p_r - p|, m.
         ``time_to_1cm_s``
-            :func:`settling_time` of the position error with ``settle_threshold_m``: seconds
-            since the first sample after which the error stays below the threshold to the
-            end; None if it never does.
+            :func:`settling_time` of the position error with ``settle_threshold_m`` (m):
+            seconds since the first sample after which the error stays below it to the end;
+            None if it never does.
         ``settle_threshold_m``
             The threshold used, m.
         ``max_abs_torque_nm``

@@ -93,22 +93,16 @@ def mass_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
 
     """
     m, d, s, c = params.mass, params.com_offset, math.sin(q[2]), math.cos(q[2])
-    return np.array([
-        [m, 0.0, m * d * s],
-        [0.0, m, -m * d * c],
-        [m * d * s, -m * d * c, params.inertia],
-    ])
+    return np.array([[m, 0.0, m * d * s], [0.0, m, -m * d * c],
+                     [m * d * s, -m * d * c, params.inertia]])
 
 
 def coriolis_matrix(q: Sequence[float], q_dot: Sequence[float],
                     params: CartParameters) -> np.ndarray:
     """Return the paper's C(q, q_dot), 3x3."""
     md_w = params.mass * params.com_offset * q_dot[2]
-    return np.array([
-        [0.0, 0.0, md_w * math.cos(q[2])],
-        [0.0, 0.0, md_w * math.sin(q[2])],
-        [0.0, 0.0, 0.0],
-    ])
+    return np.array([[0.0, 0.0, md_w * math.cos(q[2])], [0.0, 0.0, md_w * math.sin(q[2])],
+                     [0.0, 0.0, 0.0]])
 
 
 def input_matrix(q: Sequence[float], params: CartParameters) -> np.ndarray:
@@ -158,11 +152,8 @@ def generalized_acceleration(state: Sequence[float], torque: Sequence[float],
     d = params.com_offset
     v_dot, w_dot = body_acceleration(v, w, torque, params)
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([
-        -s * w * v - d * c * w * w + c * v_dot - d * s * w_dot,
-        c * w * v - d * s * w * w + s * v_dot + d * c * w_dot,
-        w_dot,
-    ])
+    return np.array([-s * w * v - d * c * w * w + c * v_dot - d * s * w_dot,
+                     c * w * v - d * s * w * w + s * v_dot + d * c * w_dot, w_dot])
 
 
 def body_acceleration(v: float, w: float, torque: Sequence[float], params: CartParameters,

@@ -45,6 +45,9 @@ class Circle:
     initial_pose: tuple = (0.0, 0.0, 0.0)
     com_offset: float = 1.0
 
+    # Checked by make_reference only: a Circle built directly takes what it always took.
+    _limits = {'com_offset': '>= 0'}
+
     def sample(self, t: float) -> ReferenceSample:
         """Return the reference at time t (s)."""
         x0, y0, th0 = self.initial_pose
@@ -115,14 +118,17 @@ class AxleCurve:
     the curve). :meth:`sample` raises ValueError where it meets such a point.
     """
 
-    #: Drive the curve backwards: the heading is that of -a_dot and v < 0.
-    reversing = False
     #: P with a_dot(t + P) = a_dot(t), s, or None if the velocity is not periodic.
     velocity_period = None
 
     _STEP_TURN = math.pi / 8.0   # heading change aimed at per tracking step, rad
     _CELL_TURN = math.pi / 2.0   # largest heading excursion allowed within a table cell, rad
     _MAX_CELLS = 1 << 20
+
+    @property
+    def reversing(self) -> bool:
+        """Say whether the cart drives the curve backwards: a ``linear_velocity`` below 0."""
+        return getattr(self, 'linear_velocity', 0.0) < 0.0
 
     def axle(self, t: float) -> tuple:
         """
@@ -263,11 +269,6 @@ class Line(AxleCurve):
     def __post_init__(self):
         _validate(self)
 
-    @property
-    def reversing(self) -> bool:
-        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
-        return self.linear_velocity < 0.0
-
     def axle(self, t: float) -> tuple:
         """Return a(t) = (v t, 0) and its derivatives; see :meth:`AxleCurve.axle`."""
         v = self.linear_velocity
@@ -337,11 +338,6 @@ class Sinusoid(AxleCurve):
         _validate(self)
 
     @property
-    def reversing(self) -> bool:
-        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
-        return self.linear_velocity < 0.0
-
-    @property
     def velocity_period(self) -> float:
         """Return the period of the velocity: ``period``."""
         return self.period
@@ -359,7 +355,6 @@ class Sinusoid(AxleCurve):
 
 SHAPES = ('circle', 'line', 'figure_eight', 'sinusoid')
 _CLASSES = dict(zip(SHAPES, (Circle, Line, FigureEight, Sinusoid)))
-_CIRCLE_LIMITS = {'com_offset': '>= 0'}
 _CONDITIONS = {'> 0': lambda x: x > 0.0, '>= 0': lambda x: x >= 0.0, '!= 0': lambda x: x != 0.0}
 
 
@@ -424,5 +419,4 @@ def make_reference(shape: str, /, **values) -> Circle | Line | FigureEight | Sin
     shape_class = _CLASSES[shape]
     given = {field.name: values[field.name] for field in fields(shape_class)
              if field.name in values}
-    limits = _CIRCLE_LIMITS if shape_class is Circle else shape_class._limits
-    return shape_class(**_checked(shape_class, given, limits))
+    return shape_class(**_checked(shape_class, given, shape_class._limits))

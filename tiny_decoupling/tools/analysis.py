@@ -26,9 +26,6 @@ from tiny_decoupling.bags.cdr import OdometryReader, read_float64_array
 from tiny_decoupling.core.control import wrap_angle
 from tiny_decoupling.core.metrics import SETTLE_THRESHOLD_M, tracking_metrics
 
-__all__ = ['fit_circle', 'load_run', 'ODOM_TOPIC', 'REFERENCE_TOPIC', 'resolve_topic', 'RunData',
-           'summarize', 'TORQUE_TOPIC', 'tracking_error', 'TrackingError', 'yaw_from_quaternion']
-
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 TORQUE_TYPE = 'std_msgs/msg/Float64MultiArray'
 
@@ -160,19 +157,10 @@ class TrackingError:
 
 def yaw_from_quaternion(z: np.ndarray | float, w: np.ndarray | float) -> np.ndarray | float:
     """
-    Return the heading of a planar pose from its quaternion, wrapped to (-pi, pi].
+    Return the heading theta = 2 atan2(z, w) of a planar pose, wrapped to (-pi, pi].
 
-    Parameters
-    ----------
-    z, w : array_like
-        Quaternion components of a rotation about the z axis, (0, 0, sin(theta/2),
-        cos(theta/2)).
-
-    Returns
-    -------
-    numpy.ndarray or float
-        theta = 2 atan2(z, w), wrapped.
-
+    ``z`` and ``w`` are the quaternion's components of a rotation about the z axis,
+    (0, 0, sin(theta/2), cos(theta/2)).
     """
     return wrap_angle(2.0 * np.arctan2(z, w))
 
@@ -181,18 +169,8 @@ def resolve_topic(namespace: str, name: str) -> str:
     """
     Return the fully qualified name of a relative topic under a namespace.
 
-    Parameters
-    ----------
-    namespace : str
-        '' or '/' for the root, else e.g. '/cart1' or 'cart1' (slashes are normalised).
-    name : str
-        Relative topic name, e.g. 'odom'.
-
-    Returns
-    -------
-    str
-        E.g. '/cart1/odom', or '/odom' for the root namespace.
-
+    ``namespace`` is '' or '/' for the root, else e.g. '/cart1' or 'cart1' (slashes are
+    normalised): 'odom' is then '/odom' or '/cart1/odom'.
     """
     parts = [part for part in namespace.split('/') if part]
     return '/' + '/'.join(parts + [name.strip('/')])
@@ -206,18 +184,8 @@ def tracking_error(run: RunData) -> TrackingError:
     by equal stamps. If too few stamps match (fewer than half of the cart's samples inside
     the reference's time span, e.g. a real cart on wall time), the reference is linearly
     interpolated at the cart's stamps inside its time span instead (heading unwrapped
-    first); nothing is extrapolated.
-
-    Parameters
-    ----------
-    run : RunData
-        The run.
-
-    Returns
-    -------
-    TrackingError
-        Errors at the paired samples, empty with method 'none' if there are none.
-
+    first); nothing is extrapolated. With nothing to pair, the errors are empty and the
+    method is 'none'.
     """
     none = TrackingError(_empty(), _empty(), _empty(), 'none')
     if not (run.has_odom and run.has_reference):
@@ -294,14 +262,8 @@ def summarize(run: RunData, *, settle_threshold_m: float = SETTLE_THRESHOLD_M) -
     Reduce a run to the numbers that say whether the cart tracked the reference.
 
     These are what sim writes to ``summary.json``. Errors are taken at the samples paired by
-    `tracking_error` (equal stamps in lockstep).
-
-    Parameters
-    ----------
-    run : RunData
-        The run.
-    settle_threshold_m : float
-        Position error threshold of ``time_to_1cm_s``, m (1 cm by default).
+    `tracking_error` (equal stamps in lockstep); ``settle_threshold_m`` is the position error
+    threshold of ``time_to_1cm_s``, m.
 
     Returns
     -------
@@ -434,20 +396,8 @@ def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
 
     Missing topics give empty arrays (and a note); messages of an unexpected type or
     torque arrays of the wrong length are skipped with a note. A bag cut short gives the
-    samples it holds.
-
-    Parameters
-    ----------
-    bag_dir : str or os.PathLike
-        The bag directory (metadata.yaml and .mcap files).
-    namespace : str
-        Namespace of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
-
-    Returns
-    -------
-    RunData
-        The run.
-
+    samples it holds. ``bag_dir`` holds metadata.yaml and the .mcap files; ``namespace`` is
+    that of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
     """
     from tiny_decoupling.bags.bag import read_messages
 

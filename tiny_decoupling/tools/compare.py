@@ -2,9 +2,7 @@
 Compare tracking laws on several carts and references: the math core only, no ROS.
 
 ``compare [--out DIR] [--duration S] [--quick] [--jobs N]`` runs the configurations of
-`tiny_decoupling.tools.comparison` (every law on the paper's cart, on physical carts and on
-a small cart, for every reference shape, with and without feed-forward, then a
-model-mismatch and a torque-limit row) and writes ``DIR/comparison.md`` (a Markdown table),
+`tiny_decoupling.tools.comparison` and writes ``DIR/comparison.md`` (a Markdown table),
 ``DIR/comparison.json`` and ``DIR/comparison_error.png`` (position error against time, one
 line per run), and prints the table. SIGINT, SIGTERM or SIGHUP stop it once the runs under
 way are done (the others are dropped): nothing is written, exit code 0.
@@ -28,8 +26,6 @@ from tiny_decoupling.tools.comparison import (
     CARTS, controller_model, default_configurations, default_jobs, Outcome, REFERENCES,
     run_comparison, Settings)
 
-__all__ = ['comparison_json', 'describe_settings', 'figure_errors', 'main', 'markdown_table',
-           'QUICK_DURATION', 'write_comparison']
 
 # Duration of ``compare --quick``, s: long enough for the outcomes of the 20 s table to show
 # (the paper's law on the paper's cart gets below 1 cm for good after 4.0 s along the figure
@@ -212,24 +208,35 @@ def _draw_others(axes, others):
         extra.set_visible(False)
 
 
+def _figure_legend(settings):
+    """Return the entries of the figure's legend: the carts, the styles and the bounds."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=color, linewidth=2.5, label=_cart_label(name))
+               for name, color in _CART_COLORS.items()]
+    return handles + [
+        Line2D([], [], color='black', linestyle='-', label='feed-forward on'),
+        Line2D([], [], color='black', linestyle='--', label='feed-forward off'),
+        Line2D([], [], color='black', marker='x', linestyle='none', markeredgewidth=2,
+               label='diverged: the run stopped here'),
+        Line2D([], [], color='grey', linestyle=':',
+               label=f'1 cm; {settings.max_position_error:g} m divergence bound'),
+        Line2D([], [], linestyle='none',
+               label='carts drawn widest (red) to narrowest (orange): coinciding runs overlap'),
+    ]
+
+
 def figure_errors(outcomes: Sequence[Outcome], settings: Settings):
     """
-    Plot the position error against time, log scale, one line per run.
+    Plot the position error against time, log scale, one line per run; return the figure.
 
     One panel per law and reference for the main matrix, one for the other rows. Colour
     says the cart, a solid line feed-forward on, a dashed one off; lines are drawn widest
     first, so runs whose errors coincide stay visible. A cross marks where a diverged run
-    stopped, and each panel lists its diverged runs.
-
-    Returns
-    -------
-    matplotlib.figure.Figure
-        The figure, on an Agg canvas.
-
+    stopped, and each panel lists its diverged runs. The figure is on an Agg canvas.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
 
     matrix = [outcome for outcome in outcomes if outcome.configuration.group == 'matrix']
     others = [outcome for outcome in outcomes if outcome.configuration.group != 'matrix']
@@ -255,20 +262,8 @@ def figure_errors(outcomes: Sequence[Outcome], settings: Settings):
         panel.tick_params(labelbottom=True, labelleft=True)
         panel.set_xlabel('time [s]')
         panel.set_ylabel('position error [m]')
-    handles = [Line2D([], [], color=color, linewidth=2.5, label=_cart_label(name))
-               for name, color in _CART_COLORS.items()]
-    handles += [
-        Line2D([], [], color='black', linestyle='-', label='feed-forward on'),
-        Line2D([], [], color='black', linestyle='--', label='feed-forward off'),
-        Line2D([], [], color='black', marker='x', linestyle='none', markeredgewidth=2,
-               label='diverged: the run stopped here'),
-        Line2D([], [], color='grey', linestyle=':',
-               label=f'1 cm; {settings.max_position_error:g} m divergence bound'),
-        Line2D([], [], linestyle='none',
-               label='carts drawn widest (red) to narrowest (orange): coinciding runs overlap'),
-    ]
-    figure.legend(handles=handles, loc='outside lower center', ncol=3, fontsize=9,
-                  frameon=False)
+    figure.legend(handles=_figure_legend(settings), loc='outside lower center', ncol=3,
+                  fontsize=9, frameon=False)
     x, y, theta = settings.start_offset
     figure.suptitle(
         f'Position error of point c (below {_FLOOR:g} m drawn at {_FLOOR:g} m): '
@@ -309,18 +304,10 @@ def write_comparison(outcomes: Sequence[Outcome], settings: Settings, out_dir: s
 
 def main(argv: list[str] | None = None) -> int:
     """
-    Run the command line ``compare [--out DIR] [--duration S] [--quick] [--jobs N]``.
+    Run ``compare [--out DIR] [--duration S] [--quick] [--jobs N]``; return the exit code.
 
-    Parameters
-    ----------
-    argv : list of str or None
-        The arguments, without the program name; None reads ``sys.argv[1:]``.
-
-    Returns
-    -------
-    int
-        The exit code: 0 (also when stopped by a signal), 2 for a bad value.
-
+    ``argv`` holds the arguments without the program name (None: ``sys.argv[1:]``). The exit
+    code is 0 (also when stopped by a signal), 2 for a bad value.
     """
     parser = argparse.ArgumentParser(
         prog='compare', description='Compare the tracking laws on several carts and '

@@ -27,21 +27,15 @@ from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import Circle, FigureEight, make_reference
 from tiny_decoupling.nodes.lifetime import end_with_parent, STOP_SIGNALS
 
-__all__ = ['build_reference', 'CARTS', 'Configuration', 'controller_model',
-           'default_configurations', 'default_jobs', 'measure', 'Outcome', 'PLOT_SAMPLES',
-           'REFERENCES', 'run_comparison', 'run_configuration', 'Settings', 'start_state']
 
 # Carts, by name. The small cart is 25 kg with a yaw inertia of I - m d^2 = 1.75 kg m^2
 # about its axle, i.e. about 0.65 m across: a half track R of 0.25 m fits it, 0.5 m does not.
+# The others are the paper's cart (m = 10 kg, rho = 0.05 m, R = 0.5 m, d = 1 m) with another I.
 CARTS = {
-    'paper': CartParameters(mass=10.0, inertia=5.0, wheel_radius=0.05, half_track=0.5,
-                            com_offset=1.0),
-    'inertia_10.5': CartParameters(mass=10.0, inertia=10.5, wheel_radius=0.05, half_track=0.5,
-                                   com_offset=1.0),
-    'inertia_15': CartParameters(mass=10.0, inertia=15.0, wheel_radius=0.05, half_track=0.5,
-                                 com_offset=1.0),
-    'inertia_50': CartParameters(mass=10.0, inertia=50.0, wheel_radius=0.05, half_track=0.5,
-                                 com_offset=1.0),
+    'paper': CartParameters(),
+    'inertia_10.5': CartParameters(inertia=10.5),
+    'inertia_15': CartParameters(inertia=15.0),
+    'inertia_50': CartParameters(inertia=50.0),
     'small': CartParameters(mass=25.0, inertia=4.0, wheel_radius=0.05, half_track=0.25,
                             com_offset=0.3),
 }
@@ -214,14 +208,7 @@ def measure(result: ClosedLoopResult, period: float, max_torque: float = 0.0) ->
     """
     Reduce a closed-loop run to the numbers of the comparison.
 
-    Parameters
-    ----------
-    result : ClosedLoopResult
-        The run.
-    period : float
-        Its control period, s.
-    max_torque : float
-        The run's torque limit, N m (0: none).
+    ``period`` is the run's control period, s, ``max_torque`` its torque limit, N m (0: none).
 
     Returns
     -------
@@ -324,22 +311,10 @@ def default_jobs() -> int:
 def run_comparison(configurations: Sequence[Configuration], settings: Settings = Settings(),
                    jobs: int | None = None) -> list[Outcome]:
     """
-    Run configurations, in parallel processes when ``jobs`` > 1.
+    Run configurations, in parallel processes when ``jobs`` > 1; return their outcomes.
 
-    Parameters
-    ----------
-    configurations : sequence of Configuration
-        The runs.
-    settings : Settings
-        What the runs share.
-    jobs : int or None
-        Processes to use; None: `default_jobs`. 1 runs everything in this process.
-
-    Returns
-    -------
-    list of Outcome
-        In the order of ``configurations``.
-
+    ``jobs`` None uses `default_jobs` processes; 1 runs everything in this process. The
+    outcomes are in the order of ``configurations``.
     """
     jobs = default_jobs() if jobs is None else max(1, int(jobs))
     tasks = [(configuration, settings) for configuration in configurations]

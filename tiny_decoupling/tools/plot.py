@@ -23,8 +23,6 @@ from tiny_decoupling.nodes.lifetime import StopSignals
 from tiny_decoupling.tools.analysis import (
     fit_circle, load_run, RunData, summarize, tracking_error)
 
-__all__ = ['FIGURES', 'figure_position_error', 'figure_reference_path', 'figure_tracking_path',
-           'figure_velocity', 'figure_wheel_torques', 'main', 'make_figures']
 
 LOGGER = logging.getLogger(__name__)
 
@@ -37,11 +35,10 @@ LEFT_COLOR = 'tab:purple'
 TIME_LABEL = 'time since first sample [s]'
 
 
-def _new_figure(width=7.0, height=5.0, rows=1, sharex=False):
+def _new_figure(width, height, rows=1, columns=1, **options):
     figure = Figure(figsize=(width, height), dpi=DPI, layout='constrained')
     FigureCanvasAgg(figure)
-    axes = figure.subplots(rows, 1, sharex=sharex)
-    return figure, axes
+    return figure, figure.subplots(rows, columns, **options)
 
 
 def _finish(axes, title=None):
@@ -144,15 +141,13 @@ def figure_tracking_path(run: RunData) -> Figure:
     finite = np.isfinite(xs) & np.isfinite(ys)
     full_span = max(np.ptp(xs[finite]), np.ptp(ys[finite])) if finite.any() else 0.0
     zoom = window is not None and (window[1] - window[0]) < 0.3 * full_span
-    figure = Figure(figsize=(12.0 if zoom else 6.5, 6.0), dpi=DPI, layout='constrained')
-    FigureCanvasAgg(figure)
-    panels = figure.subplots(1, 2 if zoom else 1, squeeze=False)[0]
-    axes = panels[0]
+    figure, panels = _new_figure(12.0 if zoom else 6.5, 6.0, 1, 2 if zoom else 1, squeeze=False)
+    axes = panels[0, 0]
     _draw_paths(axes, run, 9)
     axes.set_aspect('equal', adjustable='datalim')
     _finish(axes, 'Fig. 4: cart tracking the reference' + _title_suffix(run))
     if zoom:
-        detail = panels[1]
+        detail = panels[0, 1]
         _draw_paths(detail, run, 11)
         detail.set_xlim(window[0], window[1])
         detail.set_ylim(window[2], window[3])
@@ -248,11 +243,7 @@ FIGURES = {
 
 
 def _missing(run, needs):
-    available = {
-        'odom': run.has_odom,
-        'reference': run.has_reference,
-        'torque': run.has_torque,
-    }
+    available = {'odom': run.has_odom, 'reference': run.has_reference, 'torque': run.has_torque}
     missing = [name for name in needs if name != 'pairs' and not available[name]]
     if not missing and 'pairs' in needs and tracking_error(run).time.size == 0:
         missing.append('cart and reference samples that overlap in time')
@@ -306,18 +297,10 @@ def _topics_hint(bag_dir):
 
 def main(argv: list[str] | None = None) -> int:
     """
-    Run the command line ``plot BAG [--out DIR] [--namespace NS] [--summary]``.
+    Run ``plot BAG [--out DIR] [--namespace NS] [--summary]`` on ``argv``; return the exit code.
 
-    Parameters
-    ----------
-    argv : list of str or None
-        The arguments, without the program name; None reads ``sys.argv[1:]``.
-
-    Returns
-    -------
-    int
-        The exit code: 0, or 1 when the bag cannot be read or holds no usable data.
-
+    ``argv`` holds the arguments without the program name (None: ``sys.argv[1:]``). The exit
+    code is 0, or 1 when the bag cannot be read or holds no usable data.
     """
     parser = argparse.ArgumentParser(
         prog='plot', description='Draw the figures of a recorded tiny_decoupling run.')

@@ -255,14 +255,6 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
     assert (tmp_path / 'out').is_dir() and not any((tmp_path / 'out').iterdir())
 
 
-def refusal(module, *arguments):
-    """Run ``python -m tiny_decoupling.<module> arguments``; its stderr lines and exit code."""
-    result = subprocess.run([sys.executable, '-m', EXECUTABLES[module], *arguments],
-                            capture_output=True, text=True, timeout=60, cwd=REPO,
-                            env=dict(os.environ, PYTHONPATH=str(REPO)))
-    return [line for line in result.stderr.splitlines() if line.strip()], result.returncode
-
-
 @pytest.fixture(scope='module')
 def bad_files(tmp_path_factory):
     directory = tmp_path_factory.mktemp('bad')
@@ -273,7 +265,7 @@ def bad_files(tmp_path_factory):
             'out': directory / 'out'}
 
 
-@pytest.mark.parametrize('module, arguments, words', [
+REFUSALS = [
     ('plant_node', ['--ros-args', '--params-file', '{missing}'],
      'error: params file {missing}: No such file or directory'),
     ('controller_node', ['--ros-args', '--params-file', '{broken}'],
@@ -289,9 +281,40 @@ def bad_files(tmp_path_factory):
      'sim: --out {a_file}/run: cannot write there: Not a directory'),
     ('sim', ['--params-file', str(CONFIG / 'paper.yaml'), '--duration', '0.0004', '--out',
              '{out}'], 'sim: --duration 0.0004 s is shorter than one control period'),
-])
-def test_configuration_errors_are_one_line_and_exit_2(bad_files, module, arguments, words):
-    lines, code = refusal(module, *[argument.format(**bad_files) for argument in arguments])
+]
+
+
+@pytest.fixture(scope='module')
+def refusals(bad_files):
+    """
+    Run ``python -m <module> arguments`` of every refusal; their stderr lines and exit codes.
+
+    The processes run side by side: each spends a second starting Python and rclpy, and what
+    one refuses does not depend on another.
+    """
+    started = {(module, tuple(arguments)): subprocess.Popen(
+        [sys.executable, '-m', EXECUTABLES[module],
+         *[argument.format(**bad_files) for argument in arguments]],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO))) for module, arguments, _ in REFUSALS}
+    results = {}
+    try:
+        for key, process in started.items():
+            stderr = process.communicate(timeout=60)[1]
+            lines = [line for line in stderr.splitlines() if line.strip()]
+            results[key] = lines, process.returncode
+    finally:
+        for process in started.values():
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    return results
+
+
+@pytest.mark.parametrize('module, arguments, words', REFUSALS)
+def test_configuration_errors_are_one_line_and_exit_2(bad_files, refusals, module, arguments,
+                                                      words):
+    lines, code = refusals[(module, tuple(arguments))]
     assert code == 2 and len(lines) == 1, lines
     assert lines[0].startswith(words.format(**bad_files)), lines
     assert 'Traceback' not in lines[0]

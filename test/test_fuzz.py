@@ -10,6 +10,7 @@ an exception is a crash. After each case the node must answer a valid input exac
 would have without the case, and nothing it published may be non-finite or beyond its limits.
 """
 
+import functools
 import math
 import random
 import struct
@@ -38,6 +39,7 @@ from tiny_decoupling.nodes.reference import ReferenceNode
 MS = 1_000_000
 MAX_TORQUE = 200.0  # N m, the limit of every controller and plant under fuzz
 CASE_COUNTS = {}    # test id: cases run, printed by each test
+READ_PLANAR = PlanarReader()
 
 
 # The cases.
@@ -92,7 +94,24 @@ def cases(valid, doubles=(), refused=lambda offset, value: None, stamped=True, s
 
 def odometry(stamp, pose, twist, frame_id='odom', child_frame_id='base_link'):
     """Serialize an Odometry with a planar pose and body twist."""
-    return OdometryWriter(frame_id, child_frame_id).pack(stamp, pose, twist)
+    return odometry_writer(frame_id, child_frame_id).pack(stamp, pose, twist)
+
+
+@functools.lru_cache
+def odometry_writer(frame_id, child_frame_id):
+    """Return the OdometryWriter of these frames, made once: a round of a test makes many."""
+    return OdometryWriter(frame_id, child_frame_id)
+
+
+def close(actual, expected, rel=0.0, abs_tol=1e-12):
+    """
+    Say whether each number of ``actual`` is within max(rel |e|, abs_tol) of its ``expected`` e.
+
+    What ``pytest.approx`` checks, in a hundredth of its time: a test checks thousands of
+    rounds.
+    """
+    return len(actual) == len(expected) and all(
+        a == e or abs(a - e) <= max(rel * abs(e), abs_tol) for a, e in zip(actual, expected))
 
 
 def odometry_doubles(data):
@@ -122,7 +141,7 @@ def odometry_doubles(data):
 def odometry_cases(valid):
     """Yield the cases of an odometry, and of one with other frame ids and covariances."""
     yield from cases(valid, *odometry_doubles(valid))
-    stamp, pose, twist = PlanarReader()(valid)
+    stamp, pose, twist = READ_PLANAR(valid)
     msg = fill_odometry(make_odometry('map_frame_of_another_length', 'x'), time_from_ns(stamp),
                         pose, twist)
     msg.pose.covariance = [0.01] * 36
@@ -176,7 +195,7 @@ def check_published(messages, max_torque=MAX_TORQUE):
             assert len(torque) == 2 and all(map(math.isfinite, torque)), torque
             assert all(abs(value) <= max_torque for value in torque), torque
         elif topic.endswith(('odom', 'reference')):
-            _, pose, twist = PlanarReader()(data)
+            _, pose, twist = READ_PLANAR(data)
             assert not implausible(pose, twist), (topic, pose, twist)
         elif topic.endswith('joint_states'):
             msg = deserialize_message(data, JointState)
@@ -188,6 +207,7 @@ def check_published(messages, max_torque=MAX_TORQUE):
 
 
 def callbacks(node):
+    """Return the callbacks of the node's subscriptions (what the executor calls) by topic."""
     return {subscription.topic_name: subscription.callback for subscription in node.subscriptions}
 
 
@@ -202,12 +222,12 @@ def fuzz(node, capture, topic, make_cases, valid, valid_round, request, clock=No
     original = valid[4:12]
     count = 0
     drops = node.diagnostics.drops.counts
+    callback = callbacks(node)[topic]  # every subscription is there by now, made once
     for name, data, refused in make_cases(valid):
         if clock is not None and len(data) >= 12:
             if data[4:12] == original:
                 sec, nanosec = divmod(clock(), 10**9)
                 data = data[:4] + struct.pack('<iI', sec, nanosec) + data[12:]
-        callback = callbacks(node)[topic]
         start, dropped = len(capture.messages), sum(drops.values())
         try:
             callback(data)
@@ -252,7 +272,10 @@ class ControllerDriver:
             Parameter(name, value=value) for name, value in
             dict(CONTROLLER_OVERRIDES, mode=mode).items()])
         self.node._subscribe()
-        self.law = LAWS['paper'](CART, 1000.0, 100.0, False)
+        law = LAWS['paper'](CART, 1000.0, 100.0, False)
+        self.expected = expected_torque(law, self.POSE, self.TWIST, self.TARGET,
+                                        self.TARGET_TWIST)
+        self.on = callbacks(self.node)
         self.stamp = 10**12
         self.capture = Capture(self.node)
 
@@ -274,16 +297,13 @@ class ControllerDriver:
 
     def valid_round(self):
         """Send one valid (reference, odometry) pair: exactly one command, the law's torque."""
-        expected = expected_torque(self.law, self.POSE, self.TWIST, self.TARGET,
-                                   self.TARGET_TWIST)
         deadline = time.monotonic() + 1.0
         while True:
             self.stamp = max(self.stamp + 1, self.now()) if self.realtime else self.stamp + MS
             start = len(self.capture.messages)
-            subscriptions = callbacks(self.node)
-            subscriptions['/reference'](odometry(self.stamp, self.TARGET, self.TARGET_TWIST,
-                                                 child_frame_id='reference'))
-            subscriptions['/odom'](odometry(self.stamp, self.POSE, self.TWIST))
+            self.on['/reference'](odometry(self.stamp, self.TARGET, self.TARGET_TWIST,
+                                           child_frame_id='reference'))
+            self.on['/odom'](odometry(self.stamp, self.POSE, self.TWIST))
             if self.realtime:
                 self.node._on_timer()
             answers = [read_float64_array(data) for topic, data in self.capture.since(start)
@@ -291,10 +311,11 @@ class ControllerDriver:
             # In real time an accepted case that was far off makes the next valid input a
             # jump: it is refused until input_timeout has passed, and the stream starts
             # afresh. That takes real time; nothing else may.
-            if answers == [pytest.approx(expected, rel=1e-12)] or not self.realtime:
+            the_law = len(answers) == 1 and close(answers[0], self.expected, rel=1e-12)
+            if the_law or not self.realtime:
                 break
             assert time.monotonic() < deadline, answers
-        assert answers == [pytest.approx(expected, rel=1e-12)], (answers, expected)
+        assert the_law, (answers, self.expected)
 
 
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
@@ -444,11 +465,14 @@ def test_a_refused_torque_stream_is_a_warning_and_zero_torque(ros_context):
 # The reference.
 
 class ReferenceDriver:
+    """A reference node and valid rounds of its input: /clock, or the chased target."""
+
     def __init__(self, context, **overrides):
         self.node = ReferenceNode(context=context, parameter_overrides=[
             Parameter(name, value=value) for name, value in overrides.items()])
         self.capture = Capture(self.node)
         self.node._subscribe()
+        self.on = callbacks(self.node)
         self.tick = 0
         self.circle = Circle()
         self.published = {}
@@ -462,11 +486,11 @@ class ReferenceDriver:
         """
         self.tick += MS
         start = len(self.capture.messages)
-        callbacks(self.node)['/clock'](ClockWriter().pack(self.tick))
-        published = {PlanarReader()(data)[0]: PlanarReader()(data)[1]
+        self.on['/clock'](ClockWriter().pack(self.tick))
+        published = {READ_PLANAR(data)[0]: READ_PLANAR(data)[1]
                      for topic, data in self.capture.since(start) if topic == '/reference'}
         for stamp, pose in published.items():
-            assert pose == pytest.approx(self.circle.sample(stamp * 1e-9).pose, abs=1e-9)
+            assert close(pose, self.circle.sample(stamp * 1e-9).pose, abs_tol=1e-9), (stamp, pose)
         self.published.update(published)
         assert self.tick in self.published, sorted(published)
 
@@ -475,13 +499,12 @@ class ReferenceDriver:
         self.tick += MS
         start = len(self.capture.messages)
         target = odometry(self.tick, (1.0, 2.0, 0.5), (1.0, 0.0, 0.2), child_frame_id='t')
-        callbacks(self.node)['/target/odom'](target)
-        published = [PlanarReader()(data) for topic, data in self.capture.since(start)
+        self.on['/target/odom'](target)
+        published = [READ_PLANAR(data) for topic, data in self.capture.since(start)
                      if topic == '/reference']
-        stamp, pose, twist = PlanarReader()(target)
+        stamp, pose, twist = READ_PLANAR(target)
         assert [entry[0] for entry in published] == [stamp]
-        assert published[0][1] == pytest.approx(pose, abs=1e-12)
-        assert published[0][2] == pytest.approx(twist, abs=1e-12)
+        assert close(published[0][1], pose) and close(published[0][2], twist), published
 
 
 def test_reference_survives_any_clock(ros_context, request):

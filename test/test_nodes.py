@@ -2,7 +2,6 @@
 
 import math
 import re
-import time
 
 from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
@@ -400,14 +399,16 @@ def test_lockstep_diagnostics_say_what_the_nodes_do(ros_context):
 
 
 def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(
-        ros_context, second_context):
+        ros_context, second_context, monkeypatch):
     """
     Send step 0 again to a reference and a controller that missed it.
 
     A subscriber of /clock and odom that is there before the loop's own nodes opens the
     plant's start gate alone: the reference and the controller come late and miss step 0,
-    which the plant sends again once it has waited a while for its torque.
+    which the plant sends again once it has waited a while for its torque (here 0.1 s, not
+    the second it waits outside tests).
     """
+    monkeypatch.setattr(PlantNode, 'STALL_PERIOD', 0.1)
     duration = 0.2
     stranger = Harness(second_context, {'odom': Odometry, '/clock': Clock})
     plant = PlantNode(context=ros_context, parameter_overrides=[
@@ -449,9 +450,9 @@ def test_a_stranger_subscribed_is_not_taken_for_the_recorder(
     recorder = None
     try:
         spin_both(executors, lambda: controller._publisher.get_subscription_count() == 2)
-        # Matched twice, as the gate asks: it polls every 10 ms; give it half a second.
-        deadline = time.monotonic() + 0.5
-        spin_both(executors, lambda: time.monotonic() > deadline)
+        # Matched twice, as the gate asks: ten more of its polls see no recorder yet.
+        polls = controller._gate._waited + 10
+        spin_both(executors, lambda: controller._gate._waited >= polls)
         assert not started()
         recorder = Recorder(tmp_path / 'bag', {'/wheel_torques': None}, context=second_context)
         executors[1].add_node(recorder)

@@ -27,8 +27,7 @@ from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
 from tiny_decoupling.core.trajectory import ReferenceSample
 from tiny_decoupling.nodes.messages import PlanarReader
 from tiny_decoupling.nodes.runtime import (
-    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
-    WAIT_FOR_RECORDER)
+    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
 from tiny_decoupling.nodes.session import run
 
 WHEELS = ['right_wheel_joint', 'left_wheel_joint']
@@ -60,7 +59,7 @@ PARAMETERS = [
               read_only=True),
     Parameter('joints', WHEELS, 'Joint order of the command array (as the effort controller '
               'lists them)', read_only=True),
-] + CART_PARAMETERS + QOS_PARAMETERS + [WAIT_FOR_RECORDER]
+] + CART_PARAMETERS + LOOP_PARAMETERS
 
 
 @dataclass(frozen=True)
@@ -118,7 +117,7 @@ class ControllerNode(ConfiguredNode):
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
-        self.start_when_matched([(self._publisher, 1)], self._subscribe)
+        self._gate = self.start_when_matched([(self._publisher, 1)], self._subscribe)
 
     def on_configuration(self, configuration: ControllerConfiguration) -> None:
         """Apply changed limits; warn once if the model is not a physical cart."""
@@ -185,9 +184,7 @@ class ControllerNode(ConfiguredNode):
         # What is older than the answered stamp will not be asked for again.
         for old in [key for key in self._references if key < stamp]:
             del self._references[old]
-        torque = self._law_torque(reference)
-        self._send(torque or (0.0, 0.0), dt)
-        if torque is not None:
+        if self._send_law_torque(reference, dt):
             self.diagnostics.report(Diagnostics.OK, 'tracking')
 
     def _on_timer(self) -> None:
@@ -214,9 +211,7 @@ class ControllerNode(ConfiguredNode):
         odometry_stamp = self._odometry[0]
         reference_stamp, sample = self._latest_reference
         reference = extrapolate(sample, (odometry_stamp - reference_stamp) * 1e-9)
-        torque = self._law_torque(reference)
-        self._send(torque or (0.0, 0.0), self._period)
-        if torque is not None:
+        if self._send_law_torque(reference, self._period):
             self._report_tracking((now - odometry_stamp) * 1e-9 + 0.5 * self._period)
 
     def _report_tracking(self, delay: float) -> None:
@@ -241,20 +236,18 @@ class ControllerNode(ConfiguredNode):
         self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains allow',
                                 **values)
 
-    def _law_torque(self, reference: ReferenceSample) -> Optional[Tuple[float, float]]:
-        """Return the law's torque for the newest odometry, or None (said) if not finite."""
+    def _send_law_torque(self, reference: ReferenceSample, dt: float) -> bool:
+        """Send the law's torque for the newest odometry; if it is not finite, say so, send 0."""
         _, pose, twist = self._odometry
         torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
-        if not all(map(math.isfinite, torque)):
+        finite = all(map(math.isfinite, torque))
+        if not finite:
             self.get_logger().error('the law gave a non-finite torque; sending zero',
                                     throttle_duration_sec=1.0)
             self.diagnostics.report(Diagnostics.ERROR, 'the law gave a non-finite torque: '
                                     'sending zero')
-            return None
-        return torque
-
-    def _send(self, torque: Tuple[float, float], dt: float) -> None:
-        self._publish(self._shaper.shape(torque, dt))
+        self._publish(self._shaper.shape(torque if finite else (0.0, 0.0), dt))
+        return finite
 
     def _publish(self, torque: Tuple[float, float]) -> None:
         first, second = self.configuration.order

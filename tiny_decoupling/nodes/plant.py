@@ -27,8 +27,8 @@ from tiny_decoupling.core.guards import implausible, InputGuard
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
 from tiny_decoupling.nodes.messages import PlanarReader, wheel_torques
 from tiny_decoupling.nodes.runtime import (
-    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS,
-    StartGate, WAIT_FOR_RECORDER)
+    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter,
+    StartGate)
 from tiny_decoupling.nodes.session import run
 
 PARAMETERS = CART_PARAMETERS + [
@@ -65,9 +65,7 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('child_frame_id', 'base_link', 'Frame of the published twist', read_only=True),
     Parameter('joints', ['right_wheel_joint', 'left_wheel_joint'],
               'Names of the [right, left] wheel joints in joint_states', read_only=True),
-] + QOS_PARAMETERS + [
-    WAIT_FOR_RECORDER,
-]
+] + LOOP_PARAMETERS
 
 
 @dataclass(frozen=True)
@@ -252,16 +250,12 @@ class PlantNode(ConfiguredNode):
             self._publish_step()
 
     def _on_reference(self, data: bytes) -> None:
+        realtime = self.configuration.mode == 'realtime'
         reference = self.diagnostics.take(
-            'reference', data, self._read_reference,
-            lambda *fields: self._reference_guard.check(*fields, self._now_ns()))
+            'reference', data, self._read_reference, lambda *fields: self._reference_guard.check(
+                *fields, self.get_clock().now().nanoseconds if realtime else self.sim_time_ns))
         if reference is not None:
             self._reference_position = reference[1][:2]
-
-    def _now_ns(self) -> int:
-        """Return the time inputs are judged by: the clock in real time, else the step's."""
-        return (self.get_clock().now().nanoseconds if self.configuration.mode == 'realtime'
-                else self.sim_time_ns)
 
     def _judge_follower(self, stamp: int, pose: Tuple[float, ...],
                         twist: Tuple[float, ...]) -> Optional[str]:
@@ -388,7 +382,7 @@ class PlantNode(ConfiguredNode):
         period = self.configuration.control_period
         rate = self.get_parameter('publish_rate').value
         self._publish_every = max(1, int(round(1.0 / (rate * period))))
-        self._realtime_timer = self.create_wall_timer(period, self._realtime_tick)
+        self.create_wall_timer(period, self._realtime_tick)
         self._last_tick = time.monotonic()
         self._publish_state(self.get_clock().now().nanoseconds)
 

@@ -26,7 +26,7 @@ from tiny_decoupling.core.trajectory import make_reference, SHAPES
 from tiny_decoupling.nodes.messages import PlanarReader, time_from_ns
 from tiny_decoupling.nodes.qos import LATCHED_QOS
 from tiny_decoupling.nodes.runtime import (
-    ConfiguredNode, Diagnostics, Parameter, QOS_PARAMETERS, WAIT_FOR_RECORDER)
+    ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
 from tiny_decoupling.nodes.session import run
 
 PARAMETERS = [
@@ -56,7 +56,7 @@ PARAMETERS = [
               'first message (the controllers of a fleet)', 0, 1000, read_only=True),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'reference', 'Frame of the reference cart', read_only=True),
-] + QOS_PARAMETERS + [WAIT_FOR_RECORDER]
+] + LOOP_PARAMETERS
 
 
 @dataclass(frozen=True)

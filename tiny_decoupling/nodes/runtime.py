@@ -72,16 +72,15 @@ class Parameter:
         return value
 
 
-# Parameters every node of the loop has.
-WAIT_FOR_RECORDER = Parameter(
-    'wait_for_recorder', False,
-    "Start only once a recorder also subscribes to each of this node's topics", read_only=True)
-
-# The QoS of the control topics (odom, reference, wheel_torques, and /clock, joint_states).
-QOS_PARAMETERS = [
+# Parameters every node of the loop has: the QoS of its control topics (odom, reference,
+# wheel_torques, and /clock and joint_states too), and whether it waits for a recorder.
+LOOP_PARAMETERS = [
     Parameter('qos_reliability', 'reliable', 'Reliability of odom, reference and wheel_torques',
               choices=('reliable', 'best_effort'), read_only=True),
     Parameter('qos_depth', 10, 'History depth of odom, reference and wheel_torques', 1, 100000,
+              read_only=True),
+    Parameter('wait_for_recorder', False,
+              "Start only once a recorder also subscribes to each of this node's topics",
               read_only=True),
 ]
 
@@ -108,22 +107,16 @@ class ConfiguredNode(Node):
     """
     A node whose parameters are declared from a table and validated as one configuration.
 
-    Parameters
-    ----------
-    node_name : str
-        The node's name; ``kwargs`` go on to :class:`rclpy.node.Node`.
-    parameters : list of Parameter
-        What the node declares.
-    build : callable
-        From {name: value} to ``self.configuration``, raising ValueError for bad values (a
-        ConfigurationError at start); :meth:`on_configuration` applies a run-time change.
-
+    ``build`` makes ``self.configuration`` of {name: value}, raising ValueError for a bad value:
+    a ConfigurationError at start, a refused change at run time (an accepted one goes to
+    :meth:`on_configuration`). ``kwargs`` go on to :class:`rclpy.node.Node`.
     """
 
     def __init__(self, node_name: str, parameters: Sequence[Parameter],
                  build: Callable[[Dict[str, Any]], Any], **kwargs: Any):
         super().__init__(node_name, **kwargs)
         self._parameter_table = {spec.name: spec for spec in parameters}
+        self._doubles = {spec.name for spec in parameters if isinstance(spec.default, float)}
         self._build = build
         self._warned_not_physical = False
         # rclpy reads `-p k0:=1000` and `ros2 param set /controller k0 1000` as integers, and
@@ -147,14 +140,10 @@ class ConfiguredNode(Node):
 
     def _as_declared_types(self, parameters: Iterable[RclpyParameter]) -> List[RclpyParameter]:
         """Return ``parameters``, each integer given to a float parameter made a double."""
-        converted = []
-        for parameter in parameters:
-            spec = self._parameter_table.get(parameter.name)
-            if (spec is not None and isinstance(spec.default, float)
-                    and parameter.type_ == RclpyParameter.Type.INTEGER):
-                parameter = RclpyParameter(parameter.name, value=float(parameter.value))
-            converted.append(parameter)
-        return converted
+        return [RclpyParameter(parameter.name, value=float(parameter.value))
+                if parameter.name in self._doubles
+                and parameter.type_ == RclpyParameter.Type.INTEGER else parameter
+                for parameter in parameters]
 
     def parameter_value(self, name: str) -> Any:
         """Return a declared parameter's value (its default if an empty list left unset)."""
@@ -211,12 +200,7 @@ class ConfiguredNode(Node):
     def create_control_subscription(self, msg_type: type, topic: str,
                                     callback: Callable[[Any], None],
                                     raw: bool = True) -> Subscription:
-        """
-        Create a subscription of a control topic that logs publishers of incompatible QoS.
-
-        The callback gets the serialized message (read it with :mod:`tiny_decoupling.bags.cdr`)
-        unless ``raw`` is false.
-        """
+        """Subscribe to a control topic (serialized if ``raw``), logging incompatible QoS."""
         return self.create_subscription(
             msg_type, topic, callback, self.control_qos(), raw=raw,
             event_callbacks=SubscriptionEventCallbacks(
@@ -239,12 +223,7 @@ class ConfiguredNode(Node):
 
 
 class Diagnostics:
-    """
-    Publish the node's state on /diagnostics (diagnostic_msgs/DiagnosticArray).
-
-    As rqt and Foxglove show it: published at once when the level or message changes, and
-    once a second.
-    """
+    """Publish the node's state on /diagnostics: at once when it changes, and every second."""
 
     OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -266,8 +245,7 @@ class Diagnostics:
         """
         Return ``read(data)``, or None for a message dropped as one of ``stream``.
 
-        A message is dropped when ``read`` raises ValueError or ``judge``, given what ``read``
-        returned (as arguments), says why it is refused.
+        Dropped is what ``read`` raises ValueError for, or what ``judge(*read(data))`` refuses.
         """
         try:
             message = read(data)

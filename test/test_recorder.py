@@ -27,7 +27,8 @@ from std_msgs.msg import Float64MultiArray
 from tiny_decoupling.bags.definitions import type_hash
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.tools.recorder import main as recorder_main
-from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder, SequenceGaps
+from tiny_decoupling.tools.drops import SequenceGaps
+from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
 import yaml
 
 ODOMETRY = 'nav_msgs/msg/Odometry'
@@ -385,7 +386,7 @@ def test_command_line_recorder_refuses_an_existing_bag(tmp_path):
 ])
 def test_command_line_arguments_are_checked(arguments):
     with pytest.raises(SystemExit):
-        recorder_main(['recorder', *arguments])
+        recorder_main(arguments)
 
 
 def test_command_line_recorder_refuses_a_split_size_rosbag2_refuses(tmp_path):
@@ -457,7 +458,7 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
     assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
 
     # Recovery: complete the cut-short file and write metadata.yaml, then any reader opens it.
-    assert recorder_main(['recorder', '--reindex', str(out)]) == 0
+    assert recorder_main(['--reindex', str(out)]) == 0
     assert read_metadata(out) == info
     with Reader(out) as reader:
         assert reader.message_count == len(recorded)

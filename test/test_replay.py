@@ -29,13 +29,14 @@ from std_msgs.msg import Float64MultiArray, String
 import yaml
 
 from tiny_decoupling.tools import replay
+from tiny_decoupling.bags.playback import BUFFER_MESSAGES, timing_summary
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import PaperLaw
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import ns_from_time
-from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS
+from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS, playback_qos
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.tools.recorder import Recorder
@@ -217,7 +218,7 @@ V8_BEST_EFFORT_TRANSIENT_LOCAL = (
 ])
 def test_playback_qos_adapts_the_recorded_offers_as_rosbag2(
         offered, reliability, durability, warned):
-    qos, warning = replay.playback_qos(offered)
+    qos, warning = playback_qos(offered)
     assert (qos.reliability, qos.durability) == (reliability, durability)
     # History does not affect matching: rosbag2 play offers keep-last 10 whatever was recorded.
     assert (qos.history, qos.depth) == (HistoryPolicy.KEEP_LAST, 10)
@@ -225,23 +226,23 @@ def test_playback_qos_adapts_the_recorded_offers_as_rosbag2(
 
 
 def test_recorded_durations_and_foxy_infinities_are_kept():
-    qos, _ = replay.playback_qos(V8_BEST_EFFORT_TRANSIENT_LOCAL)
+    qos, _ = playback_qos(V8_BEST_EFFORT_TRANSIENT_LOCAL)
     assert qos.deadline == Infinite  # Fast DDS's infinity of Foxy
     assert qos.lifespan.nanoseconds == 0
-    qos, _ = replay.playback_qos([dict(V9_RELIABLE_VOLATILE[0], deadline={'sec': 1, 'nsec': 5})])
+    qos, _ = playback_qos([dict(V9_RELIABLE_VOLATILE[0], deadline={'sec': 1, 'nsec': 5})])
     assert qos.deadline.nanoseconds == 1_000_000_005 and qos.lifespan == Infinite
 
 
 def test_timing_summary_measures_spacing_and_lateness():
     intended = [0, 10, 30, 35, 80]
     actual = [2, 12, 33, 37, 90]  # spacing errors 0, 1, 1, 8; lateness 2, 2, 3, 2, 10
-    summary = replay.timing_summary(intended, actual)
+    summary = timing_summary(intended, actual)
     assert summary['messages'] == 5
     assert summary['spacing_error_median_s'] == pytest.approx(1e-9)
     assert summary['spacing_error_p99_s'] == pytest.approx(8e-9)
     assert summary['lateness_median_s'] == pytest.approx(2e-9)
     assert summary['lateness_p99_s'] == pytest.approx(10e-9)
-    assert math.isnan(replay.timing_summary([1], [1])['spacing_error_median_s'])
+    assert math.isnan(timing_summary([1], [1])['spacing_error_median_s'])
 
 
 @pytest.mark.parametrize('options, words', [
@@ -260,9 +261,10 @@ def test_options_a_replay_cannot_run_with_are_refused(ros_context, irregular_bag
         replay.Replayer(irregular_bag, context=ros_context, **options)
 
 
-def test_a_missing_bag_exits_with_2(tmp_path, capsys):
-    assert replay.main(['replay', str(tmp_path / 'nothing')]) == 2
-    assert 'no bag at' in capsys.readouterr().err
+def test_a_missing_bag_exits_with_2(tmp_path, capfd):
+    # capfd: the EventsExecutor enables faulthandler, which needs stderr's file descriptor.
+    assert replay.main([str(tmp_path / 'nothing')]) == 2
+    assert 'no bag at' in capfd.readouterr().err
 
 
 # ----------------------------------------------------------------------------------------------
@@ -352,7 +354,7 @@ def test_start_offset_and_duration_cut_the_window(session, irregular_bag):
     assert run.replayer.message_counts == {'/wheel_torques': 3}
 
 
-@pytest.mark.parametrize('buffer_messages', [replay.BUFFER_MESSAGES, 2])
+@pytest.mark.parametrize('buffer_messages', [BUFFER_MESSAGES, 2])
 def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer_messages):
     """
     Laps follow each other without drift from memory; a reader thread re-reads the bag.

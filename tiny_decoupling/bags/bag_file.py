@@ -1,13 +1,12 @@
 """
 One ``.mcap`` file of a bag being written, and how a failed write is told and survived.
 
-Every write goes to the OS at once, whole MCAP records at a time, so that a writer killed at
-any moment leaves every finished chunk on disk; a file whose write fails is ended where it
-is on disk. :class:`tiny_decoupling.bags.writer.BagWriter` writes a bag with these.
+Every write goes to the OS at once, so a writer killed at any moment leaves every finished
+chunk on disk; a file whose write fails is ended where it is on disk.
 """
 
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Optional
 
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer, Metadata
@@ -15,8 +14,7 @@ from mcap.writer import CompressionType, MCAP0_MAGIC as MCAP_MAGIC, Writer
 
 from tiny_decoupling.bags.definitions import schema_for
 from tiny_decoupling.bags.layout import (
-    DEFAULT_CHUNK_SIZE, dump_yaml, file_entry, METADATA_RECORD_NAME, PROFILE,
-    SERIALIZATION_FORMAT, SERIALIZED_METADATA_KEY, topic_entry)
+    DEFAULT_CHUNK_SIZE, file_entry, metadata_record, METADATA_RECORD_NAME, PROFILE)
 from tiny_decoupling.bags.qos import serialize_qos_profiles
 
 # Bytes of an MCAP Message record besides its data: opcode, length, channel id, sequence and
@@ -70,37 +68,17 @@ def remove_quietly(path: Path) -> None:
         pass
 
 
-def library() -> str:
-    """Name the software writing the file, for the MCAP header."""
+def mcap_writer(stream: Any, compression: str, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                profile: str = PROFILE, library: Optional[str] = None) -> Writer:
+    """Start an MCAP writer on ``stream``, its chunks compressed with ``'zstd'`` or not."""
     from mcap import __version__ as mcap_version
 
-    return f'tiny_decoupling bags; mcap-python {mcap_version}'
-
-
-def mcap_writer(stream: Any, compression: str, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                profile: str = PROFILE, library_name: Optional[str] = None) -> Writer:
-    """Start an MCAP writer on ``stream``, its chunks compressed with ``'zstd'`` or not."""
     writer = Writer(
         stream, chunk_size=chunk_size,
         compression=CompressionType.ZSTD if compression == 'zstd' else CompressionType.NONE)
-    writer.start(profile=profile, library=library_name or library())
+    writer.start(profile=profile,
+                 library=library or f'tiny_decoupling bags; mcap-python {mcap_version}')
     return writer
-
-
-class Topic:
-    """A topic registered in a bag, with its rosbag2 topic metadata."""
-
-    def __init__(self, name: str, type_name: str, profiles: List[Dict[str, Any]], hash_: str):
-        self.name = name
-        self.type_name = type_name
-        self.offered_qos_profiles = profiles
-        self.type_description_hash = hash_
-        self.message_count = 0
-
-    def metadata(self, message_count: int) -> Dict[str, Any]:
-        """Return the topic's entry of ``topics_with_message_count``."""
-        return topic_entry(self.name, self.type_name, SERIALIZATION_FORMAT,
-                           self.offered_qos_profiles, self.type_description_hash, message_count)
 
 
 class _FlushingStream:
@@ -136,7 +114,6 @@ class _FlushingStream:
         return written
 
     def tell(self) -> int:
-        """Return the bytes written."""
         return self._position
 
     def cut(self, position: int) -> None:
@@ -149,10 +126,9 @@ class _FlushingStream:
         self._position = position
 
     def flush(self) -> None:
-        """Do nothing: every write went to the OS already."""
+        pass  # every write went to the OS already
 
     def close(self) -> None:
-        """Close the file."""
         self._file.close()
 
 
@@ -196,23 +172,22 @@ class BagFile:
         """Bytes of the file: those written, plus the chunk in progress uncompressed."""
         return self.stream.tell() + self._pending
 
-    def add_topic(self, topic: Topic) -> None:
-        """Register a topic's channel, and its type's schema unless registered already."""
-        schema_id = self.schema_ids.get(topic.type_name)
+    def add_topic(self, topic: Dict[str, Any]) -> None:
+        """Register a topic (its ``topic_metadata``), and its type's schema if not yet."""
+        name, type_name = topic['name'], topic['type']
+        schema_id = self.schema_ids.get(type_name)
         if schema_id is None:
-            encoding, text = schema_for(topic.type_name)
+            encoding, text = schema_for(type_name)
             schema_id = self.writer.register_schema(
-                name=topic.type_name, encoding=encoding, data=text.encode('utf-8'))
-            self.schema_ids[topic.type_name] = schema_id
-        self.channel_ids[topic.name] = self.writer.register_channel(
-            topic=topic.name,
-            message_encoding=SERIALIZATION_FORMAT,
-            schema_id=schema_id,
+                name=type_name, encoding=encoding, data=text.encode('utf-8'))
+            self.schema_ids[type_name] = schema_id
+        self.channel_ids[name] = self.writer.register_channel(
+            topic=name, message_encoding=topic['serialization_format'], schema_id=schema_id,
             metadata={
-                'offered_qos_profiles': serialize_qos_profiles(topic.offered_qos_profiles),
-                'topic_type_hash': topic.type_description_hash,
+                'offered_qos_profiles': serialize_qos_profiles(topic['offered_qos_profiles']),
+                'topic_type_hash': topic['type_description_hash'],
             })
-        self.message_counts.setdefault(topic.name, 0)
+        self.message_counts.setdefault(name, 0)
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int,
               sequence: int) -> None:
@@ -239,9 +214,7 @@ class BagFile:
 
     def add_metadata_record(self, metadata: Dict[str, Any]) -> None:
         """Write the bag metadata into the file, as a ``rosbag2`` Metadata record."""
-        self.writer.add_metadata(METADATA_RECORD_NAME, {
-            SERIALIZED_METADATA_KEY: dump_yaml(metadata),
-        })
+        self.writer.add_metadata(METADATA_RECORD_NAME, metadata_record(metadata))
 
     def flush(self) -> None:
         """End the chunk in progress and write it."""
@@ -273,15 +246,14 @@ class BagFile:
         short at its last chunk, as a killed writer leaves it.
         """
         position = self._committed[0]
-        metadata_record = RecordBuilder()
-        Metadata(name=METADATA_RECORD_NAME,
-                 metadata={SERIALIZED_METADATA_KEY: dump_yaml(metadata)}).write(metadata_record)
+        record = RecordBuilder()
+        Metadata(name=METADATA_RECORD_NAME, metadata=metadata_record(metadata)).write(record)
         ending = RecordBuilder()
         DataEnd(data_section_crc=0).write(ending)
         Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(ending)
         ending = ending.end() + MCAP_MAGIC
         try:
-            for tail in (metadata_record.end() + ending, ending):
+            for tail in (record.end() + ending, ending):
                 try:
                     self.stream.cut(position)
                     self.stream.write(tail)

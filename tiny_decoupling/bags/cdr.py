@@ -85,12 +85,8 @@ class OdometryReader:
         """
         Return the fields of a serialized Odometry the loop uses, or raise ValueError.
 
-        Returns
-        -------
-        tuple
-            ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))``: the stamp, the position
-            and orientation of the pose, the twist's forward, lateral and yaw rates.
-
+        They are ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))``: the stamp, the
+        position and orientation of the pose, the twist's forward, lateral and yaw rates.
         """
         offset = self._offset
         if data[:2] != b'\x00\x01' or data[_HEADER + 8:offset] != self._frames:

@@ -1,9 +1,4 @@
-"""
-A bag's metadata as its files hold it, and where ``metadata.yaml`` says otherwise.
-
-A replay and an analysis go by what the files hold: a ``metadata.yaml`` that under-states
-the span would cut a replay short, one that over-states it would delay its first message.
-"""
+"""A bag's metadata as its files hold it, and where ``metadata.yaml`` says otherwise."""
 
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple

@@ -2,7 +2,7 @@
 Message definitions and type hashes of ROS interface types, as rosbag2 stores them.
 
 They come from the ``.msg``, ``.idl`` and ``.json`` files the message packages install under
-``<prefix>/share/<package>/msg/``; no ROS package is imported.
+``<prefix>/share/<package>/msg/``, not from a ROS package.
 """
 
 import functools
@@ -49,15 +49,7 @@ def _interface_file(package: str, namespace: str, name: str, extension: str) -> 
 
 
 def split_type_name(type_name: str) -> Tuple[str, str, str]:
-    """
-    Split 'pkg/msg/Type' or 'pkg/Type' into (package, namespace, name).
-
-    Raises
-    ------
-    ValueError
-        If ``type_name`` is not the name of a ROS interface type.
-
-    """
+    """Split 'pkg/msg/Type' or 'pkg/Type' into (package, namespace, name), or raise ValueError."""
     match = _TYPE_NAME.match(type_name)
     if match is None:
         raise ValueError(f'not a ROS interface type name: {type_name!r}')

@@ -2,10 +2,8 @@
 The layout of a rosbag2 (Jazzy) MCAP bag: its names and the metadata that describes it.
 
 A bag is a directory holding ``metadata.yaml`` and ``<name>_0.mcap`` (``<name>`` is the
-directory's own name), ``<name>_1.mcap``, ... once it is split. The bag metadata, the body
-of ``metadata.yaml`` (version 9), is also kept as YAML in a Metadata record named
-``rosbag2`` of every file, so that a lone ``.mcap`` file describes itself. The writer and
-the reindexing build it here from what they know of each file and topic.
+directory's own name), ``<name>_1.mcap``, ... once it is split. The bag metadata (the body
+of ``metadata.yaml``, version 9) is also in a ``rosbag2`` Metadata record of every file.
 """
 
 from typing import Any, Dict, List, Mapping, Optional
@@ -38,6 +36,11 @@ def dump_yaml(data: Any) -> str:
         allow_unicode=True)
 
 
+def metadata_record(metadata: Dict[str, Any]) -> Dict[str, str]:
+    """Return the contents of the ``rosbag2`` Metadata record of a file of the bag."""
+    return {SERIALIZED_METADATA_KEY: dump_yaml(metadata)}
+
+
 def topic_entry(name: str, type_name: str, serialization_format: str,
                 offered_qos_profiles: List[Dict[str, Any]], type_description_hash: str,
                 message_count: int) -> Dict[str, Any]:
@@ -59,15 +62,8 @@ def file_entry(path: str, first: Optional[int], last: Optional[int],
     """
     Return a file's entry of ``files``.
 
-    Parameters
-    ----------
-    path : str
-        The file's path relative to the bag directory.
-    first, last : int or None
-        The log times (ns) of its first and last message; None if it holds none.
-    message_count : int
-        The messages it holds.
-
+    ``path`` is relative to the bag directory; ``first`` and ``last`` are the log times (ns)
+    of its first and last message, None if it holds none.
     """
     start = first if first is not None else 0
     end = last if last is not None else start
@@ -84,17 +80,8 @@ def bag_metadata(files: List[Dict[str, Any]], topics: List[Dict[str, Any]],
     """
     Return the bag metadata (the body of ``metadata.yaml``) of the bag's files and topics.
 
-    Parameters
-    ----------
-    files : list of dict
-        Each file's entry (:func:`file_entry`), in split order.
-    topics : list of dict
-        Each topic's entry (:func:`topic_entry`).
-    custom_data : mapping of str to str or None
-        Free-form ``custom_data``.
-    ros_distro : str
-        The ROS distribution the bag was recorded with.
-
+    ``files`` are the entries of :func:`file_entry` in split order, ``topics`` those of
+    :func:`topic_entry`.
     """
     with_messages = [f for f in files if f['message_count']]
     start = min((f['starting_time']['nanoseconds_since_epoch'] for f in with_messages), default=0)

@@ -1,10 +1,9 @@
 """
 rosbag2's QoS profiles as data: policy names and rmw integers, durations, metadata entries.
 
-The writer turns the publishers' offers into what rosbag2 writes (metadata version 9,
-policy names); the reader and replay read them back, written with names (version 9) or rmw
-integers (up to version 8). No ROS package is imported: rclpy profiles are made from these
-in :mod:`tiny_decoupling.nodes.qos`.
+The writer writes the publishers' offers as rosbag2 does (metadata version 9, policy names);
+replay reads them back, with names or rmw integers (up to version 8), and makes rclpy
+profiles of them in :mod:`tiny_decoupling.nodes.qos`.
 """
 
 from typing import Any, Dict, Iterable, List, Mapping
@@ -35,38 +34,32 @@ POLICY_NAMES = {
 DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
 # rmw_qos_profile_default, used for keys a plain dict leaves out.
 DEFAULT_QOS = {
-    'history': 'keep_last',
-    'depth': 10,
-    'reliability': 'reliable',
-    'durability': 'volatile',
-    'deadline': {'sec': 0, 'nsec': 0},
-    'lifespan': {'sec': 0, 'nsec': 0},
-    'liveliness': 'system_default',
-    'liveliness_lease_duration': {'sec': 0, 'nsec': 0},
+    'history': 'keep_last', 'depth': 10, 'reliability': 'reliable', 'durability': 'volatile',
+    'deadline': {'sec': 0, 'nsec': 0}, 'lifespan': {'sec': 0, 'nsec': 0},
+    'liveliness': 'system_default', 'liveliness_lease_duration': {'sec': 0, 'nsec': 0},
     'avoid_ros_namespace_conventions': False,
 }
 
 
-def policy_name(key: str, value: Any) -> str:
+def policy_name(key: str, value: Any, strict: bool = True) -> str:
     """
     Turn a policy value (rmw integer, enum or name) into the name rosbag2 writes.
 
-    Raises
-    ------
-    ValueError
-        If ``value`` is no value of the ``key`` policy.
-
+    A value of no ``key`` policy raises ValueError, or is ``'unknown'`` unless ``strict``.
     """
     names = POLICY_NAMES[key]
     if isinstance(value, str):
         name = value.strip().lower()
-        if name not in names.values():
-            raise ValueError(f'unknown {key} policy {value!r}')
+    else:
+        try:
+            name = names.get(int(getattr(value, 'value', value)))
+        except (TypeError, ValueError):
+            name = None
+    if name in names.values():
         return name
-    number = int(getattr(value, 'value', value))
-    if number not in names:
+    if strict:
         raise ValueError(f'unknown {key} policy {value!r}')
-    return names[number]
+    return 'unknown'
 
 
 def duration_entry(key: str, value: Any) -> Dict[str, int]:
@@ -120,28 +113,12 @@ def serialize_qos_profiles(profiles: Iterable[Any]) -> str:
     return yaml.safe_dump(dumped, default_flow_style=False, sort_keys=False).rstrip('\n')
 
 
-def read_policy(key: str, value: Any) -> str:
-    """Read one recorded policy, a name or an rmw integer; ``'unknown'`` if it is neither."""
-    names = POLICY_NAMES[key]
-    if isinstance(value, str):
-        name = value.strip().lower()
-        return name if name in names.values() else 'unknown'
-    try:
-        return names.get(int(value), 'unknown')
-    except (ValueError, TypeError):
-        return 'unknown'
-
-
 def read_duration(value: Any) -> int:
     """
     Read a recorded ``{sec, nsec}`` duration in nanoseconds.
 
-    Returns
-    -------
-    int
-        :data:`DURATION_INFINITE` for a missing duration and for the infinities of every RMW
-        and ROS release.
-
+    A missing duration, and the infinities of every RMW and ROS release, are
+    :data:`DURATION_INFINITE`.
     """
     if not isinstance(value, Mapping):
         return DURATION_INFINITE
@@ -168,9 +145,8 @@ def parse_qos_profiles(offered: Any) -> List[Dict[str, Any]]:
     Returns
     -------
     list of dict
-        One per profile: each policy by name (see :func:`read_policy`), each duration in
-        nanoseconds (see :func:`read_duration`), ``depth`` and
-        ``avoid_ros_namespace_conventions``.
+        Each profile's policies by name (``'unknown'`` if unreadable), durations in ns
+        (:func:`read_duration`), ``depth`` and ``avoid_ros_namespace_conventions``.
 
     """
     if isinstance(offered, str):
@@ -182,7 +158,7 @@ def parse_qos_profiles(offered: Any) -> List[Dict[str, Any]]:
     for item in offered or []:
         if not isinstance(item, Mapping):
             continue
-        profile = {key: read_policy(key, item.get(key)) for key in POLICY_NAMES}
+        profile = {key: policy_name(key, item.get(key), strict=False) for key in POLICY_NAMES}
         profile.update({key: read_duration(item.get(key)) for key in DURATIONS})
         profile['depth'] = int(item.get('depth', 0) or 0)
         profile['avoid_ros_namespace_conventions'] = bool(

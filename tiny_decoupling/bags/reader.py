@@ -1,12 +1,9 @@
 """
 Read rosbag2 MCAP bags without rosbag2: their messages in log-time order and their metadata.
 
-Any rosbag2 MCAP bag directory is read, or a bare ``.mcap`` file. A file without its
-summary (its writer was killed, or is still writing) is read up to its last complete chunk:
-:func:`walk_records` walks the records of such a file, the chunks unpacked, and stops where
-it is cut short. Without ``metadata.yaml`` the bag metadata is rebuilt from the files, as
-``ros2 bag reindex`` would. Type names are read as rosbag2 reads them (``pkg/Type`` is
-``pkg/msg/Type``).
+A file without its summary (its writer was killed, or is still writing) is read up to its
+last complete chunk (:func:`walk_records`); without ``metadata.yaml`` the bag metadata is
+rebuilt from the files, as ``ros2 bag reindex`` would.
 """
 
 from dataclasses import dataclass, field
@@ -44,15 +41,7 @@ def _split_order(path: Path) -> Tuple[int, str]:
 
 
 def load_metadata_yaml(path: Path) -> Dict[str, Any]:
-    """
-    Return the ``rosbag2_bagfile_information`` mapping of a ``metadata.yaml``.
-
-    Raises
-    ------
-    ValueError
-        If it is not YAML, or not a rosbag2 metadata file.
-
-    """
+    """Return the ``rosbag2_bagfile_information`` of a ``metadata.yaml``, or raise ValueError."""
     with open(path, encoding='utf-8') as stream:
         try:
             document = yaml.safe_load(stream)
@@ -162,39 +151,6 @@ def _iter_indexed(reader, topics) -> Iterator[BagMessage]:
         yield channel.topic, _type_name(schema), message.log_time, bytes(message.data)
 
 
-class _Pending:
-    """The messages of a file without summary read so far, released in log-time order."""
-
-    def __init__(self, topics: Optional[set]):
-        self._topics = topics
-        self._schemas: Dict[int, Schema] = {}
-        self._channels: Dict[int, Channel] = {}
-        self._heap: List[Tuple[int, int, str, str, bytes]] = []
-        self._order = itertools.count()
-
-    def take(self, records: Iterable[Any]) -> None:
-        """Hold the messages of ``records``, with their schemas and channels."""
-        for record in records:
-            if isinstance(record, Schema):
-                self._schemas[record.id] = record
-            elif isinstance(record, Channel):
-                self._channels[record.id] = record
-            elif isinstance(record, Message):
-                channel = self._channels.get(record.channel_id)
-                if channel is None or (self._topics is not None
-                                       and channel.topic not in self._topics):
-                    continue
-                heapq.heappush(self._heap, (
-                    record.log_time, next(self._order), channel.topic,
-                    _type_name(self._schemas.get(channel.schema_id)), bytes(record.data)))
-
-    def release(self, before: Optional[int] = None) -> Iterator[BagMessage]:
-        """Yield the messages held that were logged before ``before`` (all when None)."""
-        while self._heap and (before is None or self._heap[0][0] < before):
-            log_time, _, topic, type_name, data = heapq.heappop(self._heap)
-            yield topic, type_name, log_time, data
-
-
 def _iter_stream(stream, topics) -> Iterator[BagMessage]:
     """
     Read a file without its summary (a writer killed or still writing), in log-time order.
@@ -203,24 +159,37 @@ def _iter_stream(stream, topics) -> Iterator[BagMessage]:
     each message outside a chunk); the second releases a buffered message once no later
     chunk can hold an earlier one, so memory stays bounded by the overlap of the chunks.
     """
-    starts = []
-    for record in _top_level_records(stream):
-        if isinstance(record, Chunk):
-            starts.append(record.message_start_time)
-        elif isinstance(record, Message):
-            starts.append(record.log_time)
+    starts = [record.message_start_time if isinstance(record, Chunk) else record.log_time
+              for record in _top_level_records(stream) if isinstance(record, (Chunk, Message))]
     # Earliest log time of any unit from index i on.
     earliest = list(itertools.accumulate(reversed(starts), min))[::-1]
-    pending = _Pending(topics)
+    schemas: Dict[int, Schema] = {}
+    channels: Dict[int, Channel] = {}
+    pending: List[Tuple[int, int, str, str, bytes]] = []
+    order = itertools.count()
     unit = 0
     for record, contents in walk_records(stream):
         if isinstance(record, (Chunk, Message)):
             if unit >= len(starts):
                 break  # the file grew since the first pass
-            yield from pending.release(earliest[unit])
+            while pending and pending[0][0] < earliest[unit]:
+                log_time, _, topic, type_name, data = heapq.heappop(pending)
+                yield topic, type_name, log_time, data
             unit += 1
-        pending.take(contents)
-    yield from pending.release()
+        for item in contents:
+            if isinstance(item, Schema):
+                schemas[item.id] = item
+            elif isinstance(item, Channel):
+                channels[item.id] = item
+            elif isinstance(item, Message):
+                channel = channels.get(item.channel_id)
+                if channel is not None and (topics is None or channel.topic in topics):
+                    heapq.heappush(pending, (
+                        item.log_time, next(order), channel.topic,
+                        _type_name(schemas.get(channel.schema_id)), bytes(item.data)))
+    while pending:
+        log_time, _, topic, type_name, data = heapq.heappop(pending)
+        yield topic, type_name, log_time, data
 
 
 def _iter_file(path: Path, topics) -> Iterator[BagMessage]:

@@ -1,28 +1,19 @@
-"""
-Repair a bag whose writer was killed, as ``ros2 bag reindex`` and ``mcap recover`` do.
-
-A killed writer leaves its last file without a summary and the bag without
-``metadata.yaml``. :func:`reindex` rewrites every file cut short into a complete one holding
-what it holds up to its last complete chunk, then writes ``metadata.yaml`` from the files.
-"""
+"""Repair a bag whose writer was killed, as ``ros2 bag reindex`` and ``mcap recover`` do."""
 
 import os
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict
 
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.writer import Writer
 
 from tiny_decoupling.bags.bag_file import (
-    BagWriteError, library, mcap_writer, remove_quietly, write_replacing)
+    BagWriteError, mcap_writer, remove_quietly, write_replacing)
 from tiny_decoupling.bags.layout import (
-    dump_yaml, METADATA_FILE, METADATA_RECORD_NAME, PROFILE, RECOVERING_SUFFIX, RESERVE_FILE,
-    SERIALIZED_METADATA_KEY)
+    dump_yaml, METADATA_FILE, metadata_record, METADATA_RECORD_NAME, RECOVERING_SUFFIX,
+    RESERVE_FILE)
 from tiny_decoupling.bags.reader import (
     found_mcap_files, reconstruct_metadata, summary_of, walk_records)
-
-# The records a recovered file keeps besides those in its chunks.
-_KEPT = (Schema, Channel, Message, Metadata, Attachment)
 
 
 def _is_complete(path: Path) -> bool:
@@ -32,55 +23,30 @@ def _is_complete(path: Path) -> bool:
     return summary is not None
 
 
+def _start_like(source: Any, target: Any) -> Writer:
+    """Start a writer on ``target`` with the header and first chunk's compression of ``source``."""
+    header, compression = None, ''
+    for record, _ in walk_records(source):
+        if isinstance(record, Header):
+            header = record
+        elif isinstance(record, Chunk):
+            compression = record.compression
+            break
+    if header is None:
+        return mcap_writer(target, compression)
+    return mcap_writer(target, compression, profile=header.profile, library=header.library)
+
+
 class _Copier:
-    """
-    Copy the records of an MCAP file cut short into a new writer on ``target``.
+    """Copy records into a writer, the schema and channel ids renumbered as it registers them."""
 
-    The writer is started at the first chunk, to compress its chunks as that one was; the
-    records before it are copied then.
-    """
-
-    def __init__(self, target: Any):
-        self._target = target
-        self._header: Optional[Header] = None
-        self._before_first_chunk: List[Any] = []
-        self._writer: Optional[Writer] = None
+    def __init__(self, writer: Writer):
+        self._writer = writer
         self._schema_ids: Dict[int, int] = {}
         self._channel_ids: Dict[int, int] = {}
 
-    def take(self, record: Any, contents: List[Any]) -> None:
-        """Copy a top-level record, or the records of a chunk."""
-        if isinstance(record, Header):
-            self._header = record
-        elif isinstance(record, Chunk):
-            if self._writer is None:
-                self._start(record.compression)
-            for item in contents:
-                self._copy(item)
-        elif isinstance(record, _KEPT):
-            if self._writer is None:
-                self._before_first_chunk.append(record)
-            else:
-                self._copy(record)
-
-    def finish(self, metadata: Dict[str, Any]) -> None:
-        """End the file with a ``rosbag2`` metadata record and its summary."""
-        if self._writer is None:
-            self._start('')
-        self._writer.add_metadata(
-            METADATA_RECORD_NAME, {SERIALIZED_METADATA_KEY: dump_yaml(metadata)})
-        self._writer.finish()
-
-    def _start(self, compression: str) -> None:
-        header = self._header
-        self._writer = mcap_writer(
-            self._target, compression,
-            profile=header.profile if header is not None else PROFILE,
-            library_name=header.library if header is not None else library())
-        for record in self._before_first_chunk:
-            self._copy(record)
-
-    def _copy(self, record: Any) -> None:
+    def __call__(self, record: Any) -> None:
+        """Copy a schema, channel, message, metadata record or attachment; skip the rest."""
         writer = self._writer
         if isinstance(record, Schema):
             if record.id not in self._schema_ids:
@@ -120,10 +86,13 @@ def _recover_file(path: Path, metadata: Dict[str, Any]) -> None:
     # What cannot be written (a full disk, a read-only one) leaves no half file behind.
     try:
         with open(path, 'rb') as source, open(partial, 'wb') as target:
-            copier = _Copier(target)
-            for record, contents in walk_records(source):
-                copier.take(record, contents)
-            copier.finish(metadata)
+            writer = _start_like(source, target)
+            copy = _Copier(writer)
+            for _, contents in walk_records(source):
+                for record in contents:
+                    copy(record)
+            writer.add_metadata(METADATA_RECORD_NAME, metadata_record(metadata))
+            writer.finish()
             target.flush()
             os.fsync(target.fileno())
         partial.replace(path)

@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from tiny_decoupling.bags.bag_file import (
-    BagFile, BagWriteError, remove_quietly, Topic, write_replacing)
+    BagFile, BagWriteError, remove_quietly, write_replacing)
 from tiny_decoupling.bags.definitions import split_type_name, type_hash
 from tiny_decoupling.bags.layout import (
-    bag_metadata, DEFAULT_CHUNK_SIZE, dump_yaml, METADATA_FILE, RESERVE_FILE)
+    bag_metadata, DEFAULT_CHUNK_SIZE, dump_yaml, METADATA_FILE, RESERVE_FILE,
+    SERIALIZATION_FORMAT, topic_entry)
 from tiny_decoupling.bags.qos import NANOSECONDS_PER_SECOND, qos_profile_to_dict
 
 DEFAULT_ROS_DISTRO = 'jazzy'
@@ -135,7 +136,8 @@ class BagWriter:
         self.max_bagfile_size = int(max_bagfile_size)
         self._max_duration_ns = int(round(float(max_bagfile_duration) * NANOSECONDS_PER_SECOND))
         self.ros_distro = os.environ.get('ROS_DISTRO') or DEFAULT_ROS_DISTRO
-        self._topics: Dict[str, Topic] = {}
+        # Each topic's entry of topics_with_message_count, its count kept up.
+        self._topics: Dict[str, Dict[str, Any]] = {}
         self._files: List[BagFile] = []
         self._closed = False
         self.failure: Optional[BagWriteError] = None
@@ -203,7 +205,7 @@ class BagWriter:
         bag_file = BagFile(path, self.compression, self.chunk_size)
         self._files.append(bag_file)
         for topic in self._topics.values():
-            bag_file.add_topic(topic)
+            bag_file.add_topic(topic['topic_metadata'])
         bag_file.add_metadata_record(self._metadata())
 
     @property
@@ -214,12 +216,12 @@ class BagWriter:
     @property
     def topics(self) -> Dict[str, str]:
         """Map each registered topic to its type."""
-        return {name: topic.type_name for name, topic in self._topics.items()}
+        return {name: topic['topic_metadata']['type'] for name, topic in self._topics.items()}
 
     @property
     def message_counts(self) -> Dict[str, int]:
         """Count the messages written on each topic."""
-        return {name: topic.message_count for name, topic in self._topics.items()}
+        return {name: topic['message_count'] for name, topic in self._topics.items()}
 
     @property
     def paths(self) -> List[Path]:
@@ -244,16 +246,16 @@ class BagWriter:
                 type_description_hash = type_hash(type_name)
             except LookupError:
                 type_description_hash = ''
-        topic = Topic(
-            name, type_name, [qos_profile_to_dict(p) for p in offered_qos_profiles],
-            str(type_description_hash))
+        topic = topic_entry(
+            name, type_name, SERIALIZATION_FORMAT,
+            [qos_profile_to_dict(p) for p in offered_qos_profiles], str(type_description_hash), 0)
         self._topics[name] = topic
         try:
-            self._files[-1].add_topic(topic)
+            self._files[-1].add_topic(topic['topic_metadata'])
         except BagWriteError as error:
             raise self._fail(error) from None
         # As nested in metadata.yaml, with the largest count there can be.
-        entry = {'information': {'topics': [topic.metadata(_LARGEST_COUNT)]}}
+        entry = {'information': {'topics': [dict(topic, message_count=_LARGEST_COUNT)]}}
         self._metadata_size += len(dump_yaml(entry).encode('utf-8'))
         self._grow_reserve()
 
@@ -279,7 +281,7 @@ class BagWriter:
             self._files[-1].write(topic, bytes(data), log_time, publish_time, int(sequence))
         except BagWriteError as error:
             raise self._fail(error) from None
-        entry.message_count += 1
+        entry['message_count'] += 1
 
     def _should_split(self, log_time: int) -> bool:
         """Tell whether the next message goes to a new file (rosbag2's should_split_bagfile)."""
@@ -346,9 +348,8 @@ class BagWriter:
         ended = True
         if not current.closed:
             current.forget_unwritten()
-            for topic in self._topics.values():
-                topic.message_count = sum(f.message_counts.get(topic.name, 0)
-                                          for f in self._files)
+            for name, topic in self._topics.items():
+                topic['message_count'] = sum(f.message_counts.get(name, 0) for f in self._files)
             ended = current.end_where_written(self._metadata())
         kept = sum(f.message_count for f in self._files)
         try:
@@ -371,7 +372,7 @@ class BagWriter:
         """Build the rosbag2 bag metadata (the body of ``metadata.yaml``)."""
         return bag_metadata(
             [f.information() for f in self._files],
-            [t.metadata(t.message_count) for t in self._topics.values()],
+            list(self._topics.values()),
             dict(self.custom_data) or None, self.ros_distro)
 
     def __enter__(self) -> 'BagWriter':

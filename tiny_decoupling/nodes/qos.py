@@ -1,11 +1,11 @@
 """
 The QoS of every publisher and subscription of the package, as rclpy profiles.
 
-- The control topics (odom, reference, wheel_torques): reliable or best-effort, volatile,
-  keep-last; reliable and 10 deep by default, so that a lockstep loop never loses a step.
+- The control topics (odom, reference, wheel_torques): keep-last, volatile; reliable and 10
+  deep unless the nodes' ``qos_reliability`` and ``qos_depth`` say otherwise.
 - Latched topics (the paths RViz and Foxglove show whenever they connect): transient-local.
-- The recorder adapts its request to the publishers' offers and a replay its offers to the
-  recorded ones, both as rosbag2 does; the recorded profiles are read with
+- The recorder adapts its request to the publishers' offers, and a replay its offers to the
+  recorded ones, as rosbag2 does; recorded profiles are read with
   :mod:`tiny_decoupling.bags.qos`.
 """
 
@@ -24,17 +24,7 @@ PLAYBACK_DEPTH = 10
 
 
 def control_qos(reliability: str = 'reliable', depth: int = 10) -> QoSProfile:
-    """
-    Return the QoS of a control topic: keep-last ``depth``, volatile.
-
-    Parameters
-    ----------
-    reliability : {'reliable', 'best_effort'}
-        As the nodes' ``qos_reliability`` parameter says it.
-    depth : int
-        History depth (``qos_depth``).
-
-    """
+    """Return the QoS of a control topic: keep-last ``depth``, volatile, ``reliability``."""
     if reliability not in RELIABILITY:
         raise ValueError(f'reliability must be one of {", ".join(RELIABILITY)}, '
                          f'got {reliability!r}')
@@ -42,6 +32,7 @@ def control_qos(reliability: str = 'reliable', depth: int = 10) -> QoSProfile:
                       reliability=RELIABILITY[reliability], durability=DurabilityPolicy.VOLATILE)
 
 
+# Reliable and deep enough that a lockstep loop never loses a step.
 CONTROL_QOS = control_qos()
 LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -55,19 +46,9 @@ def adapted_qos(publishers: Iterable[Any], depth: int) -> QoSProfile:
     """
     Choose a subscription QoS that matches every offer, as rosbag2's adapt_request_to_offers.
 
-    Parameters
-    ----------
-    publishers : iterable of TopicEndpointInfo
-        The publishers whose ``qos_profile`` is offered.
-    depth : int
-        History depth of the subscription.
-
-    Returns
-    -------
-    QoSProfile
-        Reliable unless some publisher is not (or none is known), transient-local if every
-        publisher is.
-
+    Of the ``qos_profile`` of each publisher (TopicEndpointInfo): reliable unless some
+    publisher is not (or none is known), transient-local if every publisher is; keep-last
+    ``depth``.
     """
     profiles = [info.qos_profile for info in publishers]
     reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
@@ -81,7 +62,7 @@ def adapted_qos(publishers: Iterable[Any], depth: int) -> QoSProfile:
 
 
 def _offered(enum: Any, name: str) -> Any:
-    """Return the rclpy policy of a recorded name; an unknown one is offered as the default."""
+    """Return the rclpy policy of a recorded name; an unknown one is the system default."""
     return enum.SYSTEM_DEFAULT if name == 'unknown' else enum[name.upper()]
 
 
@@ -89,25 +70,12 @@ def playback_qos(offered: Any, depth: int = PLAYBACK_DEPTH) -> Tuple[QoSProfile,
     """
     Choose the QoS to replay a topic with from its recorded offers, as rosbag2 play does.
 
-    (``Rosbag2QoS::adapt_offer_to_recorded_offers``.)
-
-    Parameters
-    ----------
-    offered : str or list of dict
-        The topic's ``offered_qos_profiles``, as :func:`~tiny_decoupling.bags.qos.
-        parse_qos_profiles` takes them.
-    depth : int
-        History depth of the replayed topic.
-
-    Returns
-    -------
-    QoSProfile
-        If all offers agree on reliability, durability, deadline and liveliness, that profile
-        with keep-last ``depth``; else (or with none recorded) the rosbag2 default, reliable,
-        volatile, keep-last ``depth``.
-    str or None
-        Why the default was used although profiles were recorded.
-
+    As ``Rosbag2QoS::adapt_offer_to_recorded_offers``: if all the offers
+    (``offered_qos_profiles``, as :func:`tiny_decoupling.bags.qos.parse_qos_profiles` takes
+    them) agree on reliability, durability, deadline and liveliness, that profile with
+    keep-last ``depth``; else (or with none recorded) the rosbag2 default, reliable,
+    volatile, keep-last ``depth``. Returns the profile and, when the offers disagree, why
+    the default was used.
     """
     profiles = parse_qos_profiles(offered)
     if not profiles:

@@ -4,11 +4,11 @@ Record ROS 2 topics to a rosbag2-compatible MCAP bag without rosbag2.
 The recorder behaves like ``ros2 bag record`` on Jazzy, as far as this package needs it:
 
 - It subscribes to a topic once a publisher of its type is in the graph (the graph is polled
-  on a steady-clock timer), with the QoS rosbag2 adapts to the offers: reliable unless every
-  publisher is best-effort, transient-local if every publisher is, and a deep queue so a
-  burst is not dropped. The type is the one asked for (``--topics /odom:nav_msgs/msg/Odometry``)
-  or else the first one offered; publishers of other types on the topic are warned about and
-  left out of the QoS and the type hash, and never make the recorder give the topic up.
+  on a steady-clock timer), with the QoS rosbag2 adapts to the offers
+  (:func:`tiny_decoupling.nodes.qos.adapted_qos`) and a deep queue so a burst is not dropped.
+  The type is the one asked for (``--topics /odom:nav_msgs/msg/Odometry``) or else the first
+  one offered; publishers of other types on the topic are warned about and left out of the
+  QoS and the type hash, and never make the recorder give the topic up.
 - Messages are taken raw and written as received (CDR); the log time is the node clock at
   receipt, so ``use_sim_time`` gives sim-time stamps like ``--use-sim-time``, the publish
   time the publisher's source timestamp, as rosbag2 Jazzy writes them.
@@ -22,11 +22,10 @@ The recorder behaves like ``ros2 bag record`` on Jazzy, as far as this package n
 A write that fails (disk full, I/O error) stops the recording: the bag ends where it is on
 disk, with ``metadata.yaml``, and the executable says so in one line and exits with 1.
 
-A subscription whose queue overflows drops messages silently: rclpy reports nothing, and
-the DDS "message lost" event stays silent for it (measured with Fast DDS). The recorder
-counts these drops from the gaps in the publication sequence numbers of the message info,
-per topic while it has a single publisher, writes the numbers into the MCAP ``sequence``
-field of each message, and logs the counts per topic when it closes the bag.
+A subscription whose queue overflows drops messages silently: the recorder counts these
+drops from the publication sequence numbers (:mod:`tiny_decoupling.tools.drops`), writes the
+numbers into the MCAP ``sequence`` field of each message, and logs the counts per topic
+when it closes the bag.
 
 rosbag2 loses what is published before its subscriptions match (ros2/rosbag2#1430):
 start publishing only once :meth:`Recorder.matched_publishers` shows every topic matched.
@@ -35,14 +34,14 @@ start publishing only once :meth:`Recorder.matched_publishers` shows every topic
 import argparse
 import importlib
 import inspect
+from pathlib import Path
 import sys
 import time
-from typing import Dict, Iterable, List, Mapping, Optional, Set, Tuple, Union
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Set, Tuple, Union
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
 from tiny_decoupling.bags.bag_file import BagWriteError
@@ -50,8 +49,11 @@ from tiny_decoupling.bags.definitions import split_type_name
 from tiny_decoupling.bags.layout import DEFAULT_CHUNK_SIZE
 from tiny_decoupling.bags.reindex import reindex
 from tiny_decoupling.bags.writer import BagWriter
-from tiny_decoupling.nodes.runtime import ConfigurationError
-from tiny_decoupling.nodes.session import parse_ros_arguments, run
+from tiny_decoupling.nodes.qos import adapted_qos
+from tiny_decoupling.nodes.session import run
+from tiny_decoupling.tools.command_line import (
+    node_factory, parse_command_line, say, topic_argument)
+from tiny_decoupling.tools.drops import TopicStatistics
 
 # Topics every ROS 2 process creates; recorded only when asked for by name.
 EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})
@@ -59,75 +61,12 @@ EXCLUDED_TOPICS = frozenset({'/rosout', '/parameter_events'})
 QUEUE_DEPTH = 1000
 # Period of the graph poll that finds new publishers, in seconds of steady time.
 DISCOVERY_PERIOD = 0.1
-# Default period at which the chunk in progress is handed to the OS, in seconds of steady
-# time (parameter flush_period).
+# Default period (parameter flush_period) of the hand-overs of the chunk in progress to the OS.
 FLUSH_PERIOD = 1.0
-
 # The MCAP sequence field holds 32 bits of the 64-bit publication sequence number.
 SEQUENCE_MASK = 0xFFFFFFFF
 
 TopicSpec = Union[Mapping[str, Optional[str]], Iterable[str], None]
-
-
-class SequenceGaps:
-    """
-    Count the messages missing between those received from one publisher.
-
-    A DDS writer numbers its samples 1, 2, 3, ...; a sample the subscription never delivered
-    (its queue overflowed, or the writer dropped it from its own history before it was
-    acknowledged) leaves a gap. What was sent before the first sample received is not
-    counted: the subscription may not have been matched yet. A number going backwards is a
-    new publisher, counted from there on.
-    """
-
-    def __init__(self):
-        self.first: Optional[int] = None
-        self.last: Optional[int] = None
-        self.missing = 0
-        self.numbered = True
-
-    def add(self, sequence) -> None:
-        """
-        Take the publication sequence number of the next message (None or 0: not known).
-        """
-        if not sequence:
-            self.numbered = False  # the middleware does not number its samples
-            return
-        if self.first is None:
-            self.first = sequence
-        elif sequence > self.last + 1:
-            self.missing += sequence - self.last - 1
-        self.last = sequence
-
-
-class _TopicStatistics:
-    """
-    What the recorder knows of one recorded topic: counts and detectable drops.
-    """
-
-    def __init__(self):
-        self.recorded = 0
-        self.gaps = SequenceGaps()
-        self.several_publishers = False
-
-    @property
-    def dropped(self) -> Optional[int]:
-        """
-        Messages lost in transport, or None when the sequence numbers cannot tell.
-        """
-        if self.several_publishers or not self.gaps.numbered:
-            return None
-        return self.gaps.missing
-
-    def report(self, topic: str) -> str:
-        dropped = self.dropped
-        if dropped is not None:
-            lost = f'{dropped} dropped'
-        elif self.several_publishers:
-            lost = 'drops not known (several publishers)'
-        else:
-            lost = 'drops not known (no publication sequence numbers)'
-        return f'{topic}: {self.recorded} recorded, {lost}'
 
 
 class _MessageCallback:
@@ -177,30 +116,8 @@ def message_class(type_name: str):
 
 
 def is_hidden(topic: str) -> bool:
-    """
-    Tell whether a topic is hidden (a name token starts with '_'), as ros2 bag skips them.
-    """
+    """Tell whether a topic is hidden (a name token starts with '_'), as ros2 bag skips them."""
     return any(token.startswith('_') for token in topic.split('/'))
-
-
-def adapted_qos(publishers) -> QoSProfile:
-    """
-    Choose a subscription QoS that matches every offer, as rosbag2's adapt_request_to_offers.
-    """
-    profiles = [info.qos_profile for info in publishers]
-    reliable = bool(profiles) and all(
-        p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
-    transient_local = bool(profiles) and all(
-        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=QUEUE_DEPTH,
-        reliability=(
-            ReliabilityPolicy.RELIABLE if reliable or not profiles
-            else ReliabilityPolicy.BEST_EFFORT),
-        durability=(
-            DurabilityPolicy.TRANSIENT_LOCAL if transient_local else DurabilityPolicy.VOLATILE),
-    )
 
 
 class Recorder(Node):
@@ -258,8 +175,8 @@ class Recorder(Node):
         self._other_types: Dict[str, Set[str]] = {}
         self._missing_types: Set[Tuple[str, str]] = set()
         self._subscriptions_by_topic = {}
-        self._statistics: Dict[str, _TopicStatistics] = {
-            name: _TopicStatistics() for name in self._requested}
+        self._statistics: Dict[str, TopicStatistics] = {
+            name: TopicStatistics() for name in self._requested}
         self._closed = False
         # Why recording stopped early: a write of the bag failed (disk full, I/O error). The
         # error is not raised out of the callback, where the EventsExecutor would log it with
@@ -284,50 +201,37 @@ class Recorder(Node):
         self._discover()
 
     @property
-    def bag_directory(self):
-        """
-        The bag directory written to.
-        """
+    def bag_directory(self) -> Path:
+        """Return the bag directory written to."""
         return self._bag.directory
 
     @property
     def message_counts(self) -> Dict[str, int]:
-        """
-        Count the messages recorded per topic (requested topics start at 0).
-        """
+        """Count the messages recorded per topic (requested topics start at 0)."""
         return {name: entry.recorded for name, entry in self._statistics.items()}
 
     @property
     def drop_counts(self) -> Dict[str, Optional[int]]:
         """
-        Count the messages each topic's subscription is known to have lost.
+        Count the messages each topic's subscription is known to have lost since its first.
 
-        From the gaps in the publishers' sequence numbers: None for a topic that had several
-        publishers at once (the numbers cannot be told apart) or a middleware that does not
-        number its samples. What was sent before the first message received is not counted.
+        None for a topic that had several publishers at once (their sequence numbers cannot
+        be told apart) or a middleware that does not number its samples.
         """
         return {name: entry.dropped for name, entry in self._statistics.items()}
 
     @property
     def first_sequence_numbers(self) -> Dict[str, Optional[int]]:
-        """
-        The publication sequence number of the first message recorded on each topic.
-        """
+        """Map each topic to the publication sequence number of its first message recorded."""
         return {name: entry.gaps.first for name, entry in self._statistics.items()}
 
     def report(self) -> List[str]:
-        """
-        One line per topic: messages recorded and dropped, as logged at close.
-        """
+        """Return one line per topic, messages recorded and dropped, as logged at close."""
         return [entry.report(name) for name, entry in self._statistics.items()]
 
     def matched_publishers(self) -> Dict[str, int]:
-        """
-        Count the publishers each recorded topic's subscription is matched with.
-
-        Requested topics not subscribed yet (no publisher seen) count 0.
-        """
-        matched = {name: 0 for name in self._requested}
+        """Count the publishers each recorded topic's subscription is matched with (or 0)."""
+        matched = dict.fromkeys(self._requested, 0)
         for name, subscription in self._subscriptions_by_topic.items():
             matched[name] = subscription.get_publisher_count()
         return matched
@@ -352,22 +256,10 @@ class Recorder(Node):
             f'closed bag {self._bag.directory} ({sum(counts.values())} messages on '
             f'{len(counts)} topics in {len(self._bag.paths)} files)', *self.report()]
         for line in lines:
-            if self.context.ok():
-                self.get_logger().info(line)
-            else:
-                # After shutdown the logger would fail to publish to /rosout.
-                print(f'[recorder] {line}', file=sys.stderr)
+            say(self, line)
 
     def on_exit(self) -> None:
-        """
-        Close the bag when the executable stops (session.run calls this).
-
-        Raises
-        ------
-        BagWriteError
-            If the bag could not be written, now or earlier.
-
-        """
+        """Close the bag when the executable stops; raise the BagWriteError of a failed write."""
         self.close()
         if self.failure is not None:
             raise self.failure
@@ -378,9 +270,7 @@ class Recorder(Node):
             timer.cancel()
 
     def _failed(self, error: BagWriteError) -> None:
-        """
-        Stop recording after a failed write (the bag has ended itself as far as it could).
-        """
+        """Stop recording after a failed write (the bag has ended itself as far as it could)."""
         self._stop()
         self.failure = error
         self.done.set_result(str(error))
@@ -395,9 +285,7 @@ class Recorder(Node):
         return self._record_all and name not in EXCLUDED_TOPICS and not is_hidden(name)
 
     def _request(self, name: str, type_name: Optional[str]) -> None:
-        """
-        Note a topic to record and the type asked for, refusing a type that cannot be recorded.
-        """
+        """Note a topic to record and its type; refuse a type it cannot be recorded as."""
         if type_name is not None:
             try:
                 type_name = '/'.join(split_type_name(type_name))
@@ -474,9 +362,7 @@ class Recorder(Node):
         return max(installed, key=offers.__getitem__) if installed else None
 
     def _note_other_types(self, name: str, others: Set[str]) -> None:
-        """
-        Warn about each type other than the recorded one that publishers of a topic now offer.
-        """
+        """Warn of each type other than the recorded one that publishers of a topic now offer."""
         recorded = self._types[name]
         why = ('the type asked for' if self._requested.get(name)
                else f'the first type seen; name the type with --topics {name}:TYPE')
@@ -487,19 +373,17 @@ class Recorder(Node):
         self._other_types[name] = others
 
     def _subscribe(self, name: str, type_name: str, publishers) -> None:
-        """
-        Subscribe to a topic as ``type_name``; ``publishers`` are those offering that type.
-        """
+        """Subscribe to a topic as ``type_name``; ``publishers`` are those offering that type."""
         msg_type = message_class(type_name)
         hashes = {str(info.topic_type_hash) for info in publishers}
         self._bag.add_topic(
             name, type_name, [info.qos_profile for info in publishers],
             type_description_hash=hashes.pop() if len(hashes) == 1 else None)
-        statistics = self._statistics.setdefault(name, _TopicStatistics())
+        statistics = self._statistics.setdefault(name, TopicStatistics())
         statistics.several_publishers = len(publishers) > 1
         self._subscriptions_by_topic[name] = self.create_subscription(
             msg_type, name, _MessageCallback(self._on_message, name),
-            adapted_qos(publishers), raw=True)
+            adapted_qos(publishers, QUEUE_DEPTH), raw=True)
         self.get_logger().info(f'recording {name} ({type_name})')
 
     def _on_parameters(self, parameters) -> None:
@@ -532,7 +416,8 @@ class Recorder(Node):
             self._failed(error)
 
 
-def parse_arguments(argv) -> argparse.Namespace:
+def parse_arguments(argv: Sequence[str]) -> argparse.Namespace:
+    """Parse the command line of ``recorder`` (ROS arguments removed)."""
     parser = argparse.ArgumentParser(
         prog='recorder',
         description='Record ROS 2 topics to a rosbag2-compatible MCAP bag directory, or '
@@ -566,21 +451,8 @@ def parse_arguments(argv) -> argparse.Namespace:
     return options
 
 
-def topic_argument(text: str) -> Tuple[str, Optional[str]]:
-    """
-    Split a ``--topics`` item, ``TOPIC`` or ``TOPIC:TYPE``, into (topic, type or None).
-    """
-    name, colon, type_name = text.partition(':')
-    if not name or (colon and not type_name):
-        raise argparse.ArgumentTypeError(
-            f'{text!r} is not TOPIC or TOPIC:TYPE (e.g. /odom:nav_msgs/msg/Odometry)')
-    return name, type_name or None
-
-
 def reindex_main(bag_dir) -> int:
-    """
-    Repair a killed recorder's bag and say what it holds; return the exit code.
-    """
+    """Repair a killed recorder's bag and say what it holds; return the exit code."""
     try:
         info = reindex(bag_dir)
     except (FileNotFoundError, NotADirectoryError) as error:
@@ -596,31 +468,28 @@ def reindex_main(bag_dir) -> int:
     return 0
 
 
-def main(args=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     Run the recorder until SIGINT, SIGTERM or SIGHUP, then close the bag (or reindex a bag).
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments, without the program name (default: ``sys.argv[1:]``).
+
     """
-    argv = sys.argv if args is None else args
-    try:
-        others, _ = parse_ros_arguments(argv)
-    except ConfigurationError as error:
-        print(f'error: {error}', file=sys.stderr)
+    options, arguments = parse_command_line(argv, parse_arguments)
+    if options is None:
         return 2
-    options = parse_arguments(others[1:])
     if options.reindex is not None:
         return reindex_main(options.reindex)
 
-    def make_recorder():
-        try:
-            return Recorder(
-                options.out, None if options.all else options.topics,
-                compression=None if options.compression == 'none' else options.compression,
-                max_bagfile_size=options.max_size, max_bagfile_duration=options.max_duration)
-        except (OSError, ValueError) as error:
-            raise ConfigurationError(str(error)) from None
-
+    make_recorder = node_factory(
+        Recorder, options.out, None if options.all else options.topics,
+        compression=None if options.compression == 'none' else options.compression,
+        max_bagfile_size=options.max_size, max_bagfile_duration=options.max_duration)
     try:
-        return run(make_recorder, argv)
+        return run(make_recorder, arguments)
     except BagWriteError as error:
         print(f'recorder: {error}', file=sys.stderr)
         return 1

@@ -16,7 +16,6 @@ sim is killed outright (the parent-death signal, see :mod:`.lifetime`).
 """
 
 import argparse
-import faulthandler
 import json
 import math
 import os
@@ -27,23 +26,23 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-import rclpy
-from rclpy.signals import SignalHandlerOptions
+from rclpy.context import Context
+from rclpy.executors import Executor
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
 from tiny_decoupling.nodes.composition import (
     closest_name, command, create_node, node_parameters, read_params_file, run_nodes,
-    section_matches, stop_processes)
+    section_matches, STEP_TOPICS, stop_processes)
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
-from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
-from tiny_decoupling.nodes.runtime import ConfigurationError
-from tiny_decoupling.nodes.session import (
-    arm_teardown_watchdog, ensure_log_directory, make_executor, parse_ros_arguments)
+from tiny_decoupling.nodes.lifetime import child_environment, StopSignals
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
-from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
 from tiny_decoupling.nodes.reference import PARAMETERS as REFERENCE_PARAMETERS
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.session import parse_ros_arguments, ros_session, Session
+from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
 
 TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
@@ -55,8 +54,6 @@ TOPICS = {
 }
 # Exit code of a plant that stopped a run because it diverged.
 PLANT_DIVERGED = 3
-# Topics with one message per control step.
-STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
 # The parameters each node of a run declares (and rclpy's own).
 DECLARED = {kind: {spec.name for spec in table} | {'use_sim_time'} for kind, table in (
     ('plant', PLANT_PARAMETERS), ('reference', REFERENCE_PARAMETERS),
@@ -76,8 +73,8 @@ class Experiment:
 
     PROGRESS_PERIOD = 0.5  # s
 
-    def __init__(self, params_file, duration, out_dir, context, realtime=False,
-                 in_process=False):
+    def __init__(self, params_file: str, duration: float, out_dir: Path, context: Context,
+                 realtime: bool = False, in_process: bool = False):
         self.params_file = str(params_file)
         self.duration = duration
         self.out_dir = Path(out_dir)
@@ -96,7 +93,7 @@ class Experiment:
         self.divergence = None  # the plant's reason, if it stopped the run as diverged
         self._interactive = sys.stderr.isatty()
 
-    def start(self, executor):
+    def start(self, session: Session) -> None:
         """Start the three nodes, each waiting for the recorder before it talks."""
         logs = self.out_dir / 'logs'
         logs.mkdir(parents=True, exist_ok=True)
@@ -107,10 +104,10 @@ class Experiment:
         for spec in specs:
             if self.in_process:
                 try:
-                    self.nodes[spec.kind] = create_node(spec, self.params_file, self.context)
+                    node = create_node(spec, self.params_file, self.context)
                 except ConfigurationError as error:
                     raise RunFailed(f'{spec.kind}: {error}') from None
-                executor.add_node(self.nodes[spec.kind])
+                self.nodes[spec.kind] = session.add(node)
                 continue
             log = open(logs / f'{spec.kind}.log', 'w')
             # The nodes stay in sim's process group (Ctrl-C reaches them too) and end with it.
@@ -120,7 +117,7 @@ class Experiment:
         self.started = time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
 
-    def stop_on(self, signals):
+    def stop_on(self, signals: StopSignals) -> None:
         """End the run as interrupted once ``signals`` (a StopSignals) has had a signal."""
         self._signals = signals
         # The signal's handler sends this process a message whose callback ends the run: in a
@@ -135,26 +132,26 @@ class Experiment:
         if signals.requested is not None:  # before the run was ready to hear it
             signals.on_signal()
 
-    def _on_stop_message(self, _):
+    def _on_stop_message(self, _: Empty) -> None:
         self.poll_signals()
         raise StopSpinning  # out of the executor, between two callbacks
 
-    def poll_signals(self):
-        """Settle the run as interrupted if a stop signal came; True if one did."""
+    def poll_signals(self) -> bool:
+        """Settle the run as interrupted if a stop signal came; return True if one did."""
         signals = getattr(self, '_signals', None)
         if signals is None or signals.requested is None:
             return False
         self._settle('interrupted')
         return True
 
-    def _plant_exit_code(self):
-        """The plant's exit code once it has stopped, else None."""
+    def _plant_exit_code(self) -> Optional[int]:
+        """Return the plant's exit code once it has stopped, else None."""
         if self.in_process:
             plant = self.nodes['plant']
             return plant.exit_code if plant.done.done() else None
         return self.processes['plant'][0].poll()
 
-    def _poll(self):
+    def _poll(self) -> None:
         """Show progress; finish when the plant is done and every step is recorded."""
         # A signal to sim's process group also stops the nodes: that is no failure of theirs.
         if self.poll_signals():
@@ -180,7 +177,7 @@ class Experiment:
         if recorded >= self.steps or time.monotonic() - self._plant_done_at > 2.0:
             self._settle('finished')
 
-    def _show_progress(self, clock_messages):
+    def _show_progress(self, clock_messages: int) -> None:
         sim_time = clock_messages * self.period
         wall = time.monotonic() - self.started
         fraction = min(1.0, clock_messages / max(1, self.steps))
@@ -191,24 +188,26 @@ class Experiment:
         elif int(wall / self.PROGRESS_PERIOD) % 10 == 0:
             print(line, file=sys.stderr, flush=True)
 
-    def _last_log_line(self, name):
-        """The node's last log line, without rclpy's severity, time and name prefix."""
+    def _last_log_line(self, name: str) -> str:
+        """Return the node's last log line, without rclpy's severity, time and name prefix."""
         path = self.out_dir / 'logs' / f'{name}.log'
         lines = [line for line in path.read_text(errors='replace').splitlines() if line.strip()]
         return lines[-1].split(']: ', 1)[-1] if lines else 'no output'
 
-    def _fail(self, reason):
+    def _fail(self, reason: str) -> None:
         if not self.finished.done():
             self.finished.set_result(RunFailed(reason))
 
-    def _settle(self, outcome):
+    def _settle(self, outcome: str) -> None:
         if not self.finished.done():
             self.finished.set_result(outcome)
 
-    def stop(self, executor=None):
+    def stop(self, executor: Optional[Executor] = None) -> None:
         """
-        End every node (processes: SIGTERM, then SIGKILL if it hangs) and close the bag;
-        ``executor`` is spun meanwhile, so that the recorder takes the nodes' last words.
+        End every node (processes: SIGTERM, then SIGKILL if it hangs) and close the bag.
+
+        ``executor``, if given, is spun meanwhile, so that the recorder takes the nodes' last
+        words.
         """
         for node in self.nodes.values():
             if hasattr(node, 'on_exit'):
@@ -229,18 +228,19 @@ class Experiment:
             print(file=sys.stderr)
 
 
-def control_period(params_file):
-    """The plant's control_period in ``params_file``, or its default; ValueError names it."""
+def control_period(params_file: str) -> float:
+    """Return the plant's control_period in ``params_file``, or its default (ValueError)."""
     spec = next(spec for spec in PLANT_PARAMETERS if spec.name == 'control_period')
     return spec.coerce(node_parameters(params_file, '/plant').get(spec.name, spec.default))
 
 
-def check_configuration(params_file, duration, out_dir):
+def check_configuration(params_file: str, duration: float, out_dir: str) -> List[str]:
     """
-    Refuse a run that could not start or end, before any node starts: raise
-    ConfigurationError with one line that names the file, the option or the parameter.
-    Return the warnings of what the run would ignore: params file sections that apply to none
-    of its nodes, and parameters a node does not declare.
+    Refuse a run that could not start or end, before any node starts.
+
+    Raises ConfigurationError with one line that names the file, the option or the
+    parameter. Returns the warnings of what the run would ignore: params file sections that
+    apply to none of its nodes, and parameters a node does not declare.
     """
     # The file as the nodes' rcl will read it: sim gives its values to them with -p.
     parse_ros_arguments(['sim', '--ros-args', '--params-file', str(params_file)])
@@ -267,10 +267,12 @@ def check_configuration(params_file, duration, out_dir):
     return configuration_warnings(params_file)
 
 
-def configuration_warnings(params_file):
+def configuration_warnings(params_file: str) -> List[str]:
     """
-    One line for each section of ``params_file`` that applies to no node of the run, and each
-    parameter it gives a node that the node does not declare.
+    Return one line for each thing of ``params_file`` that the run ignores.
+
+    That is each section that applies to no node of the run, and each parameter it gives a
+    node that the node does not declare.
     """
     nodes = {spec.name: spec.kind for spec in run_nodes(1)}
     warnings = []
@@ -290,9 +292,10 @@ def configuration_warnings(params_file):
     return warnings
 
 
-def run_experiment(params_file, duration, out_dir, realtime=False, in_process=False):
-    """Run, record, summarise and plot one experiment; returns the summary dict."""
-    from tiny_decoupling.tools.analysis import load_run, summarize
+def run_experiment(params_file: str, duration: float, out_dir: Union[str, Path],
+                   realtime: bool = False,
+                   in_process: bool = False) -> Tuple[Dict[str, Any], List[Path]]:
+    """Run, record, summarise and plot one experiment; return the summary and the figures."""
     from tiny_decoupling.tools.plot import make_figures
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -301,71 +304,77 @@ def run_experiment(params_file, duration, out_dir, realtime=False, in_process=Fa
     # The signals are sim's own, not rclpy's: the context outlives them, so that the nodes
     # are stopped and the bag is closed.
     signals = StopSignals()
-    end_with_parent()
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    experiment = executor = None
-    try:
-        experiment = Experiment(params_file, duration, out_dir, context, realtime, in_process)
-        executor = make_executor(context)
-        executor.add_node(experiment.recorder)
-        experiment.stop_on(signals)
-        experiment.start(executor)
-        while not experiment.finished.done():
-            # EventsExecutor processes nothing when this is called without a timeout.
-            try:
-                executor.spin_until_future_complete(experiment.finished, timeout_sec=3600.0)
-            except StopSpinning:
-                pass
-        outcome = experiment.finished.result()
-    finally:
-        signals.on_signal = None  # the run is over: what it would wake is going
-        if experiment is not None:
+    # Once the bag is closed, what is left is letting go of rclpy, which can hang: the
+    # session's teardown watchdog ends sim then.
+    with ros_session() as session:
+        experiment = Experiment(params_file, duration, out_dir, session.context, realtime,
+                                in_process)
+        session.add(experiment.recorder)
+        try:
+            outcome = _run(experiment, session, signals)
+        finally:
+            signals.on_signal = None  # the run is over: what it would wake is going
             # A run cut short has its last steps in flight: the recorder takes them while the
             # nodes stop. A finished run has them all (see _poll), and what the nodes say as
             # they stop (the controller's zero torque) comes after its end.
             cut_short = experiment.finished.done() and (
                 experiment.finished.result() == 'interrupted')
             # (A composed run's nodes would step on: there the nodes are stopped in place.)
-            experiment.stop(executor if cut_short and not in_process else None)
-        # The bag is closed: what is left is letting go of rclpy, which can hang (see
-        # session.run); the watchdog ends sim then.
-        watched = arm_teardown_watchdog()
-        if executor is not None:
-            # Let go of the nodes before destroying them (see session.run).
-            executor.shutdown(timeout_sec=5.0)
-        if experiment is not None:
-            for node in [*experiment.nodes.values(), experiment.recorder]:
-                node.destroy_node()
-        context.try_shutdown()
-        if watched:
-            faulthandler.cancel_dump_traceback_later()
+            experiment.stop(session.executor if cut_short and not in_process else None)
     if experiment.recorder.failure is not None:
         raise RunFailed(str(experiment.recorder.failure))
     if isinstance(outcome, RunFailed):
         raise outcome
-    run = load_run(out_dir / 'bag')
-    summary = summarize(run)
-    summary.update(_timing(out_dir / 'bag', experiment.steps, experiment.period, realtime))
-    summary['diverged'] = experiment.divergence is not None
-    summary['divergence_reason'] = experiment.divergence
-    # The signal that stopped the run before its end, if one did; how each node ended.
-    summary['interrupted'] = signals.requested if outcome == 'interrupted' else None
-    summary['node_exit_codes'] = {name: process.returncode
-                                  for name, (process, _) in experiment.processes.items()}
-    if summary['interrupted'] is None and not (summary['diverged'] or realtime) and (
-            summary['steps'] < experiment.steps):
-        raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
+    summary, run = _summary(experiment, outcome, signals.requested)
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     # Figures take seconds: a run asked to stop goes without them.
     figures = [] if summary['interrupted'] else make_figures(run, out_dir)
     return summary, figures
 
 
-def _timing(bag_dir, steps, period, realtime):
+def _run(experiment: Experiment, session: Session,
+         signals: StopSignals) -> Union[str, 'RunFailed']:
+    """Start the run and spin until it is over; return its outcome."""
+    experiment.stop_on(signals)
+    experiment.start(session)
+    while not experiment.finished.done():
+        try:
+            session.spin_until_done(experiment.finished)
+        except StopSpinning:
+            pass
+    return experiment.finished.result()
+
+
+def _summary(experiment: Experiment, outcome: str,
+             signal_name: Optional[str]) -> Tuple[Dict[str, Any], Any]:
     """
-    Wall time of the stepping, from the first step to the last torque received; in realtime
-    also how regularly the controller's timer sent its commands. One pass over the bag.
+    Return the summary of a run that ended, and the run as read from its bag.
+
+    Raises RunFailed for a run that finished without every step in its bag.
+    """
+    from tiny_decoupling.tools.analysis import load_run, summarize
+    bag = experiment.out_dir / 'bag'
+    run = load_run(bag)
+    summary = summarize(run)
+    summary.update(_timing(bag, experiment.steps, experiment.period, experiment.realtime))
+    summary['diverged'] = experiment.divergence is not None
+    summary['divergence_reason'] = experiment.divergence
+    # The signal that stopped the run before its end, if one did; how each node ended.
+    summary['interrupted'] = signal_name if outcome == 'interrupted' else None
+    summary['node_exit_codes'] = {name: process.returncode
+                                  for name, (process, _) in experiment.processes.items()}
+    if summary['interrupted'] is None and not (summary['diverged'] or experiment.realtime) and (
+            summary['steps'] < experiment.steps):
+        raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
+    return summary, run
+
+
+def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[str, Any]:
+    """
+    Return the wall time of the stepping, from the first step to the last torque received.
+
+    In realtime also how regularly the controller's timer sent its commands. One pass over
+    the bag.
     """
     import numpy as np
 
@@ -400,8 +409,8 @@ def _timing(bag_dir, steps, period, realtime):
     return timing
 
 
-def main(args=None):
-    """Command line of ``sim``."""
+def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
+    """Return the options of ``sim``'s command line (without the program name)."""
     parser = argparse.ArgumentParser(
         prog='sim', description='Run plant, reference and controller in lockstep, record the '
         'run to a rosbag2 MCAP bag, and write summary.json and the figures.')
@@ -413,7 +422,20 @@ def main(args=None):
     parser.add_argument('--in-process', action='store_true',
                         help='compose the three nodes with the recorder in this process, on one '
                         'executor, instead of one process each')
-    options = parser.parse_args(args)
+    return parser.parse_args(argv)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """
+    Run ``sim``; return its exit code.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments, without the program name; ``sys.argv[1:]`` if None.
+
+    """
+    options = parse_arguments(argv)
     try:
         warnings = check_configuration(options.params_file, options.duration, options.out)
     except ConfigurationError as error:
@@ -421,7 +443,6 @@ def main(args=None):
         return 2
     for warning in warnings:
         print(f'sim: warning: {warning}', file=sys.stderr)
-    ensure_log_directory()
     try:
         summary, figures = run_experiment(options.params_file, options.duration, options.out,
                                           options.realtime, options.in_process)
@@ -443,4 +464,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

@@ -1,6 +1,4 @@
-"""
-Tests of the rosbag2-compatible MCAP bag writer and reader (no ROS nodes).
-"""
+"""Tests of the rosbag2-compatible MCAP bag writer and reader (no ROS nodes)."""
 
 import re
 import shutil
@@ -38,9 +36,7 @@ STEP_NS = 1_000_000
 
 
 def make_message(topic, index):
-    """
-    Build message number ``index`` of a topic, with contents that identify it.
-    """
+    """Build message number ``index`` of a topic, with contents that identify it."""
     stamp = Time(sec=1000 + index // 1000, nanosec=(index % 1000) * 1_000_000)
     if topic == '/odom':
         message = Odometry()
@@ -80,7 +76,7 @@ def write_bag(directory, count=50, **writer_options):
 
 @pytest.fixture
 def written(tmp_path):
-    """A closed bag of 50 messages on each topic."""
+    """Write a closed bag of 50 messages on each topic."""
     directory = tmp_path / 'run'
     return directory, write_bag(directory)
 
@@ -257,9 +253,7 @@ def test_read_messages_filters_topics_and_reads_bare_files(written):
 
 
 def chunk_ends(path):
-    """
-    Return (end offset, message_end_time) of every chunk of a complete file.
-    """
+    """Return (end offset, message_end_time) of every chunk of a complete file."""
     with open(path, 'rb') as stream:
         summary = make_reader(stream).get_summary()
     return sorted(
@@ -400,9 +394,7 @@ def test_reads_a_bag_written_by_another_rosbag2_writer(tmp_path):
 
 
 def decode_with_rosbags(directory):
-    """
-    Read a bag with the rosbags library, types from its own schemas: (topic, log time, msg).
-    """
+    """Read a bag with the rosbags library, types from its own schemas: (topic, log time, msg)."""
     typestore = get_typestore(Stores.EMPTY)
     with Reader(directory) as reader:
         for connection in reader.connections:
@@ -414,9 +406,7 @@ def decode_with_rosbags(directory):
 
 
 def file_summary(path):
-    """
-    Return (channel topics, chunk compressions, message log times) of a complete MCAP file.
-    """
+    """Return (channel topics, chunk compressions, message log times) of a complete MCAP file."""
     with open(path, 'rb') as stream:
         reader = make_reader(stream)
         summary = reader.get_summary()
@@ -585,9 +575,7 @@ def test_reindex_leaves_a_closed_bag_as_it_was(written):
 # The files, not metadata.yaml, say what a bag holds
 
 def rewrite_metadata(directory, change):
-    """
-    Let ``change`` edit a bag's metadata.yaml (its rosbag2_bagfile_information) in place.
-    """
+    """Let ``change`` edit a bag's metadata.yaml (its rosbag2_bagfile_information) in place."""
     path = directory / 'metadata.yaml'
     document = yaml.safe_load(path.read_text())
     change(document['rosbag2_bagfile_information'])
@@ -605,7 +593,7 @@ def last_file_only(info):
 
 
 def over_stated(info):
-    """An hour earlier, twice as long, ten times the messages."""
+    """Say the bag starts an hour earlier, twice as long, with ten times the messages."""
     info['starting_time']['nanoseconds_since_epoch'] -= 3600 * 10**9
     info['duration']['nanoseconds'] *= 2
     info['message_count'] *= 10
@@ -649,9 +637,7 @@ def topic_unlisted(info):
         'files hold']),
 ])
 def test_every_message_of_the_files_is_read_whatever_metadata_yaml_says(tmp_path, change, said):
-    """
-    A five-file split bag read whole, in log-time order, its metadata.yaml rewritten to lie.
-    """
+    """A five-file split bag read whole, in log-time order, its metadata.yaml rewritten to lie."""
     directory = tmp_path / 'split'
     # Ten steps (40 messages) in each file: the 11th step is more than 9.5 ms after a file's
     # first message.
@@ -670,7 +656,7 @@ def test_every_message_of_the_files_is_read_whatever_metadata_yaml_says(tmp_path
     assert metadata['duration'] == {'nanoseconds': messages[-1][2] - messages[0][2]}
     assert metadata['relative_file_paths'] == [f'split_{index}.mcap' for index in range(5)]
     assert {entry['topic_metadata']['name']: entry['message_count']
-            for entry in metadata['topics_with_message_count']} == {topic: 50 for topic in TOPICS}
+            for entry in metadata['topics_with_message_count']} == dict.fromkeys(TOPICS, 50)
     # The rest stays metadata.yaml's.
     assert metadata['ros_distro'] == read_metadata(directory)['ros_distro']
 
@@ -707,9 +693,7 @@ def write_legacy_bag(directory, count=5):
 
 
 def test_legacy_type_names_are_read_as_rosbag2_reads_them(tmp_path):
-    """
-    'pkg/Type' in metadata.yaml and in the MCAP schema is 'pkg/msg/Type'.
-    """
+    """'pkg/Type' in metadata.yaml and in the MCAP schema is 'pkg/msg/Type'."""
     directory = tmp_path / 'legacy'
     payloads = write_legacy_bag(directory)
     assert 'type: std_msgs/String\n' in (directory / 'metadata.yaml').read_text()

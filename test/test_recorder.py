@@ -1,6 +1,4 @@
-"""
-Tests of the recorder node, in process and as the command-line program.
-"""
+"""Tests of the recorder node, in process and as the command-line program."""
 
 import os
 from pathlib import Path
@@ -26,8 +24,8 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 from tiny_decoupling.bags.definitions import type_hash
 from tiny_decoupling.bags.reader import read_messages, read_metadata
-from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.drops import SequenceGaps
+from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.recorder import QUEUE_DEPTH, Recorder
 import yaml
 
@@ -40,14 +38,12 @@ EXECUTORS = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
 
 @pytest.fixture
 def context(ros_context):
-    """The test's rclpy context (see conftest.py)."""
+    """Return the test's rclpy context, from conftest.py."""
     return ros_context
 
 
 def spin_until(executor, condition, timeout=TIMEOUT):
-    """
-    Spin until ``condition()`` holds; fail after ``timeout`` seconds of wall time.
-    """
+    """Spin until ``condition()`` holds; fail after ``timeout`` seconds of wall time."""
     deadline = time.monotonic() + timeout
     while not condition():
         assert time.monotonic() < deadline, 'timed out waiting for a condition'
@@ -138,9 +134,7 @@ def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
 
 
 def mcap_sequences(directory):
-    """
-    Yield (topic, MCAP sequence numbers, (publish, log) times) of each topic of a bag.
-    """
+    """Yield (topic, MCAP sequence numbers, (publish, log) times) of each topic of a bag."""
     found = {}
     for path in sorted(Path(directory).glob('*.mcap')):
         with open(path, 'rb') as stream:
@@ -304,9 +298,7 @@ def test_existing_bag_is_refused(context, tmp_path):
 
 
 def recorded_count(directory):
-    """
-    Count the messages readable so far in a bag that may still be being written.
-    """
+    """Count the messages readable so far in a bag that may still be being written."""
     if not any(directory.glob('*.mcap')):
         return 0
     return sum(1 for _ in read_messages(directory))

@@ -14,6 +14,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+from conftest import _fresh_context, make_test_executor, spin_until
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from nav_msgs.msg import Odometry
 import pytest
@@ -29,10 +30,9 @@ from tiny_decoupling.bags.layout import RESERVE_FILE
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.reindex import reindex
 from tiny_decoupling.bags.writer import BagWriter, RESERVE_SIZE
-from tiny_decoupling.tools.recorder import Recorder, topic_argument
+from tiny_decoupling.tools.command_line import topic_argument
+from tiny_decoupling.tools.recorder import Recorder
 import yaml
-
-from conftest import _fresh_context, make_test_executor, spin_until
 
 ODOMETRY = 'nav_msgs/msg/Odometry'
 STRING = 'std_msgs/msg/String'
@@ -60,8 +60,9 @@ def recorded_topics(directory):
 @pytest.fixture
 def third_context():
     """
-    A context for a publisher of another type: DDS refuses two types on one topic in one
-    participant.
+    Yield a context for a publisher of another type.
+
+    DDS refuses two types on one topic in one participant.
     """
     yield from _fresh_context()
 
@@ -70,8 +71,10 @@ def third_context():
 def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
         ros_context, second_context, third_context, tmp_path, order):
     """
-    /odom asked for as Odometry: a String publisher on /odom, before, beside or instead of the
-    real one, changes nothing in what is recorded, its QoS or its type hash.
+    A String publisher on /odom changes nothing of /odom asked for as Odometry.
+
+    Before, beside or instead of the real one, it changes nothing in what is recorded, its QoS
+    or its type hash.
     """
     recorder = Recorder(tmp_path / 'bag', {'/odom': ODOMETRY}, context=ros_context)
     executor = make_test_executor(ros_context)
@@ -205,7 +208,7 @@ def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path):
     assert finished.returncode == 2
     assert finished.stderr.splitlines()[-1] == (
         "recorder: error: argument --topics: '/odom:' is not TOPIC or TOPIC:TYPE "
-        "(e.g. /odom:nav_msgs/msg/Odometry)")
+        '(e.g. /odom:nav_msgs/msg/Odometry)')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,9 +216,10 @@ def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path):
 
 class FailingFile:
     """
-    The file under a bag file, failing as a full disk does: a write past ``room`` bytes puts
-    what fits and raises ENOSPC. With ``once`` the disk has room again after that failure (as
-    when the bag gives its reserve back), else it stays full.
+    The file under a bag file, failing as a full disk does.
+
+    A write past ``room`` bytes puts what fits and raises ENOSPC. With ``once`` the disk has
+    room again after that failure (as when the bag gives its reserve back), else it stays full.
     """
 
     def __init__(self, file, room, once):
@@ -240,8 +244,9 @@ class FailingFile:
 
 def fill(directory, room, once, when, **options):
     """
-    Write 4 KiB messages into a bag whose disk has ``room`` bytes after the first chunk;
-    return (messages written before the error, the error).
+    Write 4 KiB messages into a bag whose disk has ``room`` bytes after the first chunk.
+
+    Return (messages written before the error, the error).
     """
     writer = BagWriter(directory, chunk_size=16 * 1024, **options)
     writer.add_topic('/blob', BLOB, [{}])
@@ -434,7 +439,7 @@ def executable_environment():
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 3 MiB tmpfs in tmp_path (root only), unmounted at the end."""
+    """Mount a 3 MiB tmpfs in tmp_path (root only), unmounted at the end."""
     mount_point = tmp_path / 'small'
     mount_point.mkdir()
     try:

@@ -1,6 +1,4 @@
-"""
-`replay`: record -> replay -> record, timing, QoS, /clock, and a replayed reference driving a cart.
-"""
+"""`replay`: record, replay, record; timing, QoS, /clock, a replayed reference driving a cart."""
 
 import math
 import os
@@ -26,21 +24,20 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
-import yaml
-
-from tiny_decoupling.tools import replay
 from tiny_decoupling.bags.playback import BUFFER_MESSAGES, timing_summary
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import PaperLaw
+from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.trajectory import Circle
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import ns_from_time
-from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS, playback_qos
-from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS, playback_qos
+from tiny_decoupling.tools import replay
 from tiny_decoupling.tools.recorder import Recorder
-from tiny_decoupling.core.trajectory import Circle
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 TORQUES = 'std_msgs/msg/Float64MultiArray'
@@ -63,15 +60,13 @@ STARVED = 0.010
 
 
 def spacing_errors(log_times, intended):
-    """
-    |actual - intended| of each spacing between successive messages, in ns.
-    """
+    """|actual - intended| of each spacing between successive messages, in ns."""
     return [abs((log_times[i] - log_times[i - 1]) - (intended[i] - intended[i - 1]))
             for i in range(1, len(log_times))]
 
 
 def publish_times(bag_dir, topic):
-    """The MCAP publish times (the sender's DDS source timestamps) of ``topic``, in order."""
+    """Return the MCAP publish times (the sender's source timestamps) of ``topic``, in order."""
     with open(next(Path(bag_dir).glob('*.mcap')), 'rb') as stream:
         return [message.publish_time for _, _, message
                 in make_reader(stream).iter_messages(topics=[topic], log_time_order=True)]
@@ -101,9 +96,7 @@ def assert_spacing(log_times, intended, timing=None):
 
 @pytest.fixture(scope='module')
 def paper_bag(tmp_path_factory):
-    """
-    A bag of a short sim run of the paper: /clock, /odom, /reference, ... at every step.
-    """
+    """Record a short sim run of the paper: /clock, /odom, /reference, ... at every step."""
     out = tmp_path_factory.mktemp('paper')
     result = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
@@ -115,9 +108,7 @@ def paper_bag(tmp_path_factory):
 
 @pytest.fixture
 def irregular_bag(tmp_path):
-    """
-    A bag of this package's writer with one torque message at each of IRREGULAR_MS.
-    """
+    """Write a bag with this package's writer, one torque message at each of IRREGULAR_MS."""
     directory = tmp_path / 'irregular'
     with BagWriter(directory) as bag:
         bag.add_topic('/wheel_torques', TORQUES, [CONTROL_QOS])
@@ -128,9 +119,7 @@ def irregular_bag(tmp_path):
 
 
 class Session:
-    """
-    A replay, a recorder and any other nodes on one context, spun by one executor.
-    """
+    """A replay, a recorder and any other nodes on one context, spun by one executor."""
 
     def __init__(self, context, tmp_path, recorded, **options):
         self.context = context
@@ -153,9 +142,7 @@ class Session:
         return self.replayer
 
     def run_to_end(self, expected, timeout=20.0):
-        """
-        Spin until the replay is done and the recorder has ``expected`` messages; close the bag.
-        """
+        """Spin until the replay is done and the recorder has ``expected`` messages."""
         spin_until(self.executor, lambda: self.replayer.done.done()
                    and sum(self.recorder.message_counts.values()) >= expected, timeout)
         self.recorder.close()
@@ -168,9 +155,7 @@ class Session:
 
 @pytest.fixture
 def session(ros_context, tmp_path):
-    """
-    Make Sessions on the test's context; their nodes are destroyed at the end.
-    """
+    """Make Sessions on the test's context; their nodes are destroyed at the end."""
     made = []
 
     def make(recorded, **options):
@@ -272,9 +257,7 @@ def test_a_missing_bag_exits_with_2(tmp_path, capfd):
 
 def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
         paper_bag, ros_context, tmp_path):
-    """
-    The replay executable republishes a sim run; a recorder gets it back byte for byte.
-    """
+    """The replay executable republishes a sim run; a recorder gets it back byte for byte."""
     original = list(read_messages(paper_bag))
     recorder = Recorder(tmp_path / 'again', bag_topics(paper_bag), context=ros_context)
     executor = make_test_executor(ros_context)
@@ -328,15 +311,14 @@ def test_irregular_spacing_is_kept_and_scaled_by_the_rate(session, irregular_bag
 
 
 def test_topics_filter_and_remap_renames(session, paper_bag):
-    """
-    Only the chosen topics are published, under their new names (read ahead in small batches).
-    """
+    """Only the chosen topics are published, under their new names (read ahead in batches)."""
     run = session({'/replayed/reference': None, '/clock': None, '/odom': None},
                   bag=paper_bag, topics=['/reference', 'clock'],
                   remap=['/reference:=/replayed/reference'], buffer_messages=64)
     assert run.replayer.publishers['/reference'].topic_name == '/replayed/reference'
+    renames = (('/reference', '/replayed/reference'), ('/clock', '/clock'))
     expected = {renamed: [d for _, _, _, d in read_messages(paper_bag, [topic])]
-                for topic, renamed in (('/reference', '/replayed/reference'), ('/clock', '/clock'))}
+                for topic, renamed in renames}
     recorded = run.run_to_end(sum(map(len, expected.values())))
     for renamed, payloads in expected.items():
         assert [d for t, _, _, d in recorded if t == renamed] == payloads
@@ -356,9 +338,7 @@ def test_start_offset_and_duration_cut_the_window(session, irregular_bag):
 
 @pytest.mark.parametrize('buffer_messages', [BUFFER_MESSAGES, 2])
 def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer_messages):
-    """
-    Laps follow each other without drift from memory; a reader thread re-reads the bag.
-    """
+    """Laps follow each other without drift from memory; a reader thread re-reads the bag."""
     run = session(bag_topics(irregular_bag), bag=irregular_bag, rate=4.0, loop=True,
                   buffer_messages=buffer_messages)
     # From memory when the bag fits the buffer; else through the reader thread.
@@ -405,9 +385,7 @@ def test_clock_is_published_at_its_rate_and_before_chosen_topics(session, irregu
 
 
 def test_transient_local_topic_is_replayed_transient_local(ros_context, paper_bag):
-    """
-    A subscriber that comes after the reference path was replayed still gets it.
-    """
+    """A subscriber that comes after the reference path was replayed still gets it."""
     replayer = replay.Replayer(paper_bag, topics=['/reference_path'], context=ros_context)
     probe = rclpy.create_node('late_joiner', context=ros_context)
     executor = make_test_executor(ros_context)
@@ -434,11 +412,9 @@ def test_transient_local_topic_is_replayed_transient_local(ros_context, paper_ba
     (8, 'std_msgs/msg/String'), (9, 'std_msgs/msg/String'),
     # The old way of naming a type, in metadata.yaml and the MCAP schema: rosbag2 reads it.
     (9, 'std_msgs/String')])
-def test_bag_written_by_rosbags_is_replayed_with_its_qos(session, tmp_path, version,
-                                                          type_name):
-    """
-    The rosbags library's writer (metadata version 8 keeps QoS as rmw integers): best effort.
-    """
+def test_bag_written_by_rosbags_is_replayed_with_its_qos(
+        session, tmp_path, version, type_name):
+    """The rosbags library's writer (metadata version 8 keeps QoS as rmw integers): best effort."""
     typestore = get_typestore(Stores.ROS2_JAZZY)
     best_effort = Qos(QosHistory.KEEP_LAST, 1, QosReliability.BEST_EFFORT,
                       QosDurability.VOLATILE, QosTime(0, 0), QosTime(0, 0),
@@ -504,7 +480,7 @@ def last_file_only(info):
 
 
 def an_hour_earlier(info):
-    """A start an hour before the first message: the replay would wait an hour for it."""
+    """Start the bag an hour before the first message: the replay would wait an hour for it."""
     info['starting_time']['nanoseconds_since_epoch'] -= 3600 * 10**9
     info['duration']['nanoseconds'] += 3600 * 10**9
 
@@ -520,8 +496,9 @@ def an_hour_earlier(info):
 def test_every_message_of_a_split_bag_is_replayed_whatever_metadata_yaml_says(
         session, tmp_path, capfd, change, said):
     """
-    The replay's window and start come from the files; what metadata.yaml says otherwise is
-    a warning naming both.
+    The replay's window and start come from the files.
+
+    What metadata.yaml says otherwise is a warning naming both.
     """
     directory = tmp_path / 'split'
     payloads = split_bag(directory, change)
@@ -606,9 +583,11 @@ def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
 def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_context,
                                                                          tmp_path):
     """
-    A bag's last message logged at 2**63 - 1 ns once made the replay's one-shot timer overflow
-    into one that was always ready: a busy loop that no signal ended. It now sleeps in
-    seconds, uses no CPU to speak of, and stops on SIGTERM.
+    A replay of a message logged at 2**63 - 1 ns sleeps and stops on SIGTERM.
+
+    That message once made the replay's one-shot timer overflow into one that was always
+    ready: a busy loop that no signal ended. It now sleeps in seconds, uses no CPU to speak
+    of, and stops on SIGTERM.
     """
     from std_msgs.msg import String
     typestore = get_typestore(Stores.ROS2_JAZZY)

@@ -1,9 +1,4 @@
-"""
-The bag layer's former single module, for importers that have not named the new ones yet.
-
-Writing is :mod:`tiny_decoupling.bags.writer`, reading :mod:`tiny_decoupling.bags.reader`;
-this module goes once nothing imports it.
-"""
+"""The bag layer's former module, until its importers name bags.reader and bags.writer."""
 
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.writer import BagWriter

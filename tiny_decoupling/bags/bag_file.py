@@ -45,11 +45,7 @@ def write_replacing(path: Path, text: str) -> None:
     """
     Write a text file through a temporary one renamed over it: never half a file at ``path``.
 
-    Raises
-    ------
-    BagWriteError
-        If it cannot be written; the temporary file is gone then, ``path`` as it was.
-
+    BagWriteError if it cannot be written; the temporary file is gone then, ``path`` as it was.
     """
     partial = path.with_name(f'.{path.name}.partial')
     try:

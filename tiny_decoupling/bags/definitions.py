@@ -139,18 +139,9 @@ def schema_for(type_name: str) -> Tuple[str, str]:
 
 def message_definition(type_name: str) -> str:
     """
-    Return the ``ros2msg`` schema text of a message type with all its nested types.
+    Return the ``ros2msg`` schema text of a message type (``'nav_msgs/msg/Odometry'``).
 
-    Parameters
-    ----------
-    type_name : str
-        For example ``'nav_msgs/msg/Odometry'``.
-
-    Raises
-    ------
-    LookupError
-        If the ``.msg`` file of the type or of one of its dependencies is not installed.
-
+    The text of each nested type follows; LookupError if a ``.msg`` file is not installed.
     """
     return _full_text(type_name, '.msg')
 
@@ -160,11 +151,7 @@ def type_hash(type_name: str) -> str:
     """
     Return the RIHS01 type description hash of an interface type from its installed JSON.
 
-    Raises
-    ------
-    LookupError
-        If the type description JSON is not installed or does not list the type.
-
+    LookupError if the type description JSON is not installed or does not list the type.
     """
     package, namespace, name = split_type_name(type_name)
     path = _interface_file(package, namespace, name, '.json')

@@ -79,12 +79,8 @@ def qos_profile_to_dict(profile: Any) -> Dict[str, Any]:
     """
     Serialise one QoS profile the way rosbag2 (metadata version 9) does.
 
-    Parameters
-    ----------
-    profile : mapping or QoSProfile
-        A plain dict (missing keys default to ``rmw_qos_profile_default``) or an object with
-        the attributes of ``rclpy.qos.QoSProfile``.
-
+    ``profile`` is a plain dict (missing keys default to ``rmw_qos_profile_default``) or an
+    object with the attributes of ``rclpy.qos.QoSProfile``.
     """
     result = {}
     for key, default in DEFAULT_QOS.items():

@@ -205,17 +205,9 @@ def read_messages(bag_dir, topics: Optional[Iterable[str]] = None) -> Iterator[B
     """
     Yield ``(topic, type_name, log_time_ns, data)`` of a bag in log-time order.
 
-    Works on any rosbag2 MCAP bag directory or a bare ``.mcap`` file. A file without its
-    summary (the writer was killed, or is still writing) is read up to its last complete
-    chunk.
-
-    Parameters
-    ----------
-    bag_dir : str or Path
-        The bag directory, or one ``.mcap`` file.
-    topics : iterable of str, optional
-        Only these topics (all when None).
-
+    ``bag_dir`` is any rosbag2 MCAP bag directory or a bare ``.mcap`` file; only ``topics``
+    are read unless it is None. A file without its summary (the writer was killed, or is
+    still writing) is read up to its last complete chunk.
     """
     wanted = None if topics is None else set(topics)
     files = mcap_files(bag_dir)

@@ -115,12 +115,7 @@ def reindex(bag_dir) -> Dict[str, Any]:
     a bag no writer is writing any more. Every file is written aside and renamed over the old
     one once complete: what cannot be written (a full or read-only disk) raises
     :class:`~tiny_decoupling.bags.bag_file.BagWriteError` and leaves the bag as it was.
-
-    Returns
-    -------
-    dict
-        The new metadata, as :func:`tiny_decoupling.bags.reader.read_metadata` returns it.
-
+    Returns the new metadata, as :func:`tiny_decoupling.bags.reader.read_metadata` does.
     """
     directory = Path(bag_dir)
     if not directory.is_dir():

@@ -96,15 +96,7 @@ class _MessageCallback:
 
 
 def message_class(type_name: str):
-    """
-    Import the Python class of a message type such as 'nav_msgs/msg/Odometry'.
-
-    Raises
-    ------
-    LookupError
-        If the type's Python package is not installed.
-
-    """
+    """Import the Python class of a message type ('nav_msgs/msg/Odometry'), or LookupError."""
     parts = type_name.split('/')
     if len(parts) != 3:
         raise LookupError(f'not a message type name: {type_name!r}')
@@ -472,11 +464,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     Run the recorder until SIGINT, SIGTERM or SIGHUP, then close the bag (or reindex a bag).
 
-    Parameters
-    ----------
-    argv : sequence of str, optional
-        The arguments, without the program name (default: ``sys.argv[1:]``).
-
+    ``argv`` is the arguments without the program name (default: ``sys.argv[1:]``).
     """
     options, arguments = parse_command_line(argv, parse_arguments)
     if options is None:

@@ -448,11 +448,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """
     Replay a bag until its end (or, with --loop, SIGINT, SIGTERM or SIGHUP).
 
-    Parameters
-    ----------
-    argv : sequence of str, optional
-        The arguments, without the program name (default: ``sys.argv[1:]``).
-
+    ``argv`` is the arguments without the program name (default: ``sys.argv[1:]``).
     """
     options, arguments = parse_command_line(argv, parse_arguments)
     if options is None:

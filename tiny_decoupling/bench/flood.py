@@ -16,14 +16,8 @@ import threading
 import time
 from typing import Any, Callable, Dict, Optional
 
-import rclpy
-from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.serialization import serialize_message
-
-from tiny_decoupling.nodes.qos import control_qos
-from tiny_decoupling.nodes.session import ros_session
-
+# rclpy is imported by the publisher process only: the benchmark's own process, with the
+# recorder as a process of its own, does without it.
 SCENARIOS = {
     'odometry': 'nav_msgs/msg/Odometry',
     'blob64k': 'std_msgs/msg/UInt8MultiArray',
@@ -33,16 +27,21 @@ SCENARIOS = {
 PACED_RATE = 10000.0
 BLOB_BYTES = 64 * 1024
 PUBLISHER_DEPTH = 1000
-# The QoS of the flood, on both sides: reliable, volatile, keep-last PUBLISHER_DEPTH.
-FLOOD_QOS = control_qos(depth=PUBLISHER_DEPTH)
 # How long each wait may take, in seconds of wall time.
 MATCH_TIMEOUT = 30.0
 ACK_TIMEOUT = 10.0
 RUN_TIMEOUT = 120.0
 
 
+def flood_qos() -> Any:
+    """Return the QoS of the flood, on both sides: reliable, volatile, keep-last 1000."""
+    from tiny_decoupling.nodes.qos import control_qos
+    return control_qos(depth=PUBLISHER_DEPTH)
+
+
 def payload(scenario: str) -> bytes:
     """Return the serialized message the publisher sends, over and over."""
+    from rclpy.serialization import serialize_message
     if scenario in ('odometry', 'paced'):
         from nav_msgs.msg import Odometry
         message = Odometry()
@@ -82,11 +81,17 @@ def publish(scenario: str, topic: str, duration: float, rate: float = PACED_RATE
     Prints 'matched', then one JSON line: published count, bytes, seconds, acked. Returns
     the exit code.
     """
+    import rclpy
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+
+    from tiny_decoupling.nodes.session import ros_session
     from tiny_decoupling.tools.recorder import message_class
 
     with ros_session(executor=SingleThreadedExecutor) as session:
         node = session.add(rclpy.create_node('bench_publisher', context=session.context))
-        publisher = node.create_publisher(message_class(SCENARIOS[scenario]), topic, FLOOD_QOS)
+        publisher = node.create_publisher(message_class(SCENARIOS[scenario]), topic,
+                                          flood_qos())
         deadline = time.monotonic() + MATCH_TIMEOUT
         while publisher.get_subscription_count() < 1:
             if time.monotonic() > deadline:

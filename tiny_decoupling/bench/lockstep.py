@@ -31,30 +31,32 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 
-from rclpy.context import Context
-from rclpy.node import Node
-from rclpy.task import Future
-
-from tiny_decoupling.bench.floor import FLOOR_KINDS, floor_node
 from tiny_decoupling.bench.sim_run import run_sim
 from tiny_decoupling.nodes.composition import (
     config_path, create_node, NodeSpec, run_nodes, stop_processes)
-from tiny_decoupling.nodes.lifetime import StopSignals
-from tiny_decoupling.nodes.session import isolated_environment, ros_session
+from tiny_decoupling.nodes.lifetime import isolated_environment, StopSignals
 
+if TYPE_CHECKING:
+    from rclpy.context import Context
+    from rclpy.node import Node
+
+# rclpy is imported where a node runs, not above: bench's own process starts its first
+# processes at once, and the floors' modules import it.
 PAPER = 'paper.yaml'
-LOOP_KINDS = (*FLOOR_KINDS, 'package')
+LOOP_KINDS = ('floor', 'bytes floor', 'lean', 'package')  # the floors, then the package
 COMPOSITIONS = ('processes', 'composed')
 RUN_TIMEOUT = 900.0  # s of wall time a loop's run may take
 NODE_TIMEOUT = 600.0  # s a node's process runs at most
 
 
-def loop_node(spec: NodeSpec, kind: str, steps: int, context: Optional[Context]) -> Node:
+def loop_node(spec: NodeSpec, kind: str, steps: int,
+              context: Optional['Context']) -> 'Node':
     """Return the node of ``spec`` in a loop of ``kind``: the package's own, or a floor's."""
     if kind == 'package':
         return create_node(spec, config_path(PAPER), context)
+    from tiny_decoupling.bench.floor import floor_node
     return floor_node(spec, steps, context, kind)
 
 
@@ -70,6 +72,9 @@ def node_process(spec_json: str, steps: int, kind: str) -> int:
     ``{"steps": N, "wall_time_s": T}``, its own measure from its first step to its last,
     without the start-up. The other nodes run until SIGTERM, logging warnings only.
     """
+    from rclpy.task import Future
+
+    from tiny_decoupling.nodes.session import ros_session
     spec = NodeSpec.from_json(spec_json)
     owner = _is_clock_owner(spec)
     quiet = None if owner else ['bench', '--ros-args', '--log-level', 'warn']
@@ -117,6 +122,7 @@ def in_processes(kind: str, carts: int, steps: int, environment: Dict[str, str])
 
 def composed(kind: str, carts: int, steps: int) -> float:
     """Return microseconds a step of a run composed in this process on one EventsExecutor."""
+    from tiny_decoupling.nodes.session import ros_session
     specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
     with ros_session() as session:
         nodes = [session.add(loop_node(spec, kind, steps, session.context)) for spec in specs]

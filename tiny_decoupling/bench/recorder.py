@@ -39,20 +39,21 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Dict, List, Optional, Sequence, TextIO
-
-import rclpy
-from rclpy.context import Context
-from rclpy.task import Future
+from typing import Any, Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING
 
 from tiny_decoupling.bags.bag import read_metadata
 from tiny_decoupling.bench.flood import (
-    FLOOD_QOS, FloodPublisher, PACED_RATE, publish, PUBLISHER_DEPTH, RUN_TIMEOUT, SCENARIOS)
+    flood_qos, FloodPublisher, PACED_RATE, publish, PUBLISHER_DEPTH, RUN_TIMEOUT, SCENARIOS)
 from tiny_decoupling.bench.sim_run import run_sim
 from tiny_decoupling.nodes.composition import config_path, STEP_TOPICS
-from tiny_decoupling.nodes.lifetime import StopSignals
-from tiny_decoupling.nodes.session import isolated_environment, ros_session, Session
+from tiny_decoupling.nodes.lifetime import isolated_environment, StopSignals
 
+if TYPE_CHECKING:
+    from rclpy.context import Context
+
+    from tiny_decoupling.nodes.session import Session
+
+# rclpy is imported where a subscriber runs in this process, not above (see .flood).
 MODES = ('floor', 'inprocess', 'cli')
 SIM_TIMEOUT = 300.0
 # A subscriber is done once nothing new arrived for this long after the publisher finished.
@@ -69,20 +70,20 @@ def _reported_drops(text: str) -> Dict[str, Optional[int]]:
             for match in _REPORT_LINE.finditer(text)}
 
 
-# ----------------------------------------------------------------------------------------------
 # Subscribers in this process
 
 class _Floor:
     """A raw subscription that only counts what arrives and when."""
 
-    def __init__(self, context: Context, topic: str, scenario: str, bag_dir: Path):
-        from tiny_decoupling.tools.recorder import message_class
+    def __init__(self, context: 'Context', topic: str, scenario: str, bag_dir: Path):
+        import rclpy
 
+        from tiny_decoupling.tools.recorder import message_class
         self.count = self.bytes = 0
         self.first = self.last = None
         self.node = rclpy.create_node('bench_floor', context=context)
         self.subscription = self.node.create_subscription(
-            message_class(SCENARIOS[scenario]), topic, self._receive, FLOOD_QOS, raw=True)
+            message_class(SCENARIOS[scenario]), topic, self._receive, flood_qos(), raw=True)
 
     def _receive(self, data: bytes) -> None:
         now = time.time_ns()
@@ -109,9 +110,8 @@ class _Floor:
 class _InProcessRecorder:
     """The Recorder node, recording the topic into a bag."""
 
-    def __init__(self, context: Context, topic: str, scenario: str, bag_dir: Path):
+    def __init__(self, context: 'Context', topic: str, scenario: str, bag_dir: Path):
         from tiny_decoupling.tools.recorder import Recorder
-
         self.topic, self.bag_dir = topic, bag_dir
         self.node = Recorder(bag_dir, {topic: SCENARIOS[scenario]}, context=context)
 
@@ -155,12 +155,12 @@ def _bag_numbers(bag_dir: Path, topic: str) -> Dict[str, Any]:
     }
 
 
-# ----------------------------------------------------------------------------------------------
 # One run
 
 def _run_in_process(mode: str, scenario: str, topic: str, duration: float,
                     environment: Dict[str, str], work_dir: str, rate: float) -> Dict[str, Any]:
     """Run once with the floor or the Recorder node as the subscriber in this process."""
+    from tiny_decoupling.nodes.session import ros_session
     bag_dir = Path(work_dir) / f'{mode}_{scenario}'
     subscriber_class = _Floor if mode == 'floor' else _InProcessRecorder
     try:
@@ -183,8 +183,9 @@ def _run_in_process(mode: str, scenario: str, topic: str, duration: float,
         shutil.rmtree(bag_dir, ignore_errors=True)
 
 
-def _spinning(session: Session) -> Any:
+def _spinning(session: 'Session') -> Any:
     """Return a wait that lets the executor run its own loop for a while, as `recorder` does."""
+    from rclpy.task import Future
     never = Future()
     return lambda: session.executor.spin_until_future_complete(never, timeout_sec=0.1)
 
@@ -249,7 +250,6 @@ def _summarise(mode: str, result: Dict[str, Any]) -> Dict[str, Any]:
     return result
 
 
-# ----------------------------------------------------------------------------------------------
 # The lockstep run
 
 def lockstep(params_file: str, duration: float, environment: Dict[str, str],
@@ -281,7 +281,6 @@ def lockstep(params_file: str, duration: float, environment: Dict[str, str],
     return result
 
 
-# ----------------------------------------------------------------------------------------------
 # Report
 
 def _median(values: List[float]) -> float:

@@ -19,6 +19,7 @@ child ends: start children from the main thread.
 import atexit
 import ctypes
 import os
+from pathlib import Path
 import signal
 import sys
 from typing import Callable, Dict, Mapping, Optional
@@ -86,6 +87,23 @@ def child_environment(environment: Optional[Mapping[str, str]] = None) -> Dict[s
     """Return ``environment`` (default: this process's) naming this process as the parent."""
     return dict(os.environ if environment is None else environment,
                 **{PARENT_VARIABLE: str(os.getpid())})
+
+
+def isolated_environment(domain_id: int) -> Dict[str, str]:
+    """
+    Keep this process's DDS traffic on this machine, in ``domain_id``; return its children's.
+
+    The children's environment names this process as their parent (see
+    :func:`child_environment`) and imports the package from where this process did, source
+    tree or installed.
+    """
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
+    environment = child_environment()
+    root = str(Path(__file__).resolve().parents[2])
+    paths = [path for path in environment.get('PYTHONPATH', '').split(os.pathsep) if path]
+    if root not in paths:
+        environment['PYTHONPATH'] = os.pathsep.join([root] + paths)
+    return environment
 
 
 def end_with_parent(parent: Optional[int] = None, signum: int = signal.SIGTERM) -> None:

@@ -9,12 +9,11 @@ under the watchdog, and check their arguments with :func:`parse_ros_arguments`.
 from contextlib import contextmanager
 import faulthandler
 import os
-from pathlib import Path
 import re
 import sys
 import tempfile
 import time
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Callable, Iterator, List, Optional, Sequence, Tuple
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -29,7 +28,7 @@ from rclpy.utilities import get_default_context, remove_ros_args
 
 from tiny_decoupling.nodes.composition import (
     closest_name, NODE_NAMES, ParamsFileError, read_params_file, section_matches)
-from tiny_decoupling.nodes.lifetime import child_environment, end_with_parent, StopSignals
+from tiny_decoupling.nodes.lifetime import end_with_parent, StopSignals
 from tiny_decoupling.nodes.runtime import ConfigurationError
 
 TEARDOWN_TIMEOUT = 20.0  # s an executable may take to let go of its node and its context
@@ -181,23 +180,6 @@ def ensure_log_directory() -> None:
     home = os.path.expanduser('~')
     os.environ['ROS_HOME'] = os.path.join(home if home != '~' else tempfile.gettempdir(),
                                           '.ros')
-
-
-def isolated_environment(domain_id: int) -> Dict[str, str]:
-    """
-    Keep this process's DDS traffic on this machine, in ``domain_id``; return its children's.
-
-    The children's environment names this process as their parent (see
-    :func:`~tiny_decoupling.nodes.lifetime.child_environment`) and imports the package from
-    where this process did, source tree or installed.
-    """
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
-    environment = child_environment()
-    root = str(Path(__file__).resolve().parents[2])
-    paths = [path for path in environment.get('PYTHONPATH', '').split(os.pathsep) if path]
-    if root not in paths:
-        environment['PYTHONPATH'] = os.pathsep.join([root] + paths)
-    return environment
 
 
 def deliver_last_messages(node: Node) -> None:

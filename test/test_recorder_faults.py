@@ -31,6 +31,7 @@ from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.reindex import reindex
 from tiny_decoupling.bags.writer import BagWriter, RESERVE_SIZE
 from tiny_decoupling.tools.command_line import topic_argument
+from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.recorder import Recorder
 import yaml
 
@@ -195,7 +196,7 @@ def test_topics_are_given_with_or_without_a_type(text, parsed):
     assert topic_argument(text) == parsed
 
 
-def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path):
+def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path, capsys):
     finished = run_recorder('--topics', '/odom:nope_msgs/msg/Nothing', '--out',
                             str(tmp_path / 'bag'))
     assert finished.returncode == 2
@@ -203,10 +204,12 @@ def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path):
         'error: cannot record /odom as nope_msgs/msg/Nothing: the Python interface of '
         'nope_msgs/msg/Nothing is not installed'], finished.stderr
     assert not (tmp_path / 'bag').exists()
-    # A malformed item is a usage error, as argparse reports them.
-    finished = run_recorder('--topics', '/odom:', '--out', str(tmp_path / 'bag'))
-    assert finished.returncode == 2
-    assert finished.stderr.splitlines()[-1] == (
+    # A malformed item is a usage error, as argparse reports them (before any ROS set-up, so
+    # in this process).
+    with pytest.raises(SystemExit) as usage_error:
+        recorder_main(['--topics', '/odom:', '--out', str(tmp_path / 'bag')])
+    assert usage_error.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == (
         "recorder: error: argument --topics: '/odom:' is not TOPIC or TOPIC:TYPE "
         '(e.g. /odom:nav_msgs/msg/Odometry)')
 
@@ -541,7 +544,7 @@ def test_recorder_refuses_an_out_it_cannot_write_in_one_line(small_disk):
             f'error: cannot write {out}: {reason}'], finished.stderr
 
 
-def test_reindex_on_a_read_only_disk_changes_nothing(small_disk):
+def test_reindex_on_a_read_only_disk_changes_nothing(small_disk, capsys):
     out = small_disk / 'bag'
     writer = BagWriter(out, chunk_size=1024)
     writer.add_topic('/blob', BLOB, [{}])
@@ -552,15 +555,13 @@ def test_reindex_on_a_read_only_disk_changes_nothing(small_disk):
     writer._files[-1].stream.close()
     before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
     remount(small_disk, 'ro')
-    finished = run_recorder('--reindex', str(out))
-    assert finished.returncode == 1
-    assert 'Traceback' not in finished.stderr
-    [line] = failure_lines(finished.stderr)
+    # --reindex sets up no ROS: the executable's main, in this process, raises nothing.
+    assert recorder_main(['--reindex', str(out)]) == 1
+    [line] = failure_lines(capsys.readouterr().err)
     assert 'Read-only file system' in line
     assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
     remount(small_disk, 'rw')
-    finished = run_recorder('--reindex', str(out))
-    assert finished.returncode == 0, finished.stderr
+    assert recorder_main(['--reindex', str(out)]) == 0, capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
 
 

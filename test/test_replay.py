@@ -100,7 +100,8 @@ def paper_bag(tmp_path_factory):
     out = tmp_path_factory.mktemp('paper')
     result = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
-         str(REPO / 'config' / 'paper.yaml'), '--duration', '0.5', '--out', str(out)],
+         str(REPO / 'config' / 'paper.yaml'), '--duration', '0.5', '--out', str(out),
+         '--in-process'],
         capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return out / 'bag'
@@ -617,7 +618,7 @@ def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_con
         spin_until(executor, lambda: received or process.poll() is not None)
         # The first message is out; the second is due in 292 years.
         before, started = cpu_seconds(), time.monotonic()
-        spin_until(executor, lambda: time.monotonic() - started > 3.0 or process.poll())
+        spin_until(executor, lambda: time.monotonic() - started > 1.0 or process.poll())
         used = (cpu_seconds() - before) / (time.monotonic() - started)
         process.send_signal(signal.SIGTERM)
         _, stderr = process.communicate(timeout=20)

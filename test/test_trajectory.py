@@ -152,7 +152,7 @@ def test_heading_is_continuous_over_a_long_run(shape, values, theta0):
     reference = build(shape, values, (0.5, -0.5, theta0), 1.0)
     dt = 0.01
     times = dt * np.arange(50001)
-    samples = [reference.sample(t) for t in times]
+    samples = [reference.sample(t) for t in times.tolist()]  # floats: faster than np.float64
     heading = np.array([sample.pose[2] for sample in samples])
     rate = np.array([sample.twist[2] for sample in samples])
     turning = 0.5 * dt * (rate[1:] + rate[:-1])  # trapezoidal rule, step by step

@@ -60,7 +60,7 @@ def run_closed_loop(plant_params: CartParameters, law, reference, initial_state:
             break
         q_dot = world_velocity(state[:3], (state[3], plant_params.com_offset * state[4], state[4]))
         torque = saturate(law.torque(state[:3], q_dot, sample), max_torque)
-        if not all(math.isfinite(value) for value in torque):
+        if not all(map(math.isfinite, torque)):
             reason = 'the torque is not finite'
             break
         times.append(t)
@@ -77,7 +77,7 @@ def run_closed_loop(plant_params: CartParameters, law, reference, initial_state:
 def divergence(state: Sequence[float], reference_pose: Sequence[float],
                max_position_error: float) -> str:
     """Say why a run has blown up ('' if it has not): a non-finite state or too large an error."""
-    if not all(math.isfinite(value) for value in state):
+    if not all(map(math.isfinite, state)):
         return 'the state is not finite'
     error = math.hypot(state[0] - reference_pose[0], state[1] - reference_pose[1])
     if max_position_error and error > max_position_error:

@@ -33,7 +33,7 @@ def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
     A float for a float, so that the laws pay no numpy call a step; an array gets the very
     same values.
     """
-    if not isinstance(angle, (np.ndarray, list, tuple)):
+    if isinstance(angle, float) or not isinstance(angle, (np.ndarray, list, tuple)):
         wrapped = math.remainder(angle, _TWO_PI)
         return math.pi if wrapped == -math.pi else wrapped
     # fmod is exact, and so is the shift by 2 pi of a remainder beyond pi (Sterbenz).

@@ -118,17 +118,14 @@ class AxleCurve:
     the curve). :meth:`sample` raises ValueError where it meets such a point.
     """
 
+    #: Drive the curve backwards: the heading is that of -a_dot and v < 0.
+    reversing = False
     #: P with a_dot(t + P) = a_dot(t), s, or None if the velocity is not periodic.
     velocity_period = None
 
     _STEP_TURN = math.pi / 8.0   # heading change aimed at per tracking step, rad
     _CELL_TURN = math.pi / 2.0   # largest heading excursion allowed within a table cell, rad
     _MAX_CELLS = 1 << 20
-
-    @property
-    def reversing(self) -> bool:
-        """Say whether the cart drives the curve backwards: a ``linear_velocity`` below 0."""
-        return getattr(self, 'linear_velocity', 0.0) < 0.0
 
     def axle(self, t: float) -> tuple:
         """
@@ -269,6 +266,11 @@ class Line(AxleCurve):
     def __post_init__(self):
         _validate(self)
 
+    @property
+    def reversing(self) -> bool:
+        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
+        return self.linear_velocity < 0.0
+
     def axle(self, t: float) -> tuple:
         """Return a(t) = (v t, 0) and its derivatives; see :meth:`AxleCurve.axle`."""
         v = self.linear_velocity
@@ -336,6 +338,11 @@ class Sinusoid(AxleCurve):
 
     def __post_init__(self):
         _validate(self)
+
+    @property
+    def reversing(self) -> bool:
+        """Say whether the cart drives backwards (``linear_velocity`` < 0)."""
+        return self.linear_velocity < 0.0
 
     @property
     def velocity_period(self) -> float:

@@ -25,8 +25,10 @@ RECOVERING_SUFFIX = '.partial'
 # The file in which a bag being written holds room on its disk for its ending.
 RESERVE_FILE = '.reserve'
 
-# libyaml's dumper when PyYAML has it: a split bag writes its metadata into every file.
+# libyaml's dumper and loader when PyYAML has them: a split bag writes its metadata into
+# every file, and reading a bag reads it back from each (ten times faster than pure Python).
 _SAFE_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+_SAFE_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 
 def dump_yaml(data: Any) -> str:
@@ -34,6 +36,11 @@ def dump_yaml(data: Any) -> str:
     return yaml.dump(
         data, Dumper=_SAFE_DUMPER, default_flow_style=False, sort_keys=False,
         allow_unicode=True)
+
+
+def load_yaml(text: Any) -> Any:
+    """Read YAML (a string or a stream) as ``yaml.safe_load`` does; raise yaml.YAMLError."""
+    return yaml.load(text, Loader=_SAFE_LOADER)
 
 
 def metadata_record(metadata: Dict[str, Any]) -> Dict[str, str]:

@@ -8,6 +8,7 @@ profiles of them in :mod:`tiny_decoupling.nodes.qos`.
 
 from typing import Any, Dict, Iterable, List, Mapping
 
+from tiny_decoupling.bags.layout import load_yaml
 import yaml
 
 NANOSECONDS_PER_SECOND = 1_000_000_000
@@ -147,7 +148,7 @@ def parse_qos_profiles(offered: Any) -> List[Dict[str, Any]]:
     """
     if isinstance(offered, str):
         try:
-            offered = yaml.safe_load(offered) if offered.strip() else []
+            offered = load_yaml(offered) if offered.strip() else []
         except yaml.YAMLError:
             offered = []
     profiles = []

@@ -23,8 +23,8 @@ from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 
 from tiny_decoupling.bags.definitions import canonical_type_name
 from tiny_decoupling.bags.layout import (
-    bag_metadata, file_entry, METADATA_FILE, METADATA_RECORD_NAME, SERIALIZED_METADATA_KEY,
-    topic_entry)
+    bag_metadata, file_entry, load_yaml, METADATA_FILE, METADATA_RECORD_NAME,
+    SERIALIZED_METADATA_KEY, topic_entry)
 import yaml
 
 # rosbag2 reads these after a record was cut short.
@@ -44,7 +44,7 @@ def load_metadata_yaml(path: Path) -> Dict[str, Any]:
     """Return the ``rosbag2_bagfile_information`` of a ``metadata.yaml``, or raise ValueError."""
     with open(path, encoding='utf-8') as stream:
         try:
-            document = yaml.safe_load(stream)
+            document = load_yaml(stream)
         except yaml.YAMLError as error:
             raise ValueError(f'{path} is not valid YAML: {error}'.splitlines()[0]) from None
     information = (document.get('rosbag2_bagfile_information')
@@ -274,7 +274,7 @@ def scan_file(path: Path) -> FileScan:
 def _channel_entry(channel: Channel, schema: Optional[Schema]) -> Dict[str, Any]:
     """Return the ``topics_with_message_count`` entry of a channel, with no message counted."""
     try:
-        profiles = yaml.safe_load(channel.metadata.get('offered_qos_profiles', ''))
+        profiles = load_yaml(channel.metadata.get('offered_qos_profiles', ''))
     except yaml.YAMLError:
         profiles = None
     return topic_entry(
@@ -294,7 +294,7 @@ def reconstruct_metadata(bag, files: List[Path]) -> Dict[str, Any]:
     for path in files:
         scan = scan_file(path)
         try:
-            recorded = yaml.safe_load(scan.serialized or '') or {}
+            recorded = load_yaml(scan.serialized or '') or {}
         except yaml.YAMLError:
             recorded = {}
         if isinstance(recorded, Mapping):

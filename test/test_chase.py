@@ -1,17 +1,22 @@
-"""One cart chases another through topics: two plants, two controllers, one reference."""
+"""
+One cart chases another through topics: two plants, two controllers, one reference.
+
+The nodes get the ROS arguments of the command lines README gives (namespace, params file,
+remap, parameters) and run composed on one executor with the recorder: rcl reads the
+arguments alike and the lockstep run is the same, without five processes to start.
+"""
 
 import math
 from pathlib import Path
-import subprocess
-import sys
 
 from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
-
-from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import planar_from_odometry
+from tiny_decoupling.nodes.plant import PlantNode
+from tiny_decoupling.nodes.reference import ReferenceNode
 from tiny_decoupling.tools.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,11 +34,11 @@ TOPICS = {
     '/cart2/reference': 'nav_msgs/msg/Odometry',
 }
 NODES = [
-    ('reference_node', '/cart2', []),
-    ('controller_node', '/cart2', []),
-    ('controller_node', '/cart1', ['-r', 'reference:=/cart2/odom']),
-    ('plant_node', '/cart1', ['-p', f'duration:={DURATION}']),
-    ('plant_node', '/cart2', ['-p', f'duration:={DURATION}']),
+    (ReferenceNode, '/cart2', []),
+    (ControllerNode, '/cart2', []),
+    (ControllerNode, '/cart1', ['-r', 'reference:=/cart2/odom']),
+    (PlantNode, '/cart1', ['-p', f'duration:={DURATION}']),
+    (PlantNode, '/cart2', ['-p', f'duration:={DURATION}']),
 ]
 
 
@@ -41,23 +46,22 @@ def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path)
     recorder = Recorder(tmp_path / 'bag', dict(TOPICS), context=ros_context)
     executor = make_test_executor(ros_context)
     executor.add_node(recorder)
-    processes = [subprocess.Popen(
-        [sys.executable, '-m', EXECUTABLES[executable], '--ros-args', '-r',
-         f'__ns:={namespace}', '--params-file', PARAMS, '-p', 'wait_for_recorder:=true', *extra],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        for executable, namespace, extra in NODES]
-    plants = processes[3:]
+    nodes = [node_class(context=ros_context, cli_args=[
+        '--ros-args', '-r', f'__ns:={namespace}', '--params-file', PARAMS, '-p',
+        'wait_for_recorder:=true', *extra]) for node_class, namespace, extra in NODES]
+    plants = nodes[3:]
+    for node in nodes:
+        executor.add_node(node)
     try:
-        spin_until(executor, lambda: all(p.poll() is not None for p in plants)
+        spin_until(executor, lambda: all(plant.done.done() for plant in plants)
                    and recorder.message_counts['/cart1/wheel_torques'] >= STEPS, timeout=120)
-        assert [p.returncode for p in plants] == [0, 0]
+        assert [plant.done.result() for plant in plants] == ['finished'] * 2
+        assert [plant.exit_code for plant in plants] == [0, 0]
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.send_signal(2)
-        for process in processes:
-            process.communicate(timeout=20)
-        recorder.destroy_node()
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        recorder.close()
     counts = recorder.message_counts
     # The reference runs a step ahead: it has also sent the step after the last.
     assert counts == {**{topic: STEPS for topic in TOPICS}, '/cart2/reference': STEPS + 1}

@@ -9,13 +9,12 @@ import time
 from conftest import make_test_executor
 import numpy as np
 import pytest
-
 from tiny_decoupling.core.closed_loop import run_closed_loop
-from tiny_decoupling.nodes.composition import (
-    command, create_node, node_parameters, NodeSpec, run_nodes, stop_processes)
 from tiny_decoupling.core.control import PaperLaw
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import Circle
+from tiny_decoupling.nodes.composition import (
+    command, create_node, node_parameters, NodeSpec, run_nodes, stop_processes)
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = str(REPO / 'config' / 'paper.yaml')
@@ -23,7 +22,7 @@ FINAL_STATE = re.compile(r'final state x=(\S+) y=(\S+) theta=(\S+) v=(\S+) w=(\S
 
 
 def paper_state(duration):
-    """The paper run's state after ``duration`` s, from the math core alone."""
+    """Return the paper run's state after ``duration`` s, from the math core alone."""
     cart = CartParameters()
     result = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0), Circle(),
                              (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)

@@ -1,7 +1,9 @@
 """
-The lockstep loop across a network link: plant and reference in one network namespace, the
-controller in another, joined by a veth pair (scripts/netns_pair.sh). To DDS they are two
-hosts; every odometry, reference and torque message of the run crosses the veth.
+The lockstep loop across a network link.
+
+Plant and reference run in one network namespace, the controller in another, joined by a
+veth pair (scripts/netns_pair.sh). To DDS they are two hosts; every odometry, reference and
+torque message of the run crosses the veth.
 """
 
 import os
@@ -17,13 +19,12 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
-import yaml
-
 from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import LAWS
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import make_reference
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / 'scripts' / 'netns_pair.sh'
@@ -61,7 +62,7 @@ def netns_usable():
 
 @pytest.fixture
 def namespaces(netns_usable, request):
-    """A namespace pair of this test's own, (A, B, B's veth end); always removed afterwards."""
+    """Make a namespace pair of this test's own, (A, B, B's veth end); remove it afterwards."""
     name = f'td{os.getpid()}{request.node.callspec.id[:6]}'
     a, b = f'{name}a', f'{name}b'
     subprocess.run([str(SCRIPT), 'down', a, b], check=True, capture_output=True)
@@ -77,7 +78,7 @@ def namespaces(netns_usable, request):
 
 
 def link_bytes(namespace, interface):
-    """The (rx, tx) byte counters of ``interface`` in ``namespace``."""
+    """Return the (rx, tx) byte counters of ``interface`` in ``namespace``."""
     def read(counter):
         return int(subprocess.run(
             ['ip', 'netns', 'exec', namespace, 'cat',
@@ -87,7 +88,7 @@ def link_bytes(namespace, interface):
 
 
 def math_core_final_state():
-    """The final state of the same run computed without ROS: config/paper.yaml, 2 s."""
+    """Return the final state of the same run computed without ROS: config/paper.yaml, 2 s."""
     config = yaml.safe_load(PARAMS.read_text())
     plant, reference, controller = (
         config[node]['ros__parameters'] for node in ('plant', 'reference', 'controller'))

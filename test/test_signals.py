@@ -26,12 +26,12 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.bags.bag import BagWriter, read_messages
-from tiny_decoupling.nodes.messages import CONTROL_QOS
+from tiny_decoupling.nodes.composition import STEP_TOPICS
+from tiny_decoupling.nodes.qos import CONTROL_QOS
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = str(REPO / 'config' / 'paper.yaml')
 IGNORED = 'ignored: stopping already'
-STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques')
 # Messages the witness sends the recorder before it is signalled.
 ODOMETRY_SENT = 20
 
@@ -54,12 +54,12 @@ def live_processes():
 
 
 def group_members(group):
-    """PIDs of the live processes of process group ``group``."""
+    """Return the PIDs of the live processes of process group ``group``."""
     return [pid for pid, _, member_of in live_processes() if member_of == group]
 
 
 def children(pid):
-    """PIDs of the live children of ``pid``."""
+    """Return the PIDs of the live children of ``pid``."""
     return [child for child, parent, _ in live_processes() if parent == pid]
 
 
@@ -76,8 +76,9 @@ SIGNALS_AT_START = ('import os, signal, sys\n'
 
 def start(tmp_path, module, *arguments, ignored=()):
     """
-    ``python -m tiny_decoupling.<module>`` in a session of its own, the ``ignored`` signals
-    ignored from the start; output to a log.
+    Start an executable in a session of its own, its output to a log.
+
+    That is ``python -m`` its module, the ``ignored`` signals ignored from the start.
     """
     log = tmp_path / f'{module}.log'
     with open(log, 'w') as stream:
@@ -92,7 +93,7 @@ def start(tmp_path, module, *arguments, ignored=()):
 
 @pytest.fixture(autouse=True)
 def _nothing_left_running():
-    """A test that failed half-way leaves no process to disturb the next ones."""
+    """Leave no process of a test that failed half-way to disturb the next ones."""
     yield
     while _STARTED:
         process = _STARTED.pop()
@@ -115,9 +116,10 @@ def wait_until(condition, process, timeout=60.0, executor=None):
 
 def ended_cleanly(process, timeout=60.0, orphans_end_within=0.0):
     """
-    Wait for ``process``; assert exit code 0, no traceback and nothing of it left, at once
-    or, for a child it had just started when signalled (and so could not stop), once the
-    parent-death signal has ended it.
+    Wait for ``process``; assert exit code 0, no traceback and nothing of it left.
+
+    Nothing is left at once or, for a child it had just started when signalled (and so
+    could not stop), once the parent-death signal has ended it. Returns its output.
     """
     try:
         process.wait(timeout=timeout)
@@ -145,7 +147,7 @@ def send(process, signum, by_group):
 
 @pytest.fixture
 def witness(ros_context):
-    """A node of the test's own, and a plain executor that spins it."""
+    """Make a node of the test's own, and a plain executor that spins it."""
     node = rclpy.create_node('witness', context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
@@ -160,7 +162,7 @@ def bag_size(directory):
 
 
 def write_bag(directory):
-    """A small bag for replay to loop over: 20 torque arrays, 10 ms apart."""
+    """Write a small bag for replay to loop over: 20 torque arrays, 10 ms apart."""
     with BagWriter(directory) as bag:
         bag.add_topic('/signals/torques', 'std_msgs/msg/Float64MultiArray', [CONTROL_QOS])
         for index in range(20):
@@ -250,7 +252,7 @@ def test_a_signal_ignored_at_start_stays_ignored(witness, tmp_path):
 
 
 def start_sim(tmp_path, *options, ignored=(), nodes=3):
-    """sim on the paper's config for far longer than a test, once it is stepping."""
+    """Start sim on the paper's config for far longer than a test; return once it steps."""
     sim = start(tmp_path, 'sim', '--params-file', PAPER, '--duration', '600', '--out',
                 str(tmp_path / 'run'), *options, ignored=ignored)
     bag = tmp_path / 'run' / 'bag' / 'bag_0.mcap'
@@ -263,7 +265,7 @@ def start_sim(tmp_path, *options, ignored=(), nodes=3):
 
 
 def assert_closed_partial_run(out, signal_names):
-    """The bag of an interrupted run: closed, read by rosbags, every step topic in step."""
+    """Check the bag of an interrupted run: closed, read by rosbags, every topic in step."""
     assert (out / 'bag' / 'metadata.yaml').is_file()
     with Reader(out / 'bag') as bag:
         counts = {c.topic: c.msgcount for c in bag.connections}
@@ -284,8 +286,9 @@ def assert_closed_partial_run(out, signal_names):
 
 def test_sim_signalled_alone_stops_its_nodes_and_closes_the_bag(tmp_path):
     """
-    SIGTERM to sim's PID mid-run, as a supervisor sends it; SIGHUP while it stops. sim runs
-    as a script's background job (sim &), SIGINT ignored, which its nodes inherit.
+    Stop sim with SIGTERM to its PID mid-run, as a supervisor sends it; SIGHUP while it stops.
+
+    sim runs as a script's background job (sim &), SIGINT ignored, which its nodes inherit.
     """
     sim, nodes = start_sim(tmp_path, ignored=[signal.SIGINT])
     os.kill(sim.pid, signal.SIGTERM)
@@ -401,7 +404,7 @@ def test_benchmarks_signalled_stop_their_processes(tmp_path, executable, argumen
 
 
 def test_bench_killed_leaves_no_process(tmp_path):
-    """bench's floor processes end by themselves when bench is killed outright."""
+    """Bench's processes end by themselves when bench is killed outright."""
     bench = start(tmp_path, 'bench', '--steps', '500', '--repeat', '1', '--carts', '1',
                   '--no-paper')
     wait_until(lambda: len(children(bench.pid)) == 3, bench)

@@ -165,17 +165,9 @@ class FloodPublisher:
     def wait_until_idle(self, progress: Callable[[], Any], idle: float,
                         wait: Callable[[], Any]) -> None:
         """
-        Call ``wait`` until the flood is over and ``progress()`` has not changed for a while.
+        Call ``wait`` until the flood is over and ``progress()`` unchanged for ``idle`` s.
 
-        Parameters
-        ----------
-        progress : callable
-            What the subscriber has so far (a count, a bag's size).
-        idle : float
-            Seconds without progress once the publisher has its result.
-        wait : callable
-            Spins or sleeps a little.
-
+        ``progress`` says what the subscriber has so far (a count, a bag's size).
         """
         deadline = time.monotonic() + self.duration + RUN_TIMEOUT
         seen, changed = progress(), time.monotonic()

@@ -40,38 +40,33 @@ class FloorKind:
     """
     What the nodes of a floor do.
 
-    Attributes
-    ----------
-    name : str
-        As bench names it.
-    typed : bool
-        Message objects in and out, in the three-hop shape of a step (plant -> /clock ->
-        reference -> controller -> plant: the reference answers each tick for that tick);
-        else raw bytes, the reference a step ahead (two hops), the package's own shape.
-    computes : bool
-        Read each message got, compute (the plant's RK4 period, the reference's sample, the
-        law) and pack what is sent; else prepared messages, nothing read.
-
+    ``typed``: message objects in and out, in the three-hop shape of a step (plant ->
+    /clock -> reference -> controller -> plant: the reference answers each tick for that
+    tick); else raw bytes, the reference a step ahead (two hops), the package's own shape.
+    ``computes``: read each message, compute (the plant's RK4 period, the reference's sample,
+    the law) and pack what is sent; else prepared messages, nothing read.
     """
 
-    name: str
     typed: bool
     computes: bool
 
 
-FLOOR_KINDS = {kind.name: kind for kind in (
-    # Bare rclpy nodes as they are usually written.
-    FloorKind('floor', typed=True, computes=False),
-    # The least rclpy and DDS cost for the package's shape.
-    FloorKind('bytes floor', typed=False, computes=False),
+FLOOR_KINDS = {
+    'floor': FloorKind(typed=True, computes=False),  # bare rclpy nodes as usually written
+    'bytes floor': FloorKind(typed=False, computes=False),  # the least rclpy and DDS cost
     # The bytes floor doing the least a Python node must; still no checks, stamps or
     # anything else the package's nodes do.
-    FloorKind('lean', typed=False, computes=True),
-)}
+    'lean': FloorKind(typed=False, computes=True),
+}
 
 
 class FloorNode(Node):
-    """A floor node: its spec's name and place, its kind, and its start gate."""
+    """
+    A floor node: its spec's name and place, its kind, and its start gate.
+
+    A role sets itself up in ``setup``, which returns what its start gate waits for, and
+    starts talking in ``start``.
+    """
 
     def __init__(self, spec: NodeSpec, steps: int, kind: FloorKind,
                  context: Optional[Context] = None):
@@ -81,6 +76,7 @@ class FloorNode(Node):
         self.cart = CartParameters()
         self.done = Future()
         self.wall_time: Optional[float] = None
+        self.gate = StartGate(self, self.setup(), self.start)
 
     def create_wall_timer(self, period: float, callback: Callable[[], None]) -> Timer:
         """Return a timer on the node's clock, for the start gate."""
@@ -95,10 +91,6 @@ class FloorNode(Node):
         """Return a publisher of a control topic."""
         return self.create_publisher(msg_type, topic, CONTROL_QOS)
 
-    def open_when_matched(self, needs: List[Tuple[Any, int]]) -> None:
-        """Call the node's ``start`` once each publisher has its count of subscribers."""
-        self.gate = StartGate(self, needs, self.start)
-
 
 class FloorPlant(FloorNode):
     """
@@ -108,9 +100,8 @@ class FloorPlant(FloorNode):
     the torque of step k - 1 is in.
     """
 
-    def __init__(self, spec: NodeSpec, steps: int, kind: FloorKind,
-                 context: Optional[Context] = None):
-        super().__init__(spec, steps, kind, context)
+    def setup(self) -> List[Tuple[Any, int]]:
+        """Make the publishers and subscriptions; return what the gate waits for."""
         self.step = self.torques = self.ticks = 0
         self.started = 0.0
         self.integrator, self.state = CartIntegrator(self.cart), (0.1, 1.0, 0.0, 0.0, 0.0)
@@ -121,21 +112,18 @@ class FloorPlant(FloorNode):
         self.reference_subscription = None
         self.odometry_publisher = self.publisher(Odometry, 'odom')
         self.joint_publisher = self.publisher(JointState, 'joint_states')
-        self.subscribe(Float64MultiArray, 'wheel_torques', self.on_torque)
-        self.followers = dict.fromkeys(spec.parameters.get('follower_topics', []), 0)
+        self.subscribe(Float64MultiArray, 'wheel_torques', self._on_torque)
+        self.followers = dict.fromkeys(self.spec.parameters.get('follower_topics', []), 0)
         for topic in self.followers:
-            self.subscribe(Odometry, topic, lambda data, topic=topic: self.on_follower(topic))
-        self.owns_clock = spec.parameters.get('publish_clock', True)
-        if self.owns_clock:
-            self.clock_publisher = self.create_publisher(Clock, '/clock', CONTROL_QOS)
-            self.open_when_matched([(self.clock_publisher, 1 + len(self.followers)),
-                                    (self.odometry_publisher, 1)])
-        else:
+            self.subscribe(Odometry, topic, lambda data, topic=topic: self._on_follower(topic))
+        self.owns_clock = self.spec.parameters.get('publish_clock', True)
+        if not self.owns_clock:
             self.clock_publisher = None
-            self.open_when_matched([(self.odometry_publisher, 2)])
+            return [(self.odometry_publisher, 2)]
+        self.clock_publisher = self.publisher(Clock, '/clock')
+        return [(self.clock_publisher, 1 + len(self.followers)), (self.odometry_publisher, 1)]
 
     def _prepared_messages(self) -> Tuple[Any, Any, Any]:
-        """Return the odometry, joint state and clock sent when nothing is computed."""
         if self.kind.typed:
             joints = JointState(name=JOINTS, position=[0.0] * 2, velocity=[0.0] * 2,
                                 effort=[0.0] * 2)
@@ -148,12 +136,11 @@ class FloorPlant(FloorNode):
         """Publish step 0, owning the clock; else wait for /clock."""
         if self.owns_clock:
             self.started = time.monotonic()
-            self.publish_state()
+            self._publish_state()
         else:
-            self.subscribe(Clock, '/clock', self.on_clock)
+            self.subscribe(Clock, '/clock', self._on_clock)
 
-    def on_torque(self, data: Any) -> None:
-        """Integrate the torque if the kind computes; step on."""
+    def _on_torque(self, data: Any) -> None:
         if self.kind.computes:
             torque = read_float64_array(data)
             self.state = self.integrator.step(self.state, (torque[0], torque[1]), 1e-3)
@@ -163,20 +150,17 @@ class FloorPlant(FloorNode):
                 Odometry, 'reference',
                 self.read_reference if self.kind.computes else lambda data: None)
         self.torques += 1
-        self.try_step()
+        self._try_step()
 
-    def on_follower(self, topic: str) -> None:
-        """Count a follower's odometry; step on."""
+    def _on_follower(self, topic: str) -> None:
         self.followers[topic] += 1
-        self.try_step()
+        self._try_step()
 
-    def on_clock(self, data: Any) -> None:
-        """Count a tick of /clock; step on."""
+    def _on_clock(self, data: Any) -> None:
         self.ticks += 1
-        self.try_step()
+        self._try_step()
 
-    def try_step(self) -> None:
-        """Take the next step once what it waits for is in."""
+    def _try_step(self) -> None:
         k = self.step
         if self.owns_clock:
             # Step k + 1 once the torque of step k and every follower's odom k are in.
@@ -186,13 +170,12 @@ class FloorPlant(FloorNode):
                     self.wall_time = time.monotonic() - self.started
                     self.done.set_result('finished')
                 else:
-                    self.publish_state()
+                    self._publish_state()
         elif self.ticks > k and self.torques >= k and k < self.steps:
             self.step += 1
-            self.publish_state()
+            self._publish_state()
 
-    def publish_state(self) -> None:
-        """Publish the odometry, /clock (owning it) and joint state of the current step."""
+    def _publish_state(self) -> None:
         if self.kind.computes:
             odometry, joints, clock = self.writers
             x, y, theta, v, w = self.state
@@ -215,33 +198,29 @@ class FloorReference(FloorNode):
     second for itself and a step ahead, every later one a step ahead.
     """
 
-    def __init__(self, spec: NodeSpec, steps: int, kind: FloorKind,
-                 context: Optional[Context] = None):
-        super().__init__(spec, steps, kind, context)
+    def setup(self) -> List[Tuple[Any, int]]:
+        """Make the publisher; return what the gate waits for."""
         self.ticks = 0
         self.writer, self.circle = OdometryWriter('odom', 'reference'), Circle()
-        self.prepared = (make_odometry('odom', 'reference') if kind.typed
+        self.prepared = (make_odometry('odom', 'reference') if self.kind.typed
                          else self.writer.pack(0, (0.0, 0.0, 0.0), (0.0,) * 3))
         self.reference_publisher = self.publisher(Odometry, 'reference')
-        self.open_when_matched(
-            [(self.reference_publisher, spec.parameters.get('reference_subscribers', 1))])
+        return [(self.reference_publisher, self.spec.parameters.get('reference_subscribers', 1))]
 
     def start(self) -> None:
         """Answer /clock from now on."""
-        self.subscribe(Clock, '/clock', self.on_clock)
+        self.subscribe(Clock, '/clock', self._on_clock)
 
-    def on_clock(self, data: Any) -> None:
-        """Answer one tick of /clock."""
+    def _on_clock(self, data: Any) -> None:
         self.ticks += 1
         if self.kind.typed:  # three hops: each tick answered for itself
-            self.publish_reference(data, ahead=False)
+            self._publish_reference(data, ahead=False)
             return
-        self.publish_reference(data, ahead=self.ticks > 1)
+        self._publish_reference(data, ahead=self.ticks > 1)
         if self.ticks == 2:
-            self.publish_reference(data, ahead=False)
+            self._publish_reference(data, ahead=False)
 
-    def publish_reference(self, tick: Any, ahead: bool) -> None:
-        """Publish the reference of ``tick``, or of the step after it."""
+    def _publish_reference(self, tick: Any, ahead: bool) -> None:
         if not self.kind.computes:
             self.reference_publisher.publish(self.prepared)
             return
@@ -253,36 +232,33 @@ class FloorReference(FloorNode):
 class FloorController(FloorNode):
     """The controller: a torque for each odometry once its reference is in."""
 
-    def __init__(self, spec: NodeSpec, steps: int, kind: FloorKind,
-                 context: Optional[Context] = None):
-        super().__init__(spec, steps, kind, context)
+    def setup(self) -> List[Tuple[Any, int]]:
+        """Make the publisher; return what the gate waits for."""
         self.counts = {'odom': 0, 'reference': 0, 'answered': 0}
         self.writer, self.law = Float64PairWriter(), PaperLaw(self.cart, 1000.0, 100.0)
-        self.prepared = (Float64MultiArray(data=[0.0, 0.0]) if kind.typed
+        self.prepared = (Float64MultiArray(data=[0.0, 0.0]) if self.kind.typed
                          else self.writer.pack(0.0, 0.0))
         self.readers = {'odom': OdometryReader().read, 'reference': OdometryReader().read}
         self.latest: Dict[str, Any] = {'odom': None, 'reference': None, 'sample': None}
         self.torque_publisher = self.publisher(Float64MultiArray, 'wheel_torques')
-        self.open_when_matched([(self.torque_publisher, 1)])
+        return [(self.torque_publisher, 1)]
 
     def start(self) -> None:
         """Take odometry and reference from now on."""
-        self.subscribe(Odometry, 'odom', lambda data: self.answer('odom', data))
-        self.subscribe(Odometry, 'reference', lambda data: self.answer('reference', data))
+        self.subscribe(Odometry, 'odom', lambda data: self._answer('odom', data))
+        self.subscribe(Odometry, 'reference', lambda data: self._answer('reference', data))
 
-    def read(self, topic: str, data: bytes) -> None:
-        """Read a message of ``topic``; a reference gives the law its next sample."""
+    def _read(self, topic: str, data: bytes) -> None:
         stamp, pose, twist = self.latest[topic] = planar_state(*self.readers[topic](data))
         if topic == 'reference':
             previous = self.latest['sample']
             self.latest['sample'] = ReferenceSample(pose, twist, reference_acceleration(
                 pose, twist, previous and previous.twist, 1e-3))
 
-    def answer(self, topic: str, data: Any) -> None:
-        """Count a message; send the torque of an odometry whose reference is in."""
+    def _answer(self, topic: str, data: Any) -> None:
         self.counts[topic] += 1
         if self.kind.computes:
-            self.read(topic, data)
+            self._read(topic, data)
         counts = self.counts
         if counts['answered'] < counts['odom'] <= counts['reference']:
             counts['answered'] += 1
@@ -294,25 +270,10 @@ class FloorController(FloorNode):
             self.torque_publisher.publish(self.writer.pack(*torque))
 
 
-FLOOR_NODES = {'plant': FloorPlant, 'reference': FloorReference,
-               'controller': FloorController}
+FLOOR_NODES = {'plant': FloorPlant, 'reference': FloorReference, 'controller': FloorController}
 
 
 def floor_node(spec: NodeSpec, steps: int, context: Optional[Context] = None,
                kind: str = 'bytes floor') -> FloorNode:
-    """
-    Return the floor node of ``kind`` in the place of ``spec``.
-
-    Parameters
-    ----------
-    spec : NodeSpec
-        The package's node it stands for.
-    steps : int
-        Steps of the run; a clock-owning plant is done after them.
-    context : Context, optional
-        The context of the node (rclpy's default one if None).
-    kind : str
-        A name of :data:`FLOOR_KINDS`.
-
-    """
+    """Return the floor node of ``kind`` in the place of ``spec``, for a run of ``steps``."""
     return FLOOR_NODES[spec.kind](spec, steps, FLOOR_KINDS[kind], context)

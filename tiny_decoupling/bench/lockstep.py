@@ -31,16 +31,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from tiny_decoupling.bench.sim_run import run_sim
 from tiny_decoupling.nodes.composition import (
     config_path, create_node, NodeSpec, run_nodes, stop_processes)
 from tiny_decoupling.nodes.lifetime import isolated_environment, StopSignals
-
-if TYPE_CHECKING:
-    from rclpy.context import Context
-    from rclpy.node import Node
 
 # rclpy is imported where a node runs, not above: bench's own process starts its first
 # processes at once, and the floors' modules import it.
@@ -51,8 +47,7 @@ RUN_TIMEOUT = 900.0  # s of wall time a loop's run may take
 NODE_TIMEOUT = 600.0  # s a node's process runs at most
 
 
-def loop_node(spec: NodeSpec, kind: str, steps: int,
-              context: Optional['Context']) -> 'Node':
+def loop_node(spec: NodeSpec, kind: str, steps: int, context: Any) -> Any:
     """Return the node of ``spec`` in a loop of ``kind``: the package's own, or a floor's."""
     if kind == 'package':
         return create_node(spec, config_path(PAPER), context)
@@ -64,13 +59,20 @@ def _is_clock_owner(spec: NodeSpec) -> bool:
     return spec.kind == 'plant' and spec.parameters.get('publish_clock', True)
 
 
+def _loop_specs(carts: int, steps: int) -> List[NodeSpec]:
+    """Return the nodes of a loop; the clock-owning plant is the last, started last."""
+    specs = run_nodes(carts, duration=steps * 1e-3)
+    assert _is_clock_owner(specs[-1])
+    return specs
+
+
 def node_process(spec_json: str, steps: int, kind: str) -> int:
     """
     Run one node of a loop as its own process; return the exit code.
 
-    The clock owner ends by itself, once done, and prints its result as one JSON line:
-    ``{"steps": N, "wall_time_s": T}``, its own measure from its first step to its last,
-    without the start-up. The other nodes run until SIGTERM, logging warnings only.
+    The clock owner ends once done and prints its result as one JSON line, ``{"steps": N,
+    "wall_time_s": T}``: its own measure from its first step to its last, without the
+    start-up. The other nodes run until SIGTERM, logging warnings only.
     """
     from rclpy.task import Future
 
@@ -88,15 +90,9 @@ def node_process(spec_json: str, steps: int, kind: str) -> int:
     return 0
 
 
-def _owner_last(specs: List[NodeSpec]) -> List[NodeSpec]:
-    """Check that the clock-owning plant is the last node of a run, started last."""
-    assert _is_clock_owner(specs[-1])
-    return specs
-
-
 def in_processes(kind: str, carts: int, steps: int, environment: Dict[str, str]) -> float:
     """Return microseconds a step of a run whose nodes are each a process of their own."""
-    specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
+    specs = _loop_specs(carts, steps)
     processes = []
     with tempfile.TemporaryDirectory() as logs:
         try:
@@ -123,7 +119,7 @@ def in_processes(kind: str, carts: int, steps: int, environment: Dict[str, str])
 def composed(kind: str, carts: int, steps: int) -> float:
     """Return microseconds a step of a run composed in this process on one EventsExecutor."""
     from tiny_decoupling.nodes.session import ros_session
-    specs = _owner_last(run_nodes(carts, duration=steps * 1e-3))
+    specs = _loop_specs(carts, steps)
     with ros_session() as session:
         nodes = [session.add(loop_node(spec, kind, steps, session.context)) for spec in specs]
         if not session.spin_until_done(nodes[-1].done, timeout=RUN_TIMEOUT, slice_sec=1.0):
@@ -157,13 +153,7 @@ def paper_run(composition: str, environment: Dict[str, str]) -> Tuple[Optional[f
     """
     Run sim's 20 s paper run, recorded, in processes or composed.
 
-    Returns
-    -------
-    float or None
-        The run's real-time factor; None if it failed.
-    float or str
-        Its final position error (m); sim's last line if it failed.
-
+    Returns its real-time factor and final error, or None and sim's last line if it failed.
     """
     with tempfile.TemporaryDirectory() as out:
         run = run_sim(config_path(PAPER), 20.0, Path(out), environment,
@@ -268,8 +258,8 @@ def print_report(rows: List[Dict[str, Any]], runs: Dict[str, Any],
           f'{options.steps} / carts, at least 500, for fleets)')
 
 
-def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
-    """Return the options of ``bench``'s command line (without the program name)."""
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``bench`` on ``argv`` (no program name; None: ``sys.argv[1:]``); return 0."""
     parser = argparse.ArgumentParser(prog='bench', description=__doc__.split('\n\n')[0])
     parser.add_argument('--steps', type=int, default=5000, help='lockstep steps of one cart')
     parser.add_argument('--repeat', type=int, default=3, help='runs of each measurement')
@@ -282,20 +272,7 @@ def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument('--loop-node', help=argparse.SUPPRESS)
     parser.add_argument('--loop-kind', default='bytes floor', choices=LOOP_KINDS,
                         help=argparse.SUPPRESS)
-    return parser.parse_args(argv)
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """
-    Run ``bench``; return its exit code.
-
-    Parameters
-    ----------
-    argv : sequence of str, optional
-        The arguments, without the program name; ``sys.argv[1:]`` if None.
-
-    """
-    options = parse_arguments(argv)
+    options = parser.parse_args(argv)
     # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
     signals = StopSignals(interrupt=True)
     if options.loop_node:

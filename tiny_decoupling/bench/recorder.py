@@ -39,7 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING
+from typing import Any, Dict, List, Optional, Sequence, TextIO
 
 from tiny_decoupling.bags.bag import read_metadata
 from tiny_decoupling.bench.flood import (
@@ -47,11 +47,6 @@ from tiny_decoupling.bench.flood import (
 from tiny_decoupling.bench.sim_run import run_sim
 from tiny_decoupling.nodes.composition import config_path, STEP_TOPICS
 from tiny_decoupling.nodes.lifetime import isolated_environment, StopSignals
-
-if TYPE_CHECKING:
-    from rclpy.context import Context
-
-    from tiny_decoupling.nodes.session import Session
 
 # rclpy is imported where a subscriber runs in this process, not above (see .flood).
 MODES = ('floor', 'inprocess', 'cli')
@@ -70,64 +65,38 @@ def _reported_drops(text: str) -> Dict[str, Optional[int]]:
             for match in _REPORT_LINE.finditer(text)}
 
 
-# Subscribers in this process
+def _floor_node(bag_dir: Path, topics: Dict[str, str], context: Any) -> Any:
+    """
+    Return a node with a raw subscription that only counts what arrives, and when.
 
-class _Floor:
-    """A raw subscription that only counts what arrives and when."""
+    It answers as the Recorder node does (``matched_publishers()``, ``message_counts``),
+    writing nothing; ``numbers`` says what it received.
+    """
+    import rclpy.node
 
-    def __init__(self, context: 'Context', topic: str, scenario: str, bag_dir: Path):
-        import rclpy
+    from tiny_decoupling.tools.recorder import message_class
+    (topic, type_name), = topics.items()
 
-        from tiny_decoupling.tools.recorder import message_class
-        self.count = self.bytes = 0
-        self.first = self.last = None
-        self.node = rclpy.create_node('bench_floor', context=context)
-        self.subscription = self.node.create_subscription(
-            message_class(SCENARIOS[scenario]), topic, self._receive, flood_qos(), raw=True)
+    class FloorNode(rclpy.node.Node):
+        def __init__(self) -> None:
+            super().__init__('bench_floor', context=context)
+            self.message_counts = {topic: 0}
+            self.numbers = {'recorded': 0, 'bytes_received': 0, 'first_ns': None,
+                            'last_ns': None}
+            self.subscription = self.create_subscription(
+                message_class(type_name), topic, self._receive, flood_qos(), raw=True)
 
-    def _receive(self, data: bytes) -> None:
-        now = time.time_ns()
-        if self.first is None:
-            self.first = now
-        self.last = now
-        self.count += 1
-        self.bytes += len(data)
+        def _receive(self, data: bytes) -> None:
+            numbers, now = self.numbers, time.time_ns()
+            numbers['first_ns'] = now if numbers['first_ns'] is None else numbers['first_ns']
+            numbers['last_ns'] = now
+            numbers['recorded'] = self.message_counts[topic] = numbers['recorded'] + 1
+            numbers['bytes_received'] += len(data)
 
-    def matched(self) -> bool:
-        """Tell whether the publisher is matched."""
-        return self.subscription.get_publisher_count() >= 1
+        def matched_publishers(self) -> Dict[str, int]:
+            return {topic: self.subscription.get_publisher_count()}
 
-    def received(self) -> int:
-        """Return the count of messages received so far."""
-        return self.count
-
-    def numbers(self) -> Dict[str, Any]:
-        """Return what was received: count, bytes, first and last receive times."""
-        return {'recorded': self.count, 'bytes_received': self.bytes, 'first_ns': self.first,
-                'last_ns': self.last}
-
-
-class _InProcessRecorder:
-    """The Recorder node, recording the topic into a bag."""
-
-    def __init__(self, context: 'Context', topic: str, scenario: str, bag_dir: Path):
-        from tiny_decoupling.tools.recorder import Recorder
-        self.topic, self.bag_dir = topic, bag_dir
-        self.node = Recorder(bag_dir, {topic: SCENARIOS[scenario]}, context=context)
-
-    def matched(self) -> bool:
-        """Tell whether the publisher is matched."""
-        return self.node.matched_publishers()[self.topic] >= 1
-
-    def received(self) -> int:
-        """Return the count of messages taken so far."""
-        return self.node.message_counts[self.topic]
-
-    def numbers(self) -> Dict[str, Any]:
-        """Close the bag; return what it holds and the drops the recorder counted."""
-        dropped = self.node.drop_counts[self.topic]
-        self.node.close()
-        return dict(_bag_numbers(self.bag_dir, self.topic), reported_dropped=dropped)
+    return FloorNode()
 
 
 def _bag_numbers(bag_dir: Path, topic: str) -> Dict[str, Any]:
@@ -161,29 +130,34 @@ def _run_in_process(mode: str, scenario: str, topic: str, duration: float,
                     environment: Dict[str, str], work_dir: str, rate: float) -> Dict[str, Any]:
     """Run once with the floor or the Recorder node as the subscriber in this process."""
     from tiny_decoupling.nodes.session import ros_session
+    from tiny_decoupling.tools.recorder import Recorder
     bag_dir = Path(work_dir) / f'{mode}_{scenario}'
-    subscriber_class = _Floor if mode == 'floor' else _InProcessRecorder
     try:
         with ros_session() as session:
-            subscriber = subscriber_class(session.context, topic, scenario, bag_dir)
-            session.add(subscriber.node)
+            node = session.add((_floor_node if mode == 'floor' else Recorder)(
+                bag_dir, {topic: SCENARIOS[scenario]}, context=session.context))
             publisher = FloodPublisher(scenario, topic, duration, environment, rate)
             try:
                 publisher.wait_until(
-                    lambda: publisher.matched and subscriber.matched(),
+                    lambda: publisher.matched and node.matched_publishers()[topic] >= 1,
                     lambda: session.executor.spin_once(timeout_sec=0.05),
                     'publisher and subscriber did not match')
                 publisher.go()
-                publisher.wait_until_idle(subscriber.received, IDLE_SECONDS,
+                publisher.wait_until_idle(lambda: node.message_counts[topic], IDLE_SECONDS,
                                           _spinning(session))
-                return dict(publisher.result, **subscriber.numbers())
+                if mode == 'floor':
+                    return dict(publisher.result, **node.numbers)
+                dropped = node.drop_counts[topic]
+                node.close()
+                return dict(publisher.result, **_bag_numbers(bag_dir, topic),
+                            reported_dropped=dropped)
             finally:
                 publisher.stop()
     finally:
         shutil.rmtree(bag_dir, ignore_errors=True)
 
 
-def _spinning(session: 'Session') -> Any:
+def _spinning(session: Any) -> Any:
     """Return a wait that lets the executor run its own loop for a while, as `recorder` does."""
     from rclpy.task import Future
     never = Future()
@@ -466,15 +440,7 @@ def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """
-    Run ``recorder_bench``; return its exit code.
-
-    Parameters
-    ----------
-    argv : sequence of str, optional
-        The arguments, without the program name; ``sys.argv[1:]`` if None.
-
-    """
+    """Run ``recorder_bench`` on ``argv`` (no program name; None: ``sys.argv[1:]``)."""
     options = parse_arguments(argv)
     # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
     signals = StopSignals(interrupt=True)

@@ -27,27 +27,11 @@ class SimRun(NamedTuple):
 def run_sim(params_file: str, duration: float, out: Path, environment: Dict[str, str],
             *options: str, timeout: float) -> SimRun:
     """
-    Run ``sim`` on ``params_file`` for ``duration`` s of sim time, writing into ``out``.
+    Run ``sim`` for ``duration`` s of sim time into ``out``, ``timeout`` s of wall time at most.
 
     Interrupted (a stop signal's KeyboardInterrupt) or out of time, sim is asked to stop with
     SIGTERM, so that it stops its nodes and closes its bag (SIGKILL would leave both), and
-    the exception goes on.
-
-    Parameters
-    ----------
-    params_file : str
-        The run's params file.
-    duration : float
-        Seconds of sim time.
-    out : Path
-        sim's ``--out`` directory.
-    environment : dict
-        sim's environment.
-    *options : str
-        More options of sim (``--in-process``).
-    timeout : float
-        Seconds of wall time sim may take.
-
+    the exception goes on. ``options`` are more options of sim (``--in-process``).
     """
     process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params_file),

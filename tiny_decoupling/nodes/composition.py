@@ -29,10 +29,10 @@ STEP_TOPICS = ('/clock', '/odom', '/joint_states', '/reference', '/wheel_torques
 
 def config_path(name: str) -> str:
     """
-    Return the path of a config file of the package, such as ``paper.yaml``.
+    Return the path of a config file of the package (``paper.yaml``).
 
-    It is looked for in the source tree, then in the share/ of the Python prefix the package
-    is installed in (pip, as ``make`` installs it), then in the ament index (colcon).
+    From the source tree, the share/ of the Python prefix it is installed in (pip, as
+    ``make`` installs it), or the ament index (colcon).
     """
     installed = Path(sys.prefix, 'share', 'tiny_decoupling')
     for root in (Path(__file__).resolve().parents[2], installed):
@@ -68,7 +68,7 @@ class NodeSpec:
         return ['--ros-args', *self.remap_arguments] if self.remaps else None
 
     def to_json(self) -> str:
-        """Return the spec as JSON, as :meth:`from_json` reads it."""
+        """Return the spec as JSON, for :meth:`from_json`."""
         return json.dumps(self.__dict__)
 
     @staticmethod
@@ -241,20 +241,11 @@ def command(spec: NodeSpec, params_file: str) -> List[str]:
 def stop_processes(processes: Iterable[Tuple[subprocess.Popen, Any]], signum: int,
                    timeout: float, spin: Optional[Callable[[], None]] = None) -> None:
     """
-    Stop processes: send ``signum`` to each running one, kill those that hang.
+    Send ``signum`` to each running process of ``processes`` ((Popen, log file) pairs).
 
-    Parameters
-    ----------
-    processes : iterable of (Popen, file)
-        The processes and their logs, which are closed.
-    signum : int
-        The signal to send.
-    timeout : float
-        Seconds to wait for them all before the rest is killed.
-    spin : callable, optional
-        Called over and over while waiting (an executor's ``spin_once`` with a short
-        timeout: a recorder that takes the processes' last messages).
-
+    Waits up to ``timeout`` seconds for them all, kills those that hang, and closes the
+    logs. ``spin``, if given, is called over and over while waiting (an executor's
+    ``spin_once`` with a short timeout: a recorder that takes the processes' last messages).
     """
     processes = list(processes)
     for process, _ in processes:

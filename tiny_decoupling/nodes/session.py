@@ -68,53 +68,35 @@ def _rcl_reason(error: Exception) -> str:
     return f'params file {said_twice[1]}: {said_twice[2]}' if said_twice else text
 
 
-def _check_ros_rule(flag: str, rule: Optional[str]) -> None:
-    """Raise ConfigurationError for a ``-p`` or ``--params-file`` rcl would refuse."""
-    if flag in ('-p', '--param'):
-        if rule is None:
-            raise ConfigurationError(f'{flag} needs NAME:=VALUE after it')
-        name, assign, value = rule.partition(':=')
-        if not (name and assign):
-            raise ConfigurationError(f'{flag} {rule}: not NAME:=VALUE')
-        if not value:
-            raise ConfigurationError(
-                f"{flag} {rule}: no value after ':=' (an empty string is {name}:='')")
-    elif flag == '--params-file':
-        if rule is None:
-            raise ConfigurationError('--params-file needs a file after it')
-        try:
-            read_params_file(rule)
-        except ParamsFileError as error:
-            raise ConfigurationError(str(error)) from None
-
-
 def parse_ros_arguments(argv: Sequence[str]) -> Tuple[List[str], List[str]]:
     """
     Check the ROS arguments of ``argv``; return the other arguments and the params files.
 
-    rcl refuses a bad ROS argument with an RCLError that rclpy.init raises as a traceback
-    (after logging a line of its own), and some of its reasons say little ("error not set" for
-    ``-p mass:=``). This checks the params files and ``-p`` rules first, then lets rcl parse
-    the rest; raises ConfigurationError with one line that names the argument or the file.
-
-    Parameters
-    ----------
-    argv : sequence of str
-        The command line, the program name first, as ``sys.argv``.
-
-    Returns
-    -------
-    list of str
-        ``argv`` without its ROS arguments.
-    list of str
-        The params files it names, in order.
-
+    ``argv`` is a command line with the program name first, as ``sys.argv``. rcl refuses a
+    bad ROS argument with an RCLError that rclpy.init raises as a traceback (after logging a
+    line of its own), and some of its reasons say little ("error not set" for ``-p mass:=``).
+    This checks the params files and ``-p`` rules first, then lets rcl parse the rest;
+    raises ConfigurationError with one line that names the argument or the file.
     """
     ros = _ros_arguments(argv)
     params_files = []
     for flag, rule in zip(ros, ros[1:] + [None]):
-        _check_ros_rule(flag, rule)
-        if flag == '--params-file':
+        if flag in ('-p', '--param'):
+            if rule is None:
+                raise ConfigurationError(f'{flag} needs NAME:=VALUE after it')
+            name, assign, value = rule.partition(':=')
+            if not (name and assign):
+                raise ConfigurationError(f'{flag} {rule}: not NAME:=VALUE')
+            if not value:
+                raise ConfigurationError(
+                    f"{flag} {rule}: no value after ':=' (an empty string is {name}:='')")
+        elif flag == '--params-file':
+            if rule is None:
+                raise ConfigurationError('--params-file needs a file after it')
+            try:
+                read_params_file(rule)
+            except ParamsFileError as error:
+                raise ConfigurationError(str(error)) from None
             params_files.append(rule)
     try:
         others = remove_ros_args(args=argv)
@@ -229,16 +211,8 @@ class Session:
         """
         Spin until ``future`` is done or ``timeout`` s have passed; return whether it is done.
 
-        Parameters
-        ----------
-        future : Future
-            What to wait for.
-        timeout : float, optional
-            Seconds of wall time at most; None waits for as long as it takes.
-        slice_sec : float
-            Seconds of one spin: the executor waits in C++, so Python runs a pending signal
-            handler (a KeyboardInterrupt) only once a spin returns.
-
+        The executor waits in C++ for ``slice_sec`` at a time: Python runs a pending signal
+        handler (a KeyboardInterrupt) only in between.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         while not future.done():
@@ -278,23 +252,13 @@ class Session:
 def ros_session(args: Optional[List[str]] = None, context: Optional[Context] = None,
                 executor: Callable[..., Executor] = make_executor) -> Iterator[Session]:
     """
-    Initialise a context without rclpy's signal handlers; yield its :class:`Session`.
+    Initialise ``context`` (a fresh one if None) without rclpy's signal handlers; yield it.
 
-    The caller handles the stop signals (a :class:`~tiny_decoupling.nodes.lifetime.StopSignals`
-    made before the session opens), so that the context outlives them and the nodes can
-    still say their last word. The process ends with its parent if that parent said so. On
-    exit the session closes (:meth:`Session.close`), under the teardown watchdog.
-
-    Parameters
-    ----------
-    args : list of str, optional
-        The command line whose ROS arguments rcl reads (with the program name first).
-    context : Context, optional
-        The context to initialise (rclpy's default one for nodes that make none); a fresh
-        one if None.
-    executor : callable
-        Makes the executor from ``context=``: :func:`make_executor` unless told otherwise.
-
+    rcl reads the ROS arguments of ``args`` (program name first), and ``executor`` makes the
+    session's executor. The caller handles the stop signals (a StopSignals made before the
+    session opens), so that the context outlives them and the nodes can still say their last
+    word. The process ends with its parent if that parent said so. On exit the session
+    closes (:meth:`Session.close`).
     """
     ensure_log_directory()
     end_with_parent()
@@ -307,55 +271,29 @@ def ros_session(args: Optional[List[str]] = None, context: Optional[Context] = N
         session.close()
 
 
-def _spin_until_stopped(session: Session, node: Node, signals: StopSignals) -> None:
-    """Spin ``node`` until its ``done`` future, if it has one, or a stop signal."""
-    stop = Future()
-
-    def poll_signals() -> None:
-        if signals.requested is not None and not stop.done():
-            stop.set_result(signals.requested)
-
-    # Python runs signal handlers only between bytecodes of the main thread, and the
-    # executor waits in C++: this timer lets a pending handler run within 0.1 s, and passes
-    # on what it asked for.
-    node.create_timer(0.1, poll_signals, clock=Clock(clock_type=ClockType.STEADY_TIME))
-    done = getattr(node, 'done', None)
-    if done is not None:
-        done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
-    session.spin_until_done(stop)
-
-
 def run(node_class: Callable[[], Node], args: Optional[List[str]] = None) -> int:
     """
     Run one node as an executable until it is done, SIGINT, SIGTERM or SIGHUP.
 
-    A node may expose ``done``, an rclpy Future it completes when its work is over (a plant
-    that has run its ``duration``), and ``on_exit()``, called while the context is still up
-    (a controller's last zero torque, a recorder closing its bag). A configuration error
-    prints one line naming the parameter and exits with 2. A stop signal ends the run with
-    exit code 0; a further one while it closes is ignored (see :mod:`.lifetime`), and the
-    process ends with its parent if that parent said so.
-
-    Parameters
-    ----------
-    node_class : callable
-        Makes the node, on rclpy's default context.
-    args : list of str, optional
-        The command line, the program name first; ``sys.argv`` if None.
-
-    Returns
-    -------
-    int
-        The exit code: the node's ``exit_code`` if it has one, else 0.
-
+    ``node_class`` makes the node on rclpy's default context; ``args`` is the command line
+    (``sys.argv`` if None). A node may expose ``done``, an rclpy Future it completes when its
+    work is over (a plant that has run its ``duration``), and ``on_exit()``, called while the
+    context is still up (a controller's last zero torque, a recorder closing its bag). A
+    configuration error prints one line naming the parameter and exits with 2. A stop signal
+    ends the run with exit code 0; a further one while it closes is ignored (see
+    :mod:`.lifetime`). Returns the node's ``exit_code`` if it has one, else 0.
     """
     try:
         _, params_files = parse_ros_arguments(sys.argv if args is None else args)
     except ConfigurationError as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
-    signals = StopSignals()
-    node = None
+    signals, stop, node = StopSignals(), Future(), None
+
+    def poll_signals() -> None:
+        if signals.requested is not None and not stop.done():
+            stop.set_result(signals.requested)
+
     with ros_session(args, context=get_default_context()) as session:
         try:
             node = session.add(node_class())
@@ -364,8 +302,14 @@ def run(node_class: Callable[[], Node], args: Optional[List[str]] = None) -> int
             return 2
         for warning in configuration_warnings(node, params_files):
             node.get_logger().warning(warning)
+        # Python runs signal handlers only between bytecodes of the main thread, and the
+        # executor waits in C++: this timer lets a pending handler run within 0.1 s, and
+        # passes on what it asked for.
+        node.create_timer(0.1, poll_signals, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if getattr(node, 'done', None) is not None:
+            node.done.add_done_callback(lambda _: stop.done() or stop.set_result('done'))
         try:
-            _spin_until_stopped(session, node, signals)
+            session.spin_until_done(stop)
             if hasattr(node, 'on_exit'):
                 node.on_exit()
             deliver_last_messages(node)

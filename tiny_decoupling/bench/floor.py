@@ -61,12 +61,7 @@ FLOOR_KINDS = {
 
 
 class FloorNode(Node):
-    """
-    A floor node: its spec's name and place, its kind, and its start gate.
-
-    A role sets itself up in ``setup``, which returns what its start gate waits for, and
-    starts talking in ``start``.
-    """
+    """A floor node in its spec's place; a role's ``setup`` says what its gate waits for."""
 
     def __init__(self, spec: NodeSpec, steps: int, kind: FloorKind,
                  context: Optional[Context] = None):
@@ -93,12 +88,7 @@ class FloorNode(Node):
 
 
 class FloorPlant(FloorNode):
-    """
-    The plant: steps on its torque and, owning the clock, on every follower's odometry.
-
-    A follower (``publish_clock: false``) publishes step k when /clock has reached it and
-    the torque of step k - 1 is in.
-    """
+    """The plant: steps on its torque and, owning the clock, every follower's odometry."""
 
     def setup(self) -> List[Tuple[Any, int]]:
         """Make the publishers and subscriptions; return what the gate waits for."""
@@ -172,6 +162,7 @@ class FloorPlant(FloorNode):
                 else:
                     self._publish_state()
         elif self.ticks > k and self.torques >= k and k < self.steps:
+            # A follower: step k when /clock has reached it and the torque of step k - 1 is in.
             self.step += 1
             self._publish_state()
 
@@ -191,12 +182,7 @@ class FloorPlant(FloorNode):
 
 
 class FloorReference(FloorNode):
-    """
-    The reference: answers each /clock tick.
-
-    Typed, each tick for itself; else as the reference node, the first tick for itself, the
-    second for itself and a step ahead, every later one a step ahead.
-    """
+    """The reference: answers each /clock tick (typed, each for itself; else a step ahead)."""
 
     def setup(self) -> List[Tuple[Any, int]]:
         """Make the publisher; return what the gate waits for."""
@@ -212,6 +198,8 @@ class FloorReference(FloorNode):
         self.subscribe(Clock, '/clock', self._on_clock)
 
     def _on_clock(self, data: Any) -> None:
+        # As the reference node: the first tick answered for itself, the second for itself
+        # and a step ahead, every later one a step ahead.
         self.ticks += 1
         if self.kind.typed:  # three hops: each tick answered for itself
             self._publish_reference(data, ahead=False)

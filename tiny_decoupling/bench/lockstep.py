@@ -128,12 +128,7 @@ def composed(kind: str, carts: int, steps: int) -> float:
 
 
 def math_core(steps: int) -> float:
-    """
-    Return microseconds of the math of one control period, no ROS.
-
-    That is what the nodes compute each step: the reference sample, the law with its world
-    velocity, one RK4 period.
-    """
+    """Return microseconds of a control period's math, no ROS: sample, law, one RK4 period."""
     from tiny_decoupling.core.control import PaperLaw, world_velocity
     from tiny_decoupling.core.model import CartIntegrator, CartParameters
     from tiny_decoupling.core.trajectory import Circle

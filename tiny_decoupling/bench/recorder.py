@@ -257,9 +257,15 @@ def lockstep(params_file: str, duration: float, environment: Dict[str, str],
 
 # Report
 
-def _median(values: List[float]) -> float:
-    values = [v for v in values if v == v]
+def _median(chosen: List[Dict[str, Any]], key: str) -> float:
+    """Return the median of ``key`` over the runs that have it (not None, not NaN)."""
+    values = [r[key] for r in chosen if r.get(key) is not None and r[key] == r[key]]
     return statistics.median(values) if values else float('nan')
+
+
+# The numbers of a run whose medians the table shows.
+MEDIANS = ('published', 'published_per_second', 'recorded', 'recorded_fraction', 'lost', 'gaps',
+           'reported_dropped', 'messages_per_second', 'mb_per_second')
 
 
 def summarise_runs(runs: List[Dict[str, Any]]) -> Dict[tuple, Dict[str, Any]]:
@@ -267,27 +273,13 @@ def summarise_runs(runs: List[Dict[str, Any]]) -> Dict[tuple, Dict[str, Any]]:
     table = {}
     for scenario in SCENARIOS:
         for mode in MODES:
-            chosen = [r for r in runs if r['scenario'] == scenario and r['mode'] == mode]
-            if not chosen:
-                continue
-            table[(scenario, mode)] = {
-                'runs': len(chosen),
-                'published': _median([r['published'] for r in chosen]),
-                'published_per_second': _median([r['published_per_second'] for r in chosen]),
-                'recorded': _median([r['recorded'] for r in chosen]),
-                'recorded_fraction': _median(
-                    [r['recorded'] / r['published'] for r in chosen]),
-                'lost': _median([r['lost'] for r in chosen]),
-                'gaps': _median([r['gaps'] for r in chosen if 'gaps' in r]),
-                'reported_dropped': _median([
-                    r['reported_dropped'] for r in chosen
-                    if r.get('reported_dropped') is not None]),
-                'messages_per_second': _median([r['messages_per_second'] for r in chosen]),
-                'messages_per_second_range': [
-                    min(r['messages_per_second'] for r in chosen),
-                    max(r['messages_per_second'] for r in chosen)],
-                'mb_per_second': _median([r['mb_per_second'] for r in chosen]),
-            }
+            chosen = [dict(r, recorded_fraction=r['recorded'] / r['published'])
+                      for r in runs if r['scenario'] == scenario and r['mode'] == mode]
+            if chosen:
+                rates = [r['messages_per_second'] for r in chosen]
+                table[(scenario, mode)] = dict(
+                    runs=len(chosen), **{key: _median(chosen, key) for key in MEDIANS},
+                    messages_per_second_range=[min(rates), max(rates)])
         floor = table.get((scenario, 'floor'))
         for mode in ('inprocess', 'cli'):
             entry = table.get((scenario, mode))

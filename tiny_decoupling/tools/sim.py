@@ -206,8 +206,7 @@ class Experiment:
         """
         End every node (processes: SIGTERM, then SIGKILL if it hangs) and close the bag.
 
-        ``executor``, if given, is spun meanwhile, so that the recorder takes the nodes' last
-        words.
+        ``executor``, if given, is spun meanwhile: the recorder takes the nodes' last words.
         """
         for node in self.nodes.values():
             if hasattr(node, 'on_exit'):
@@ -347,11 +346,7 @@ def _run(experiment: Experiment, session: Session,
 
 def _summary(experiment: Experiment, outcome: str,
              signal_name: Optional[str]) -> Tuple[Dict[str, Any], Any]:
-    """
-    Return the summary of a run that ended, and the run as read from its bag.
-
-    Raises RunFailed for a run that finished without every step in its bag.
-    """
+    """Return a run's summary and the run as read from its bag (RunFailed: steps missing)."""
     from tiny_decoupling.tools.analysis import load_run, summarize
     bag = experiment.out_dir / 'bag'
     run = load_run(bag)
@@ -409,8 +404,8 @@ def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[st
     return timing
 
 
-def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
-    """Return the options of ``sim``'s command line (without the program name)."""
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``sim`` on ``argv`` (no program name; None: ``sys.argv[1:]``); return the exit code."""
     parser = argparse.ArgumentParser(
         prog='sim', description='Run plant, reference and controller in lockstep, record the '
         'run to a rosbag2 MCAP bag, and write summary.json and the figures.')
@@ -422,20 +417,7 @@ def parse_arguments(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     parser.add_argument('--in-process', action='store_true',
                         help='compose the three nodes with the recorder in this process, on one '
                         'executor, instead of one process each')
-    return parser.parse_args(argv)
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """
-    Run ``sim``; return its exit code.
-
-    Parameters
-    ----------
-    argv : sequence of str, optional
-        The arguments, without the program name; ``sys.argv[1:]`` if None.
-
-    """
-    options = parse_arguments(argv)
+    options = parser.parse_args(argv)
     try:
         warnings = check_configuration(options.params_file, options.duration, options.out)
     except ConfigurationError as error:

@@ -118,9 +118,13 @@ def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
     assert {m[1] for m in read} == {ODOMETRY, TORQUES}
     log_times = [m[2] for m in read]
     assert log_times == sorted(log_times)
-    info = read_metadata(tmp_path / 'bag')
-    assert info['message_count'] == 2 * count
-    metadata = channel_metadata(tmp_path / 'bag')
+    check_recorded_as_rosbag2(tmp_path / 'bag', count)
+
+
+def check_recorded_as_rosbag2(directory, count):
+    """Check the metadata of ``count`` messages on each topic of one reliable publisher."""
+    assert read_metadata(directory)['message_count'] == 2 * count
+    metadata = channel_metadata(directory)
     assert metadata['/odom']['topic_type_hash'] == type_hash(ODOMETRY)
     offered = yaml.safe_load(metadata['/odom']['offered_qos_profiles'])
     assert len(offered) == 1
@@ -128,7 +132,7 @@ def test_records_two_types_byte_for_byte(context, tmp_path, executor_name):
     assert offered[0]['durability'] == 'volatile'
     # Each message keeps the publisher's numbering and its send time, as rosbag2 Jazzy keeps
     # send_timestamp as the MCAP publish time.
-    for topic, sequences, times in mcap_sequences(tmp_path / 'bag'):
+    for topic, sequences, times in mcap_sequences(directory):
         assert sequences == list(range(1, count + 1)), topic
         assert all(0 <= log - sent < 5_000_000_000 for sent, log in times), topic
 
@@ -448,8 +452,11 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_its_last_flush(context, tmp
     assert info['message_count'] == len(recorded)
     assert info['relative_file_paths'][:2] == ['killed_0.mcap', 'killed_1.mcap']
     assert info['topics_with_message_count'][0]['topic_metadata']['name'] == '/odom'
+    check_reindexed(out, info, recorded)
 
-    # Recovery: complete the cut-short file and write metadata.yaml, then any reader opens it.
+
+def check_reindexed(out, info, recorded):
+    """Complete the cut-short file and write metadata.yaml: then any reader opens the bag."""
     assert recorder_main(['--reindex', str(out)]) == 0
     assert read_metadata(out) == info
     with Reader(out) as reader:

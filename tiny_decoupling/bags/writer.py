@@ -52,9 +52,9 @@ _METADATA_FILE_ENTRY_SIZE = 256
 _LARGEST_COUNT = 2 ** 64 - 1
 
 
-def _check_options(compression: Optional[str], chunk_size: int, max_bagfile_size: int,
-                   max_bagfile_duration: float) -> None:
-    """Refuse options a bag cannot be written with, naming the option."""
+def _check_options(directory: Path, compression: Optional[str], chunk_size: int,
+                   max_bagfile_size: int, max_bagfile_duration: float) -> None:
+    """Refuse options a bag cannot be written with, naming the option, and a taken directory."""
     if compression not in (None, 'zstd'):
         raise ValueError(f"compression must be None or 'zstd', not {compression!r}")
     if int(chunk_size) <= 0:
@@ -67,10 +67,6 @@ def _check_options(compression: Optional[str], chunk_size: int, max_bagfile_size
         raise ValueError(
             f'max_bagfile_duration must be 0 (no splitting) or a positive number of '
             f'seconds, not {max_bagfile_duration!r}')
-
-
-def _check_directory(directory: Path) -> None:
-    """Refuse a file or a non-empty directory as the directory of a new bag."""
     if directory.exists():
         if not directory.is_dir():
             raise FileExistsError(f'cannot write a bag to {directory}: it is a file')
@@ -127,9 +123,9 @@ class BagWriter:
                  chunk_size: int = DEFAULT_CHUNK_SIZE,
                  custom_data: Optional[Mapping[str, str]] = None, max_bagfile_size: int = 0,
                  max_bagfile_duration: float = 0.0):
-        _check_options(compression, chunk_size, max_bagfile_size, max_bagfile_duration)
         self.directory = Path(directory)
-        _check_directory(self.directory)
+        _check_options(self.directory, compression, chunk_size, max_bagfile_size,
+                       max_bagfile_duration)
         self.compression = compression
         self.chunk_size = int(chunk_size)
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}

@@ -13,8 +13,6 @@ from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 
 from tiny_decoupling.bags.cdr import OdometryReader
-# Until every importer takes them from nodes.qos.
-from tiny_decoupling.nodes.qos import CONTROL_QOS, LATCHED_QOS  # noqa: F401, I100
 
 # (stamp_ns, (x, y, yaw), (v_x, v_y, w)): a planar odometry as the math core takes it.
 Planar = Tuple[int, Tuple[float, float, float], Tuple[float, float, float]]

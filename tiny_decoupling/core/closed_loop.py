@@ -11,8 +11,9 @@ import math
 
 import numpy as np
 
-from tiny_decoupling.core.control import saturate, world_velocity
+from tiny_decoupling.core.control import IoLinearizationLaw, PaperLaw, saturate, world_velocity
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
+from tiny_decoupling.core.trajectory import AxleCurve, Circle
 
 __all__ = ['ClosedLoopResult', 'divergence', 'run_closed_loop']
 
@@ -34,7 +35,8 @@ class ClosedLoopResult:
         return np.hypot(*(self.state[:, :2] - self.reference[:, :2]).T)
 
 
-def run_closed_loop(plant_params: CartParameters, law, reference, initial_state: Sequence[float],
+def run_closed_loop(plant_params: CartParameters, law: PaperLaw | IoLinearizationLaw,
+                    reference: Circle | AxleCurve, initial_state: Sequence[float],
                     period: float, duration: float, substeps: int = 1,
                     friction: Sequence[float] = (0.0, 0.0), max_torque: float = 0.0,
                     max_position_error: float = 0.0) -> ClosedLoopResult:

@@ -18,6 +18,9 @@ from pathlib import Path
 import sys
 import time
 
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 import numpy as np
 
 from tiny_decoupling.core.metrics import SETTLE_THRESHOLD_M
@@ -147,8 +150,6 @@ def comparison_json(outcomes: Sequence[Outcome], settings: Settings,
 
 def _draw_error(panel, outcome, **style):
     """Draw a run's position error; return the legend entry of where it diverged, or None."""
-    from matplotlib.lines import Line2D
-
     configuration, metrics = outcome.configuration, outcome.metrics
     color = _CART_COLORS[configuration.cart]
     error = np.maximum(outcome.position_error, _FLOOR)
@@ -186,8 +187,6 @@ def _draw_matrix(axes, matrix, laws, references):
 
 def _draw_others(axes, others):
     """Draw the rows outside the matrix in the last row's first panel, their legend beside."""
-    from matplotlib.lines import Line2D
-
     panel = axes[-1, 0]
     handles = []
     for index, outcome in enumerate(others):
@@ -210,8 +209,6 @@ def _draw_others(axes, others):
 
 def _figure_legend(settings):
     """Return the entries of the figure's legend: the carts, the styles and the bounds."""
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], color=color, linewidth=2.5, label=_cart_label(name))
                for name, color in _CART_COLORS.items()]
     return handles + [
@@ -226,7 +223,7 @@ def _figure_legend(settings):
     ]
 
 
-def figure_errors(outcomes: Sequence[Outcome], settings: Settings):
+def figure_errors(outcomes: Sequence[Outcome], settings: Settings) -> Figure:
     """
     Plot the position error against time, log scale, one line per run; return the figure.
 
@@ -235,9 +232,6 @@ def figure_errors(outcomes: Sequence[Outcome], settings: Settings):
     first, so runs whose errors coincide stay visible. A cross marks where a diverged run
     stopped, and each panel lists its diverged runs. The figure is on an Agg canvas.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     matrix = [outcome for outcome in outcomes if outcome.configuration.group == 'matrix']
     others = [outcome for outcome in outcomes if outcome.configuration.group != 'matrix']
     laws = list(dict.fromkeys(outcome.configuration.law for outcome in matrix))

@@ -186,12 +186,20 @@ def default_configurations(references: Sequence[str] = tuple(REFERENCES)) -> lis
 
 
 def build_reference(name: str, com_offset: float) -> Circle | FigureEight:
-    """Build the reference cart `REFERENCES` [``name``] of a tracked cart with d = com_offset."""
+    """
+    Build the reference cart ``name`` (a key of `REFERENCES`).
+
+    Its d is ``com_offset``, the tracked cart's, so that it is a motion that cart can make.
+    """
     return make_reference(name, com_offset=com_offset, **REFERENCES[name])
 
 
 def start_state(reference: Circle | FigureEight, offset: Sequence[float]) -> tuple:
-    """Return the state (x, y, theta, 0, 0) of a cart at rest ``offset`` from the reference."""
+    """
+    Return the state (x, y, theta, 0, 0) of a cart at rest at ``offset`` from the reference.
+
+    ``offset`` is (x, y, theta) in the frame of the reference's pose at t = 0.
+    """
     x, y, theta = reference.sample(0.0).pose
     c, s = math.cos(theta), math.sin(theta)
     return (x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1],

@@ -131,9 +131,11 @@ def loop(ros_context, tmp_path):
     try:
         yield observer
     finally:
+        # SIGTERM: a suite run as a background job starts these with SIGINT ignored, and a
+        # node keeps an ignored signal ignored.
         for process in processes.values():
             if process.poll() is None:
-                process.send_signal(signal.SIGINT)
+                process.send_signal(signal.SIGTERM)
         for process in processes.values():
             process.wait(timeout=20)
         recorder.destroy_node()

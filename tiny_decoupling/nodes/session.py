@@ -275,8 +275,8 @@ def run(node_class: Callable[[], Node], args: Optional[List[str]] = None) -> int
     """
     Run one node as an executable until it is done, SIGINT, SIGTERM or SIGHUP.
 
-    ``node_class`` makes the node on rclpy's default context; ``args`` is the command line
-    (``sys.argv`` if None). A node may expose ``done``, an rclpy Future it completes when its
+    ``node_class`` makes the node on rclpy's default context; rcl reads the ROS arguments of
+    ``args`` (``sys.argv`` if None; the program name first or not, alike). A node may expose ``done``, an rclpy Future it completes when its
     work is over (a plant that has run its ``duration``), and ``on_exit()``, called while the
     context is still up (a controller's last zero torque, a recorder closing its bag). A
     configuration error prints one line naming the parameter and exits with 2. A stop signal

@@ -276,12 +276,13 @@ def run(node_class: Callable[[], Node], args: Optional[List[str]] = None) -> int
     Run one node as an executable until it is done, SIGINT, SIGTERM or SIGHUP.
 
     ``node_class`` makes the node on rclpy's default context; rcl reads the ROS arguments of
-    ``args`` (``sys.argv`` if None; the program name first or not, alike). A node may expose ``done``, an rclpy Future it completes when its
-    work is over (a plant that has run its ``duration``), and ``on_exit()``, called while the
-    context is still up (a controller's last zero torque, a recorder closing its bag). A
-    configuration error prints one line naming the parameter and exits with 2. A stop signal
-    ends the run with exit code 0; a further one while it closes is ignored (see
-    :mod:`.lifetime`). Returns the node's ``exit_code`` if it has one, else 0.
+    ``args`` (``sys.argv`` if None; the program name first or not, alike). A node may expose
+    ``done``, an rclpy Future it completes when its work is over (a plant that has run its
+    ``duration``), and ``on_exit()``, called while the context is still up (a controller's
+    last zero torque, a recorder closing its bag). A configuration error prints one line
+    naming the parameter and exits with 2. A stop signal ends the run with exit code 0; a
+    further one while it closes is ignored (see :mod:`.lifetime`). Returns the node's
+    ``exit_code`` if it has one, else 0.
     """
     try:
         _, params_files = parse_ros_arguments(sys.argv if args is None else args)

@@ -297,12 +297,13 @@ def lockstep_messages(run, namespace='', drop_last_torques=0):
 
 
 def write_bag(bag_dir, messages):
-    """Write (topic, message, log_time_ns) tuples as a rosbag2 bag through bags.bag."""
+    """Write (topic, message, log_time_ns) tuples as a rosbag2 bag through bags.writer."""
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
 
-    bag = pytest.importorskip('tiny_decoupling.bags.bag')
-    with bag.BagWriter(bag_dir) as writer:
+    from tiny_decoupling.bags.writer import BagWriter
+
+    with BagWriter(bag_dir) as writer:
         for topic, message, log_ns in messages:
             if message is None:
                 message = Clock()
@@ -454,7 +455,6 @@ def test_plot_main_fails_on_a_bag_without_usable_data(tmp_path, small_run, capsy
 def test_plot_main_fails_on_a_missing_bag(tmp_path, capsys):
     from tiny_decoupling.tools.plot import main
 
-    pytest.importorskip('tiny_decoupling.bags.bag')
     assert main([str(tmp_path / 'nothing_here')]) == 1
     assert 'plot:' in capsys.readouterr().err
 

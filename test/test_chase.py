@@ -12,7 +12,7 @@ from pathlib import Path
 from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
-from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.bags.reader import read_messages
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import planar_from_odometry
 from tiny_decoupling.nodes.plant import PlantNode

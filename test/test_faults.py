@@ -23,7 +23,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling import EXECUTABLES
-from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.bags.reader import read_messages
 from tiny_decoupling.core.control import world_velocity
 from tiny_decoupling.nodes.messages import ns_from_time, planar_from_odometry
 from tiny_decoupling.nodes.qos import CONTROL_QOS

@@ -462,7 +462,7 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
     from rclpy._rclpy_pybind11 import RCLError
     from rosgraph_msgs.msg import Clock
 
-    from tiny_decoupling.bags.bag import read_messages
+    from tiny_decoupling.bags.reader import read_messages
     from tiny_decoupling.tools.recorder import Recorder
 
     topics = {'/odom': (Odometry, odometry_cases, odometry(MS, (0.1, 1.0, 0.0), (1, 0, 0))),

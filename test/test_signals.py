@@ -25,7 +25,8 @@ from rosbags.rosbag2 import Reader
 from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling import EXECUTABLES
-from tiny_decoupling.bags.bag import BagWriter, read_messages
+from tiny_decoupling.bags.reader import read_messages
+from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.nodes.composition import STEP_TOPICS
 from tiny_decoupling.nodes.qos import CONTROL_QOS
 

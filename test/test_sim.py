@@ -10,7 +10,7 @@ import pytest
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-from tiny_decoupling.bags.bag import read_messages
+from tiny_decoupling.bags.reader import read_messages
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]

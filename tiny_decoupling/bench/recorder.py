@@ -41,7 +41,7 @@ import tempfile
 import time
 from typing import Any, Dict, List, Optional, Sequence, TextIO
 
-from tiny_decoupling.bags.bag import read_metadata
+from tiny_decoupling.bags.reader import read_metadata
 from tiny_decoupling.bench.flood import (
     flood_qos, FloodPublisher, PACED_RATE, publish, PUBLISHER_DEPTH, RUN_TIMEOUT, SCENARIOS)
 from tiny_decoupling.bench.sim_run import run_sim

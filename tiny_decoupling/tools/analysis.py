@@ -399,7 +399,7 @@ def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
     samples it holds. ``bag_dir`` holds metadata.yaml and the .mcap files; ``namespace`` is
     that of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
     """
-    from tiny_decoupling.bags.bag import read_messages
+    from tiny_decoupling.bags.reader import read_messages
 
     topics = {
         resolve_topic(namespace, ODOM_TOPIC): ('odom', ODOM_TYPE),

@@ -285,7 +285,7 @@ def _topics_hint(bag_dir):
     """Return the names of the bag's topics, to help choose --namespace; '' if unreadable."""
     from mcap.exceptions import McapError
 
-    from tiny_decoupling.bags.bag import read_metadata
+    from tiny_decoupling.bags.reader import read_metadata
 
     try:
         entries = read_metadata(bag_dir).get('topics_with_message_count') or []

@@ -373,7 +373,7 @@ def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[st
     """
     import numpy as np
 
-    from tiny_decoupling.bags.bag import read_messages
+    from tiny_decoupling.bags.reader import read_messages
     first = None
     torque_times = []
     # The first step: the first /clock in lockstep, the first odometry in realtime.

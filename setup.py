@@ -8,6 +8,10 @@ import sys
 import tempfile
 
 from setuptools import find_packages, setup
+try:
+    from setuptools.command.install_data import install_data
+except ImportError:  # setuptools before 69 has it from distutils only
+    from distutils.command.install_data import install_data
 
 from tiny_decoupling import EXECUTABLES
 
@@ -29,25 +33,29 @@ def shebang():
     return f"#!/bin/sh\n'''exec' {shlex.quote(sys.executable)} \"$0\" \"$@\"\n' '''\n"
 
 
-def executable_wrappers():
+class InstallDataWithLaunchers(install_data):
     """
-    Write one small launcher per executable for installs that bypass setup.cfg.
+    install_data, and one small launcher per executable in lib/<package>.
 
     colcon puts console scripts into lib/<package> through setup.cfg; pip puts them into
-    bin/ only. These launchers, installed as data files, give pip installs the same
-    lib/<package>/<executable> layout, which is where `ros2 run` looks. They are written to a
-    temporary directory that lives as long as this build, so no build writes into the source
-    tree.
+    bin/ only. The launchers give pip installs the same lib/<package>/<executable> layout,
+    which is where `ros2 run` looks. They are written when the data files are installed, to a
+    temporary directory of that same process, so that no build writes into the source tree.
     """
-    out = Path(tempfile.mkdtemp(prefix=f'{package_name}-launchers-'))
-    atexit.register(shutil.rmtree, out, ignore_errors=True)
-    paths = []
-    for name, module in EXECUTABLES.items():
-        path = out / name
-        path.write_text(f'{shebang()}import sys\nfrom {module} import main\nsys.exit(main())\n')
-        path.chmod(0o755)
-        paths.append(str(path))
-    return paths
+
+    def run(self) -> None:
+        """Write the launchers, add them to the data files, and install those."""
+        out = Path(tempfile.mkdtemp(prefix=f'{package_name}-launchers-'))
+        atexit.register(shutil.rmtree, out, ignore_errors=True)
+        launchers = []
+        for name, module in EXECUTABLES.items():
+            path = out / name
+            path.write_text(
+                f'{shebang()}import sys\nfrom {module} import main\nsys.exit(main())\n')
+            path.chmod(0o755)
+            launchers.append(str(path))
+        self.data_files = [*(self.data_files or []), (f'lib/{package_name}', launchers)]
+        super().run()
 
 
 setup(
@@ -59,7 +67,6 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config',
          [str(path) for path in sorted(Path('config').glob('*.yaml'))]),
-        ('lib/' + package_name, executable_wrappers()),
     ],
     install_requires=['setuptools', 'numpy', 'mcap>=1.1', 'matplotlib', 'PyYAML'],
     extras_require={
@@ -74,6 +81,7 @@ setup(
     description='Nonlinear decoupling control of a differential-drive cart, as ROS 2 nodes.',
     license='Apache-2.0',
     tests_require=['pytest'],
+    cmdclass={'install_data': InstallDataWithLaunchers},
     entry_points={
         'console_scripts': [
             f'{name} = {module}:main' for name, module in EXECUTABLES.items()

@@ -23,8 +23,10 @@ $(PKG_STAMP): $(DEPS_STAMP) $(SOURCES)
 demo: $(PKG_STAMP)
 	$(VENV)/bin/sim --params-file config/paper.yaml --duration 20 --out runs/paper
 
+# Two workers, a test file each at a time (its fixtures and processes stay together), each
+# in a ROS domain of its own.
 test: $(PKG_STAMP)
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -n 2 --dist loadfile test
 
 clean:
 	rm -rf $(VENV) build runs *.egg-info

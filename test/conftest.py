@@ -11,8 +11,14 @@ import time
 import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-# A domain of this run's own: runs side by side on one machine do not hear each other.
-os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 200))
+# A domain of this run's own: runs side by side on one machine do not hear each other, and
+# neither do the pytest-xdist workers of one run (a domain each, from the run's id).
+if 'PYTEST_XDIST_WORKER' in os.environ:
+    os.environ['ROS_DOMAIN_ID'] = str(
+        10 + int(os.environ['PYTEST_XDIST_TESTRUNUID'], 16) % 50 * 4
+        + int(os.environ['PYTEST_XDIST_WORKER'].removeprefix('gw')) % 4)
+else:
+    os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 200))
 
 
 def _fresh_context():

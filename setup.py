@@ -87,5 +87,7 @@ setup(
         'console_scripts': [
             f'{name} = {module}:main' for name, module in EXECUTABLES.items()
         ],
+        # The package's fixtures in every project's pytest (tiny_decoupling/testing.py).
+        'pytest11': [f'{package_name} = {package_name}.testing'],
     },
 )

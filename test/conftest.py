@@ -6,11 +6,17 @@ shuts it down afterwards, so nothing crosses between tests or between test runs.
 """
 
 import os
+import signal
 import time
 
 import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# A suite started in the background of a shell inherits SIGINT ignored, and so would every
+# executable it starts, which then could not be stopped as a terminal stops them: they get
+# SIGINT as a foreground process has it.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 # A domain of this run's own: runs side by side on one machine do not hear each other, and
 # neither do the pytest-xdist workers of one run (a domain each, from the run's id).
 if 'PYTEST_XDIST_WORKER' in os.environ:

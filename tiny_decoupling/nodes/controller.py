@@ -11,12 +11,19 @@ refused; commands are saturated and rate limited; the command array is ordered b
 its own model of the cart, which may differ from the plant's. The reference acceleration for
 feed-forward is derived from successive reference twists, so any Odometry source can be the
 reference (exact for constant twists).
+
+The law is one of the package's (``law: paper`` or ``io_linearization``), a class of the
+user's named ``module:Class`` and built as ``Class(cart, k0, k1, feedforward)``, or a law
+object handed to the node (``ControllerNode(law=...)``): anything whose
+``torque(q, q_dot, reference)`` returns ``(tau_right, tau_left)``.
 """
 
 from dataclasses import dataclass
+import functools
+import importlib
 import math
 import sys
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple, Type
 
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
@@ -33,7 +40,8 @@ from tiny_decoupling.nodes.session import run
 WHEELS = ['right_wheel_joint', 'left_wheel_joint']
 
 PARAMETERS = [
-    Parameter('law', 'paper', 'Tracking law', choices=tuple(LAWS)),
+    Parameter('law', 'paper', f'Tracking law: {", ".join(LAWS)}, or a class of yours as '
+              'module:Class, built as Class(cart, k0, k1, feedforward)'),
     Parameter('k0', 1000.0, 'Position gain k0 of the outer loop (1/s^2)', 0.0, 1e9),
     Parameter('k1', 100.0, 'Velocity gain k1 of the outer loop (1/s)', 0.0, 1e6),
     Parameter('feedforward', False, 'Add the reference acceleration to the outer loop'),
@@ -66,7 +74,9 @@ PARAMETERS = [
 class ControllerConfiguration:
     """The law the controller runs and the limits of its commands."""
 
-    law: Any  # a law of tiny_decoupling.core.control.LAWS
+    law: Any  # torque(q, q_dot, reference) -> (tau_right, tau_left)
+    cart: Any  # the controller's model of the cart (CartParameters)
+    gains: Tuple[float, float]  # k0, k1
     max_torque: float
     max_torque_rate: float
     input_timeout: float
@@ -76,26 +86,52 @@ class ControllerConfiguration:
     order: Tuple[int, int]  # command index -> 0 (right) or 1 (left)
 
     @staticmethod
-    def build(values: Dict[str, Any]) -> 'ControllerConfiguration':
-        """Build and validate from parameter values (ValueError names a bad one)."""
-        law_class = LAWS[values['law']]
+    def build(values: Dict[str, Any], law: Any = None) -> 'ControllerConfiguration':
+        """
+        Build and validate from parameter values (ValueError names a bad one).
+
+        ``law``, a law object, is used instead of the one the ``law`` parameter names.
+        """
+        cart = cart_parameters(values)
+        if law is None:
+            law = law_class(values['law'])(
+                cart, values['k0'], values['k1'], values['feedforward'])
         wheels, joints = list(values['wheel_joints']), list(values['joints'])
         if len(wheels) != 2 or wheels[0] == wheels[1]:
             raise ValueError('wheel_joints must name 2 different joints [right, left]')
         if sorted(joints) != sorted(wheels):
             raise ValueError(f'joints must be an ordering of wheel_joints {wheels}, got {joints}')
         return ControllerConfiguration(
-            law_class(cart_parameters(values), values['k0'], values['k1'], values['feedforward']),
-            values['max_torque'], values['max_torque_rate'], values['input_timeout'],
-            values['max_reference_jump'], values['max_odometry_jump'], values['max_clock_skew'],
+            law, cart, (values['k0'], values['k1']), values['max_torque'],
+            values['max_torque_rate'], values['input_timeout'], values['max_reference_jump'],
+            values['max_odometry_jump'], values['max_clock_skew'],
             tuple(wheels.index(name) for name in joints))
 
 
-class ControllerNode(ConfiguredNode):
-    """The two-loop tracking controller as a node."""
+def law_class(name: str) -> Type:
+    """Return the law class ``name`` says: a key of LAWS or ``module:Class``."""
+    if name in LAWS:
+        return LAWS[name]
+    module, colon, attribute = name.partition(':')
+    if not (colon and module and attribute):
+        raise ValueError(f'law must be one of {", ".join(LAWS)}, or a class as module:Class, '
+                         f'got {name!r}')
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except (ImportError, AttributeError) as error:
+        raise ValueError(f'law {name!r} cannot be imported: {error}') from None
 
-    def __init__(self, **kwargs: Any):
-        super().__init__('controller', PARAMETERS, ControllerConfiguration.build, **kwargs)
+
+class ControllerNode(ConfiguredNode):
+    """
+    The two-loop tracking controller as a node.
+
+    ``law``: a law object to run instead of the one the ``law`` parameter names.
+    """
+
+    def __init__(self, law: Any = None, **kwargs: Any):
+        super().__init__('controller', PARAMETERS,
+                         functools.partial(ControllerConfiguration.build, law=law), **kwargs)
         self._realtime = self.get_parameter('mode').value == 'realtime'
         self._period = self.get_parameter('control_period').value  # read-only
         config = self.configuration
@@ -121,10 +157,10 @@ class ControllerNode(ConfiguredNode):
 
     def on_configuration(self, configuration: ControllerConfiguration) -> None:
         """Apply changed limits; warn once if the model is not a physical cart."""
-        self.warn_once_if_not_physical(configuration.law.params)
+        self.warn_once_if_not_physical(configuration.cart)
         self._shaper.max_torque = configuration.max_torque
         self._shaper.max_torque_rate = configuration.max_torque_rate
-        self._delay_margin = delay_margin(configuration.law.k0, configuration.law.k1)
+        self._delay_margin = delay_margin(*configuration.gains)
         if self._realtime:
             for guard, max_jump in ((self._odometry_guard, configuration.max_odometry_jump),
                                     (self._reference_guard, configuration.max_reference_jump)):
@@ -224,28 +260,32 @@ class ControllerNode(ConfiguredNode):
         smoothed = self._loop_delay = (delay if self._loop_delay is None
                                        else self._loop_delay + 0.05 * (delay - self._loop_delay))
         law, margin = self.configuration.law, self._delay_margin
-        values = {'law': law.name, 'loop_delay_ms': f'{smoothed * 1e3:.1f}',
+        (k0, k1), name = self.configuration.gains, getattr(law, 'name', type(law).__name__)
+        values = {'law': name, 'loop_delay_ms': f'{smoothed * 1e3:.1f}',
                   'delay_margin_ms': f'{margin * 1e3:.1f}'}
         if smoothed <= margin:
             self.diagnostics.report(Diagnostics.OK, 'tracking', **values)
             return
         self.get_logger().warning(
             f'loop delay {smoothed * 1e3:.1f} ms is more than the {margin * 1e3:.1f} ms that '
-            f'k0 = {law.k0:g} and k1 = {law.k1:g} tolerate: the loop is unstable. Lower the '
-            'gains, or publish odometry more often', throttle_duration_sec=5.0)
+            f'k0 = {k0:g} and k1 = {k1:g} tolerate: the loop is unstable. Lower the gains, or '
+            'publish odometry more often', throttle_duration_sec=5.0)
         self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains allow',
                                 **values)
 
     def _send_law_torque(self, reference: ReferenceSample, dt: float) -> bool:
         """Send the law's torque for the newest odometry; if it is not finite, say so, send 0."""
         _, pose, twist = self._odometry
-        torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
-        finite = all(map(math.isfinite, torque))
+        try:
+            torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
+            finite = len(torque) == 2 and all(map(math.isfinite, torque))
+            fault = 'a non-finite torque'
+        except Exception as error:  # a law of the user's: the cart gets zero, the node lives
+            finite, fault = False, f'an error: {type(error).__name__}: {error}'
         if not finite:
-            self.get_logger().error('the law gave a non-finite torque; sending zero',
+            self.get_logger().error(f'the law gave {fault}; sending zero',
                                     throttle_duration_sec=1.0)
-            self.diagnostics.report(Diagnostics.ERROR, 'the law gave a non-finite torque: '
-                                    'sending zero')
+            self.diagnostics.report(Diagnostics.ERROR, f'the law gave {fault}: sending zero')
         self._publish(self._shaper.shape(torque if finite else (0.0, 0.0), dt))
         return finite
 

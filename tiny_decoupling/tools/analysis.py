@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import math
 import os
 from pathlib import Path
+from typing import Dict, Iterable, Tuple
 
 import numpy as np
 
@@ -394,19 +395,47 @@ def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
     """
     Read a run from a rosbag2 bag directory.
 
-    Missing topics give empty arrays (and a note); messages of an unexpected type or
-    torque arrays of the wrong length are skipped with a note. A bag cut short gives the
-    samples it holds. ``bag_dir`` holds metadata.yaml and the .mcap files; ``namespace`` is
-    that of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
+    A bag cut short gives the samples it holds. ``bag_dir`` holds metadata.yaml and the
+    .mcap files; for ``namespace`` and what is skipped, see :func:`run_from_messages`.
     """
     from tiny_decoupling.bags.reader import read_messages
 
-    topics = {
+    return run_from_messages(read_messages(bag_dir, topics=list(_run_topics(namespace))),
+                             namespace, source=str(Path(bag_dir)))
+
+
+def _run_topics(namespace: str) -> Dict[str, Tuple[str, str]]:
+    """Return the run's topics in ``namespace``: name -> (group, type name)."""
+    return {
         resolve_topic(namespace, ODOM_TOPIC): ('odom', ODOM_TYPE),
         resolve_topic(namespace, REFERENCE_TOPIC): ('reference', ODOM_TYPE),
         resolve_topic(namespace, TORQUE_TOPIC): ('torque', TORQUE_TYPE),
     }
-    rows, log_ns, notes = _read_rows(read_messages(bag_dir, topics=list(topics)), topics)
+
+
+def run_from_messages(messages: Iterable[Tuple[str, str, int, bytes]], namespace: str = '',
+                      source: str = '') -> RunData:
+    """
+    Make a run of serialized messages, as a bag holds them.
+
+    Parameters
+    ----------
+    messages : iterable of (topic, type name, log time in ns, CDR bytes)
+        In log-time order, as :func:`tiny_decoupling.bags.reader.read_messages` gives them;
+        other topics are passed over.
+    namespace : str
+        Namespace of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
+    source : str
+        Where the messages came from, for titles and messages.
+
+    Returns
+    -------
+    RunData
+        The run. Missing topics give empty arrays (and a note); messages of an unexpected
+        type or torque arrays of the wrong length are skipped with a note.
+
+    """
+    rows, log_ns, notes = _read_rows(messages, _run_topics(namespace))
     arrays = {}
     for group in ('odom', 'reference'):
         values = np.array(rows[group], dtype=float).reshape(-1, 6)
@@ -417,4 +446,4 @@ def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
     arrays['torque_time'] = (
         _torque_times(log_ns['odom'], arrays['odom_time'], log_ns['torque'], notes)
         if torques.size else _empty())
-    return RunData(**arrays, source=str(Path(bag_dir)), namespace=namespace, notes=notes)
+    return RunData(**arrays, source=source, namespace=namespace, notes=notes)

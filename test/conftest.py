@@ -1,52 +1,34 @@
 """
-Shared test set-up: DDS traffic stays on this machine and in a domain of the test run's own.
+The suite's set-up beyond the package's pytest plugin (tiny_decoupling.testing).
 
-Every ROS test builds its nodes on a fresh rclpy Context (the ``ros_context`` fixture) and
-shuts it down afterwards, so nothing crosses between tests or between test runs.
+The plugin gives every test its isolation (DDS on this machine, a ROS domain of the run's
+own, one per xdist worker) and the ``ros_context``, ``executor``, ``cart_loop``,
+``topic_probe`` and ``spin_until`` fixtures; this adds a second context and executors of
+either kind for the tests that need them.
 """
 
-import os
 import signal
 import time
 
 import pytest
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+from tiny_decoupling.testing import open_context
+
 # A suite started in the background of a shell inherits SIGINT ignored, and so would every
 # executable it starts, which then could not be stopped as a terminal stops them: they get
 # SIGINT as a foreground process has it.
 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
-# A domain of this run's own: runs side by side on one machine do not hear each other, and
-# neither do the pytest-xdist workers of one run (a domain each, from the run's id).
-if 'PYTEST_XDIST_WORKER' in os.environ:
-    os.environ['ROS_DOMAIN_ID'] = str(
-        10 + int(os.environ['PYTEST_XDIST_TESTRUNUID'], 16) % 50 * 4
-        + int(os.environ['PYTEST_XDIST_WORKER'].removeprefix('gw')) % 4)
-else:
-    os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 200))
-
-
-def _fresh_context():
-    import rclpy
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        yield context
-    finally:
-        context.try_shutdown()
-
-
-@pytest.fixture
-def ros_context():
-    """Yield a fresh, initialised rclpy Context, shut down after the test."""
-    yield from _fresh_context()
 
 
 @pytest.fixture
 def second_context():
     """Another context, so that a node under test and the test's own node are separate peers."""
-    yield from _fresh_context()
+    context = open_context()
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
 
 
 _EXECUTORS = []

@@ -20,7 +20,8 @@ PACKAGE = REPOSITORY / 'tiny_decoupling'
 LAYERS = ['core', 'bags', 'nodes', 'tools', 'bench']
 # Python modules that are not ROS packages -> the rosdep key package.xml names them by.
 ROSDEP_KEYS = {'numpy': 'python3-numpy', 'yaml': 'python3-yaml',
-               'matplotlib': 'python3-matplotlib', 'mcap': 'python3-mcap-pip'}
+               'matplotlib': 'python3-matplotlib', 'mcap': 'python3-mcap-pip',
+               'pytest': 'python3-pytest'}
 
 
 def modules(layer):
@@ -80,12 +81,14 @@ def test_core_imports_numpy_and_the_standard_library_only():
 def test_package_xml_declares_every_package_the_code_imports():
     root = ElementTree.parse(REPOSITORY / 'package.xml').getroot()
     declared = {element.text for element in root if element.tag in ('exec_depend', 'depend')}
+    # The pytest plugin is loaded by pytest only: what it imports is a test dependency.
+    tested = declared | {element.text for element in root if element.tag == 'test_depend'}
     missing = set()
     for path in PACKAGE.rglob('*.py'):
         for name in imports(path):
             top = name.split('.')[0]
             if top in sys.stdlib_module_names or top == 'tiny_decoupling':
                 continue
-            if ROSDEP_KEYS.get(top, top) not in declared:
+            if ROSDEP_KEYS.get(top, top) not in (tested if path.stem == 'testing' else declared):
                 missing.add(top)
     assert not missing, f'package.xml does not declare {sorted(missing)}'

@@ -1,8 +1,9 @@
-"""The package's docstrings pass ament_pep257."""
+"""The package's docstrings pass ament_pep257 (in a fresh interpreter, as test_flake8)."""
 
 from pathlib import Path
+import subprocess
+import sys
 
-from ament_pep257.main import main
 import pytest
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -11,7 +12,7 @@ CHECKED = ['tiny_decoupling', 'test', 'setup.py']
 
 @pytest.mark.linter
 @pytest.mark.pep257
-def test_pep257(monkeypatch):
-    monkeypatch.chdir(REPOSITORY)
-    rc = main(argv=CHECKED)
-    assert rc == 0, 'Found code style errors / warnings'
+def test_pep257():
+    result = subprocess.run([sys.executable, '-m', 'ament_pep257.main', *CHECKED],
+                            cwd=REPOSITORY, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, f'Found code style errors / warnings:\n{result.stdout}'

@@ -7,10 +7,15 @@ registers (entry point ``pytest11``), not from the package's own conftest.
 """
 
 from pathlib import Path
+import subprocess
+import sys
+
+from tiny_decoupling import EXECUTABLES
 
 pytest_plugins = ['pytester']
 
-PHYSICAL = Path(__file__).resolve().parents[1] / 'config' / 'physical.yaml'
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+PHYSICAL = CONFIG / 'physical.yaml'
 
 GAINS_TEST = f"""
 import pytest
@@ -77,3 +82,90 @@ def test_probes_and_spin_until_report_what_they_saw(pytester):
     result.assert_outcomes(passed=1, failed=1)
     result.stdout.fnmatch_lines(['*a million messages not met within 2 s; the probes saw:*',
                                  '*/odom: * messages, last *'])
+
+
+REPLAY_TEST = """
+from pathlib import Path
+
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+from tiny_decoupling.nodes.controller import ControllerNode
+from tiny_decoupling.tools.replay import Replayer
+
+BAG = Path('{bag}')
+
+
+def test_the_controller_answers_a_recorded_run(ros_context, executor, topic_probe, spin_until):
+    torques = topic_probe('/wheel_torques', Float64MultiArray)
+    # Deep queues on both ends: a bag replayed faster than recorded loses nothing.
+    controller = ControllerNode(context=ros_context,
+                                parameter_overrides=[Parameter('qos_depth', value=1000)])
+    replay = Replayer(BAG, topics=['/odom', '/reference'], rate=5.0, qos_depth=1000,
+                      wait_for_subscribers=1, context=ros_context)
+    for node in (controller, replay):
+        executor.add_node(node)
+    spin_until(replay.done.done, timeout=60.0, what='the end of the bag')
+    spin_until(lambda: len(torques) >= {steps}, timeout=10.0, what='a torque for each odometry')
+    assert all(abs(torque) <= 600.0 for message in torques.messages for torque in message.data)
+"""
+
+
+def test_a_recorded_run_replayed_into_the_controller_under_test(pytester, tmp_path):
+    run = subprocess.run(
+        [sys.executable, '-m', EXECUTABLES['sim'], '--params-file', str(CONFIG / 'paper.yaml'),
+         '--duration', '0.5', '--in-process', '--out', str(tmp_path / 'run')],
+        capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    pytester.makepyfile(test_replay_into_controller=REPLAY_TEST.format(
+        bag=tmp_path / 'run' / 'bag', steps=500))
+    result = pytester.runpytest_subprocess('-p', 'no:cacheprovider')
+    result.assert_outcomes(passed=1)
+
+
+NAMED_LAW_TEST = """
+import os
+
+
+def test_a_law_named_module_colon_class_is_built_and_runs(cart_loop):
+    loop = cart_loop(law='my_laws:Braking', overrides={'controller': {'k0': 3.0}})
+    summary = loop.run(0.2)
+    assert summary['max_abs_torque_nm'] == 3.0
+
+
+def test_the_run_is_in_the_domain_it_was_given():
+    assert os.environ['ROS_DOMAIN_ID'] == '77'
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+"""
+
+MY_LAWS = """
+class Braking:
+    '''Built by the controller as Braking(cart, k0, k1, feedforward): k0 N m on each wheel.'''
+
+    def __init__(self, cart, k0, k1, feedforward):
+        self.level = k0
+
+    def torque(self, q, q_dot, reference):
+        return (-self.level, -self.level)
+"""
+
+
+def test_a_law_named_by_module_and_class_and_a_domain_given(pytester):
+    pytester.makepyfile(my_laws=MY_LAWS, test_named=NAMED_LAW_TEST)
+    result = pytester.runpytest_subprocess('-p', 'no:cacheprovider', '--ros-domain-id', '77')
+    result.assert_outcomes(passed=2)
+
+
+class RaisingLaw:
+    """A law with a bug in it."""
+
+    def torque(self, q, q_dot, reference):
+        raise ZeroDivisionError('the law divided by zero')
+
+
+def test_a_law_that_raises_sends_zero_torque_and_says_so(cart_loop, capfd):
+    loop = cart_loop(law=RaisingLaw())
+    summary = loop.run(0.1)
+    assert summary['max_abs_torque_nm'] == 0.0 and not summary['diverged']
+    assert 'the law gave an error: ZeroDivisionError: the law divided by zero' in (
+        capfd.readouterr().err)

@@ -32,6 +32,8 @@ DOMAINS_PER_RUN = 4
 RUNS = 50
 DOMAIN_BASE_VARIABLE = 'TINY_DECOUPLING_TEST_DOMAIN_BASE'
 CART_NODES = ('reference', 'controller', 'plant')
+# A probe's history (reliable, keep-last): deep enough that a burst is collected whole.
+PROBE_DEPTH = 10000
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -93,17 +95,19 @@ class TopicProbe:
     The messages one topic carried, collected by a subscription of a node of the test.
 
     ``messages`` holds them in arrival order: message objects of ``msg_type``, or their
-    serialized bytes with ``raw=True``.
+    serialized bytes with ``raw=True``. The subscription is reliable and PROBE_DEPTH deep
+    unless ``qos`` says otherwise.
     """
 
     def __init__(self, node: Any, topic: str, msg_type: Any, raw: bool = False,
                  qos: Any = None) -> None:
-        from tiny_decoupling.nodes.qos import CONTROL_QOS
+        from tiny_decoupling.nodes.qos import control_qos
 
         self.topic, self.msg_type = topic, msg_type
         self.messages: List[Any] = []
         self.subscription = node.create_subscription(
-            msg_type, topic, self.messages.append, qos or CONTROL_QOS, raw=raw)
+            msg_type, topic, self.messages.append, qos or control_qos(depth=PROBE_DEPTH),
+            raw=raw)
 
     def __len__(self) -> int:
         """Return how many messages arrived."""

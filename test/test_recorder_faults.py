@@ -14,7 +14,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
-from conftest import _fresh_context, make_test_executor, spin_until
+from conftest import make_test_executor, spin_until
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from nav_msgs.msg import Odometry
 import pytest
@@ -30,6 +30,7 @@ from tiny_decoupling.bags.layout import RESERVE_FILE
 from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.reindex import reindex
 from tiny_decoupling.bags.writer import BagWriter, RESERVE_SIZE
+from tiny_decoupling.testing import open_context
 from tiny_decoupling.tools.command_line import topic_argument
 from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.recorder import Recorder
@@ -65,7 +66,11 @@ def third_context():
 
     DDS refuses two types on one topic in one participant.
     """
-    yield from _fresh_context()
+    context = open_context()
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
 
 
 @pytest.mark.parametrize('order', ['stray first', 'real first', 'stray gone before'])

@@ -145,30 +145,20 @@ def test_controller_answers_each_stamp_once_with_the_law(ros_context, second_con
 
 
 @pytest.mark.parametrize('feedforward', [False, True])
-def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(ros_context, feedforward):
+def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(cart_loop, feedforward):
     """Plant, reference and controller in one executor give the closed loop of the math."""
     duration = 2.5
-    plant = PlantNode(context=ros_context, parameter_overrides=[
-        Parameter('duration', value=duration)])
-    reference = ReferenceNode(context=ros_context)
-    controller = ControllerNode(context=ros_context, parameter_overrides=[
-        Parameter('feedforward', value=feedforward)])
-    executor = make_test_executor(ros_context)
-    for node in (plant, reference, controller):
-        executor.add_node(node)
-    try:
-        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
-        assert plant.done.result() == 'finished'
-        assert plant.step_index == 2500
-        cart = CartParameters()
-        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, feedforward), Circle(),
-                                   (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
-        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
-        error = math.dist(plant.state[:2], Circle().sample(duration).pose[:2])
-        assert error < (1e-3 if feedforward else 3e-3)
-    finally:
-        for node in (plant, reference, controller):
-            node.destroy_node()
+    loop = cart_loop(overrides={'controller': {'feedforward': feedforward}}, duration=duration)
+    summary = loop.run(duration)
+    plant = loop.nodes['plant']
+    assert plant.done.result() == 'finished' and not summary['diverged']
+    assert plant.step_index == 2500
+    cart = CartParameters()
+    expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, feedforward), Circle(),
+                               (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
+    np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
+    error = math.dist(plant.state[:2], Circle().sample(duration).pose[:2])
+    assert error < (1e-3 if feedforward else 3e-3)
 
 
 @pytest.mark.parametrize('node_class, name, value, words', [
@@ -370,32 +360,21 @@ def test_plant_limits_the_torque_it_applies(ros_context, second_context):
         harness.node.destroy_node()
 
 
-def test_lockstep_diagnostics_say_what_the_nodes_do(ros_context):
+def test_lockstep_diagnostics_say_what_the_nodes_do(cart_loop, topic_probe, spin_until):
     """In lockstep, as in real time, /diagnostics says running and tracking, not 'starting'."""
     from diagnostic_msgs.msg import DiagnosticArray
-    plant = PlantNode(context=ros_context, parameter_overrides=[
-        Parameter('duration', value=0.5)])
-    reference = ReferenceNode(context=ros_context)
-    controller = ControllerNode(context=ros_context)
-    listener = rclpy.create_node('listener', context=ros_context)
-    statuses = []
-    listener.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda msg: statuses.extend((status.name, status.message) for status in msg.status), 100)
-    executor = make_test_executor(ros_context)
-    nodes = (plant, reference, controller, listener)
-    for node in nodes:
-        executor.add_node(node)
-    try:
-        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
-        assert plant.done.result() == 'finished'
-        # What each says now (it says it again every second, for late listeners).
-        spin_until(executor, lambda: {('/plant', 'finished: ran 500 steps'),
-                                      ('/controller', 'tracking'),
-                                      ('/reference', 'publishing')} <= set(statuses))
-    finally:
-        for node in nodes:
-            node.destroy_node()
+    diagnostics = topic_probe('/diagnostics', DiagnosticArray)
+    loop = cart_loop(duration=0.5)
+    loop.run(0.5)
+    assert loop.nodes['plant'].done.result() == 'finished'
+
+    def said():
+        return {(status.name, status.message)
+                for message in diagnostics.messages for status in message.status}
+    # What each says now (it says it again every second, for late listeners).
+    spin_until(lambda: {('/plant', 'finished: ran 500 steps'), ('/controller', 'tracking'),
+                        ('/reference', 'publishing')} <= said(),
+               timeout=20.0, what='the three nodes saying what they do')
 
 
 def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(

@@ -399,23 +399,21 @@ def test_chase_reference_survives_any_target(ros_context, request):
 
 # Over DDS, the whole loop.
 
-def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
+def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context, executor, cart_loop):
     """
     End a lockstep run where the math core does, whatever a stranger sends in the middle.
 
     The stranger sends 3 bytes on /clock and a NaN reference half-way through.
     """
-    from conftest import make_test_executor
     from rosgraph_msgs.msg import Clock
 
     from tiny_decoupling.core.closed_loop import run_closed_loop
     from tiny_decoupling.core.control import PaperLaw
 
     duration = 1.0
-    plant = PlantNode(context=ros_context, parameter_overrides=[
-        Parameter('duration', value=duration)])
-    reference = ReferenceNode(context=ros_context)
-    controller = ControllerNode(context=ros_context)
+    loop = cart_loop(duration=duration)
+    plant, reference, controller = (loop.nodes[name] for name in ('plant', 'reference',
+                                                                  'controller'))
     stranger = rclpy.create_node('stranger', context=ros_context)
     clock = stranger.create_publisher(Clock, '/clock', CONTROL_QOS)
     nan_reference = stranger.create_publisher(Odometry, 'reference', CONTROL_QOS)
@@ -433,12 +431,9 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
 
     stranger.create_subscription(JointState, 'joint_states', on_joint_state, CONTROL_QOS,
                                  raw=True)
-    executor = make_test_executor(ros_context)
-    nodes = (plant, reference, controller, stranger)
-    for node in nodes:
-        executor.add_node(node)
+    executor.add_node(stranger)
     try:
-        executor.spin_until_future_complete(plant.done, timeout_sec=60.0)
+        loop.run(duration)
         assert plant.done.result() == 'finished' and sent
         assert reference.diagnostics.drops.counts == {'/clock': 1}
         assert controller.diagnostics.drops.counts == {'reference': 1}
@@ -447,8 +442,8 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context):
                                    (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
         assert plant.state == pytest.approx(tuple(expected.state[-1]), rel=1e-9, abs=1e-12)
     finally:
-        for node in nodes:
-            node.destroy_node()
+        executor.remove_node(stranger)
+        stranger.destroy_node()
 
 
 def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(

@@ -2,23 +2,16 @@
 The suite's set-up beyond the package's pytest plugin (tiny_decoupling.testing).
 
 The plugin gives every test its isolation (DDS on this machine, a ROS domain of the run's
-own, one per xdist worker) and the ``ros_context``, ``executor``, ``cart_loop``,
-``topic_probe`` and ``spin_until`` fixtures; this adds a second context and executors of
-either kind for the tests that need them.
+own, one per xdist worker, SIGINT as a foreground process has it) and the ``ros_context``,
+``executor``, ``cart_loop``, ``topic_probe`` and ``spin_until`` fixtures; this adds a second
+context and executors of either kind for the tests that need them.
 """
 
-import signal
 import time
 
 import pytest
 
 from tiny_decoupling.testing import open_context
-
-# A suite started in the background of a shell inherits SIGINT ignored, and so would every
-# executable it starts, which then could not be stopped as a terminal stops them: they get
-# SIGINT as a foreground process has it.
-if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture

@@ -20,6 +20,7 @@ domain. rclpy is imported when a fixture is first used, not when pytest loads th
 """
 
 import os
+import signal
 import time
 from typing import Any, Callable, Dict, List, Mapping, Optional
 
@@ -47,6 +48,11 @@ def pytest_configure(config: pytest.Config) -> None:
     """Keep the run's DDS traffic on this machine and in a domain of its own."""
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ.pop('ROS_STATIC_PEERS', None)
+    # A run started in the background of a shell inherits SIGINT ignored, and so would every
+    # executable a test starts, which then could not be stopped as a terminal stops it: they
+    # get SIGINT as a foreground process has it.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     domain = config.getoption('ros_domain_id')
     if domain is None:
         # The first process of the run (the xdist controller, if any) picks the base; its
@@ -238,8 +244,14 @@ class CartLoop:
             executor.add_node(node)
         self._messages: List[tuple] = []
         self._recorder = self._record(context)
-        self._target_ns = None
-        self._reached = None
+        self._target_ns = 0
+        self._reached = None  # a Future of the current run(), done at its target
+        self._wall_time = 0.0  # s spent in run()
+        self.nodes['plant'].done.add_done_callback(lambda _: self._reach())
+
+    def _reach(self) -> None:
+        if self._reached is not None and not self._reached.done():
+            self._reached.set_result(True)
 
     def _record(self, context: Any) -> Any:
         """Subscribe to the loop's topics, keeping each message as a bag keeps it."""
@@ -262,10 +274,8 @@ class CartLoop:
 
     def _keep(self, topic: str, type_name: str, data: bytes) -> None:
         self._messages.append((topic, type_name, time.monotonic_ns(), data))
-        plant = self.nodes['plant']
-        if self._reached is not None and not self._reached.done() and (
-                plant.done.done() or plant.sim_time_ns >= self._target_ns):
-            self._reached.set_result(True)
+        if self.nodes['plant'].sim_time_ns >= self._target_ns:
+            self._reach()
 
     def run(self, seconds: float) -> Dict[str, Any]:
         """
@@ -279,8 +289,8 @@ class CartLoop:
         plant = self.nodes['plant']
         self._target_ns = plant.sim_time_ns + round(seconds * 1e9)
         self._reached = Future()
-        plant.done.add_done_callback(
-            lambda _: self._reached.done() or self._reached.set_result(True))
+        if plant.done.done():
+            self._reach()
         started, step, last_progress = time.monotonic(), plant.step_index, time.monotonic()
         while not self._reached.done():
             self._executor.spin_until_future_complete(self._reached, timeout_sec=1.0)
@@ -289,7 +299,7 @@ class CartLoop:
             elif time.monotonic() - last_progress > self.STALL_TIMEOUT:
                 pytest.fail(f'the lockstep loop made no step for {self.STALL_TIMEOUT:g} s, at '
                             f'step {step}', pytrace=False)
-        self._wall_time = getattr(self, '_wall_time', 0.0) + time.monotonic() - started
+        self._wall_time += time.monotonic() - started
         return self.summary()
 
     @property
@@ -312,7 +322,7 @@ class CartLoop:
         plant = self.nodes['plant']
         summary = summarize(self.samples)
         diverged = plant.done.done() and plant.done.result() == 'diverged'
-        wall = getattr(self, '_wall_time', 0.0)
+        wall = self._wall_time
         simulated = plant.sim_time_ns * 1e-9
         summary.update({
             'diverged': diverged,

@@ -9,7 +9,6 @@ arguments alike and the lockstep run is the same, without five processes to star
 import math
 from pathlib import Path
 
-from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 from tiny_decoupling.bags.reader import read_messages
@@ -42,9 +41,9 @@ NODES = [
 ]
 
 
-def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path):
+def test_second_cart_on_the_circle_is_chased_by_the_first(
+        ros_context, executor, spin_until, tmp_path):
     recorder = Recorder(tmp_path / 'bag', dict(TOPICS), context=ros_context)
-    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     nodes = [node_class(context=ros_context, cli_args=[
         '--ros-args', '-r', f'__ns:={namespace}', '--params-file', PARAMS, '-p',
@@ -53,8 +52,9 @@ def test_second_cart_on_the_circle_is_chased_by_the_first(ros_context, tmp_path)
     for node in nodes:
         executor.add_node(node)
     try:
-        spin_until(executor, lambda: all(plant.done.done() for plant in plants)
-                   and recorder.message_counts['/cart1/wheel_torques'] >= STEPS, timeout=120)
+        spin_until(lambda: all(plant.done.done() for plant in plants)
+                   and recorder.message_counts['/cart1/wheel_torques'] >= STEPS, timeout=120,
+                   what='both plants finishing and the recorder holding every torque')
         assert [plant.done.result() for plant in plants] == ['finished'] * 2
         assert [plant.exit_code for plant in plants] == [0, 0]
     finally:

@@ -4,9 +4,7 @@ from pathlib import Path
 import re
 import signal
 import subprocess
-import time
 
-from conftest import make_test_executor
 import numpy as np
 import pytest
 from tiny_decoupling.core.closed_loop import run_closed_loop
@@ -74,27 +72,24 @@ def test_command_line_carries_namespace_remaps_and_parameters():
     assert 'mass:=10.0' in arguments and 'initial_pose:=[0.1, 1.0, 0.0]' in arguments
 
 
-def test_composed_fleet_runs_every_cart_in_one_lockstep(ros_context):
+def test_composed_fleet_runs_every_cart_in_one_lockstep(ros_context, executor, spin_until):
     """Three carts on one executor, each exactly the paper's run."""
     steps = 300
     nodes = [create_node(spec, PAPER, ros_context) for spec in run_nodes(3, duration=0.3)]
-    executor = make_test_executor(ros_context)
     plants = [node for node in nodes if node.get_name() == 'plant']
     assert [plant.get_namespace() for plant in plants] == ['/cart1', '/cart2', '/cart0']
     for node in nodes:
         executor.add_node(node)
     try:
-        deadline = time.monotonic() + 60.0
-        while not all(plant.done.done() for plant in plants):
-            assert time.monotonic() < deadline, 'the fleet did not finish in time'
-            executor.spin_once(timeout_sec=0.1)
+        spin_until(lambda: all(plant.done.done() for plant in plants), timeout=60.0,
+                   what='the fleet finishing')
         assert [plant.step_index for plant in plants] == [steps] * 3
         expected = paper_state(0.3)
         for plant in plants:
             np.testing.assert_allclose(plant.state, expected, rtol=1e-6, atol=1e-8)
     finally:
-        executor.shutdown()
         for node in nodes:
+            executor.remove_node(node)
             node.destroy_node()
 
 

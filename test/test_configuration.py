@@ -12,7 +12,6 @@ from pathlib import Path
 import subprocess
 import sys
 
-from conftest import make_test_executor, spin_until
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -134,15 +133,12 @@ def test_good_ros_arguments_pass_and_give_the_params_files():
                                          [str(CONFIG / 'paper.yaml')])
 
 
-def test_integers_given_to_float_parameters_stay_doubles(ros_context, second_context):
+def test_integers_given_to_float_parameters_stay_doubles(ros_context, executor, peer):
     """`-p k0:=1000` at start; set_parameters and `ros2 param set /controller k0 1000` later."""
     controller = ControllerNode(context=ros_context,
                                 cli_args=['--ros-args', '-p', 'k0:=1000', '-p', 'mass:=12',
                                           '-p', 'reference_buffer:=32'])
-    client_node = Node('param_client', context=second_context)
-    executors = [make_test_executor(ros_context), make_test_executor(second_context, 'single')]
-    executors[0].add_node(controller)
-    executors[1].add_node(client_node)
+    executor.add_node(controller)
     try:
         for name, value in (('k0', 1000.0), ('mass', 12.0)):
             assert controller.get_parameter(name).type_ == Parameter.Type.DOUBLE
@@ -154,22 +150,16 @@ def test_integers_given_to_float_parameters_stay_doubles(ros_context, second_con
         assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
         assert controller.configuration.law.k0 == 2000.0
         # What `ros2 param set /controller k0 1000` sends: an INTEGER over the service.
-        client = AsyncParameterClient(client_node, '/controller')
-
-        def spin(condition):
-            def step():
-                executors[0].spin_once(timeout_sec=0.005)
-                return condition()
-            spin_until(executors[1], step)
-        spin(lambda: client.services_are_ready())
+        client = AsyncParameterClient(peer.node, '/controller')
+        peer.spin_until(client.services_are_ready, what="the controller's parameter services")
         future = client.set_parameters([Parameter('k0', value=1000)])
-        spin(future.done)
+        peer.spin_until(future.done, what='the answer to set_parameters')
         assert future.result().results[0].successful
         assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
         assert controller.get_parameter('k0').value == 1000.0
     finally:
+        executor.remove_node(controller)
         controller.destroy_node()
-        client_node.destroy_node()
 
 
 def test_unknown_parameters_and_sections_are_warned_by_name(ros_context, tmp_path):

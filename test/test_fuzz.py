@@ -447,13 +447,13 @@ def test_a_malformed_clock_and_a_nan_reference_change_nothing(ros_context, execu
 
 
 def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
-        ros_context, second_context, tmp_path):
+        ros_context, executor, peer, tmp_path):
     """
     Record malformed messages byte for byte (a bag is a record of the wire).
 
-    Nothing ends the recorder, and its bag closes and reads back.
+    Nothing ends the recorder, and its bag closes and reads back. The stranger sending them is
+    the suite's peer, a participant of its own.
     """
-    from conftest import make_test_executor, spin_until
     from rclpy._rclpy_pybind11 import RCLError
     from rosgraph_msgs.msg import Clock
 
@@ -464,25 +464,17 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
               '/wheel_torques': (Float64MultiArray, torque_cases,
                                  Float64PairWriter().pack(1.0, -1.0)),
               '/clock': (Clock, clock_cases, ClockWriter().pack(MS))}
-    stranger = rclpy.create_node('stranger', context=second_context)
-    publishers = {topic: stranger.create_publisher(msg_type, topic, CONTROL_QOS)
+    publishers = {topic: peer.node.create_publisher(msg_type, topic, CONTROL_QOS)
                   for topic, (msg_type, _, _) in topics.items()}
     recorder = Recorder(tmp_path / 'bag', {
         '/odom': 'nav_msgs/msg/Odometry', '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
         '/clock': 'rosgraph_msgs/msg/Clock'}, context=ros_context)
-    executors = [make_test_executor(ros_context), make_test_executor(second_context, 'single')]
-    executors[0].add_node(recorder)
-    executors[1].add_node(stranger)
-
-    def spin(condition):
-        def step():
-            executors[1].spin_once(timeout_sec=0.0)
-            return condition()
-        spin_until(executors[0], step)
-
+    executor.add_node(recorder)
     sent = {topic: [] for topic in topics}
     try:
-        spin(lambda: all(count == 1 for count in recorder.matched_publishers().values()))
+        peer.spin_until(lambda: all(
+            count == 1 for count in recorder.matched_publishers().values()),
+            what="the recorder matching the stranger's publishers")
         for topic, (_, make_cases, valid) in topics.items():
             # Every 13th case, the valid message last; what the middleware refuses to send
             # (Fast DDS: payloads too short for a CDR header) never reaches anyone.
@@ -494,7 +486,8 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
                 except RCLError:
                     continue
                 sent[topic].append(data)
-                spin(lambda: recorder.message_counts[topic] == len(sent[topic]))
+                peer.spin_until(lambda: recorder.message_counts[topic] == len(sent[topic]),
+                                what=f'the recorder holding case {len(sent[topic])} of {topic}')
         recorder.close()
         recorded = {topic: [] for topic in topics}
         for topic, _, _, data in read_messages(tmp_path / 'bag'):
@@ -502,5 +495,5 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
         assert recorded == sent
         assert sum(map(len, sent.values())) > 500
     finally:
+        executor.remove_node(recorder)
         recorder.destroy_node()
-        stranger.destroy_node()

@@ -13,11 +13,11 @@ import subprocess
 import sys
 import time
 
-from conftest import make_test_executor
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -104,17 +104,26 @@ class Observer:
 
 
 @pytest.fixture
-def loop(ros_context, tmp_path):
+def plain_executor(ros_context):
+    """Yield a SingleThreadedExecutor on the test's context, shut down after the test."""
+    # The plain executor: with one EventsExecutor taking some 2,500 messages a second here,
+    # a subscription now and then never saw a message; at these rates the plain one keeps up.
+    executor = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
+
+
+@pytest.fixture
+def loop(ros_context, plain_executor, tmp_path):
     observer = Observer(ros_context)
     recorder = Recorder(tmp_path / 'bag', {
         '/odom': 'nav_msgs/msg/Odometry', '/reference': 'nav_msgs/msg/Odometry',
         '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
         '/joint_states': 'sensor_msgs/msg/JointState'}, context=ros_context)
-    # The plain executor: with one EventsExecutor taking some 2,500 messages a second here,
-    # a subscription now and then never saw a message; at these rates the plain one keeps up.
-    executor = make_test_executor(ros_context, 'single')
-    executor.add_node(observer.node)
-    executor.add_node(recorder)
+    plain_executor.add_node(observer.node)
+    plain_executor.add_node(recorder)
     observer.start = lambda name: start(name, tmp_path)
     processes = {name: observer.start(name) for name in ('reference', 'controller', 'plant')}
 
@@ -125,7 +134,7 @@ def loop(ros_context, tmp_path):
             for name, process in processes.items():
                 assert process.poll() is None or process.returncode == -9, (
                     f'{name} died: {(tmp_path / (name + ".log")).read_text()}')
-            executor.spin_once(timeout_sec=0.01)
+            plain_executor.spin_once(timeout_sec=0.01)
 
     observer.spin_until, observer.processes = spin_until, processes
     try:

@@ -3,7 +3,6 @@
 import math
 import re
 
-from conftest import make_test_executor, spin_until
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
@@ -24,124 +23,85 @@ from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.nodes.qos import CONTROL_QOS
 from tiny_decoupling.nodes.reference import ReferenceNode
 from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.testing import TopicProbe
 
 
-class Harness:
-    """A test node on its own context that records what it receives, per topic."""
-
-    def __init__(self, context, subscriptions):
-        self.node = rclpy.create_node('harness', context=context)
-        self.received = {topic: [] for topic in subscriptions}
-        for topic, msg_type in subscriptions.items():
-            self.node.create_subscription(
-                msg_type, topic, lambda msg, topic=topic: self.received[topic].append(msg),
-                CONTROL_QOS)
-
-    def publisher(self, msg_type, topic):
-        return self.node.create_publisher(msg_type, topic, CONTROL_QOS)
+def publisher(topic_probe, msg_type, topic):
+    """Return a publisher of the test's own node, with the nodes' QoS."""
+    return topic_probe.node.create_publisher(msg_type, topic, CONTROL_QOS)
 
 
-def spin_pair(node, node_context, harness, harness_context):
-    # The node under test on the package's executor, the test's own node on the plain one.
-    executors = [make_test_executor(node_context), make_test_executor(harness_context, 'single')]
-    executors[0].add_node(node)
-    executors[1].add_node(harness.node)
-    return executors
-
-
-def spin_both(executors, condition, timeout=20.0):
-    def step():
-        executors[0].spin_once(timeout_sec=0.005)
-        return condition()
-    spin_until(executors[1], step, timeout)
-
-
-def test_plant_answers_torques_with_odometry(ros_context, second_context):
+def test_plant_answers_torques_with_odometry(ros_context, executor, topic_probe, spin_until):
     plant = PlantNode(context=ros_context)
-    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
-    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
-    executors = spin_pair(plant, ros_context, harness, second_context)
-    try:
-        # The plant starts once /clock and odom are matched, with step 0: the cart at rest.
-        spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and len(harness.received['/clock']) == 1
-                  and torques.get_subscription_count() == 1)
-        stamp, pose, twist = planar_from_odometry(harness.received['odom'][0])
-        assert stamp == 0 and pose == pytest.approx((0.1, 1.0, 0.0)) and twist == (0, 0, 0)
-        assert harness.received['/clock'][0].clock.sec == 0
-        # Equal torques: straight acceleration (tau_r + tau_l) / (rho m) = 4 m/s^2.
-        torques.publish(Float64MultiArray(data=[1.0, 1.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 2)
-        stamp, pose, twist = planar_from_odometry(harness.received['odom'][1])
-        assert stamp == 1_000_000
-        assert twist[0] == pytest.approx(4e-3) and twist[2] == 0.0
-        assert pose[0] == pytest.approx(0.1 + 0.5 * 4.0 * 1e-6)
-        # Malformed commands are dropped, counted, and the step waits for a valid torque.
-        for bad in ([1.0, math.nan], [1.0, 1.0, 1.0], [math.inf, 0.0]):
-            torques.publish(Float64MultiArray(data=bad))
-        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 3)
-        assert plant.diagnostics.drops.counts == {'wheel_torques': 3}
-        assert planar_from_odometry(harness.received['odom'][2])[2][0] == pytest.approx(4e-3)
-        assert plant.step_index == 2
-    finally:
-        plant.destroy_node()
-        harness.node.destroy_node()
+    executor.add_node(plant)
+    odom, clock = topic_probe('odom', Odometry), topic_probe('/clock', Clock)
+    torques = publisher(topic_probe, Float64MultiArray, 'wheel_torques')
+    # The plant starts once /clock and odom are matched, with step 0: the cart at rest.
+    spin_until(lambda: len(odom) == 1 and len(clock) == 1
+               and torques.get_subscription_count() == 1, what='step 0')
+    stamp, pose, twist = planar_from_odometry(odom.messages[0])
+    assert stamp == 0 and pose == pytest.approx((0.1, 1.0, 0.0)) and twist == (0, 0, 0)
+    assert clock.messages[0].clock.sec == 0
+    # Equal torques: straight acceleration (tau_r + tau_l) / (rho m) = 4 m/s^2.
+    torques.publish(Float64MultiArray(data=[1.0, 1.0]))
+    spin_until(lambda: len(odom) == 2, what='step 1')
+    stamp, pose, twist = planar_from_odometry(odom.messages[1])
+    assert stamp == 1_000_000
+    assert twist[0] == pytest.approx(4e-3) and twist[2] == 0.0
+    assert pose[0] == pytest.approx(0.1 + 0.5 * 4.0 * 1e-6)
+    # Malformed commands are dropped, counted, and the step waits for a valid torque.
+    for bad in ([1.0, math.nan], [1.0, 1.0, 1.0], [math.inf, 0.0]):
+        torques.publish(Float64MultiArray(data=bad))
+    torques.publish(Float64MultiArray(data=[0.0, 0.0]))
+    spin_until(lambda: len(odom) == 3, what='step 2')
+    assert plant.diagnostics.drops.counts == {'wheel_torques': 3}
+    assert planar_from_odometry(odom.messages[2])[2][0] == pytest.approx(4e-3)
+    assert plant.step_index == 2
 
 
-def test_reference_answers_the_clock(ros_context, second_context):
-    reference = ReferenceNode(context=ros_context)
-    harness = Harness(second_context, {'reference': Odometry})
-    clock = harness.publisher(Clock, '/clock')
-    executors = spin_pair(reference, ros_context, harness, second_context)
-    try:
-        spin_both(executors, lambda: clock.get_subscription_count() == 1)
-        clock.publish(Clock(clock=time_from_ns(1_500_000_000)))
-        spin_both(executors, lambda: len(harness.received['reference']) == 1)
-        stamp, pose, twist = planar_from_odometry(harness.received['reference'][0])
-        expected = Circle().sample(1.5)
-        assert stamp == 1_500_000_000
-        np.testing.assert_allclose(pose, expected.pose, atol=1e-12)
-        np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
-    finally:
-        reference.destroy_node()
-        harness.node.destroy_node()
+def test_reference_answers_the_clock(ros_context, executor, topic_probe, spin_until):
+    executor.add_node(ReferenceNode(context=ros_context))
+    reference = topic_probe('reference', Odometry)
+    clock = publisher(topic_probe, Clock, '/clock')
+    spin_until(lambda: clock.get_subscription_count() == 1, what='the reference on /clock')
+    clock.publish(Clock(clock=time_from_ns(1_500_000_000)))
+    spin_until(lambda: len(reference) == 1, what='a reference')
+    stamp, pose, twist = planar_from_odometry(reference.messages[0])
+    expected = Circle().sample(1.5)
+    assert stamp == 1_500_000_000
+    np.testing.assert_allclose(pose, expected.pose, atol=1e-12)
+    np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
 
 
-def test_controller_answers_each_stamp_once_with_the_law(ros_context, second_context):
-    controller = ControllerNode(context=ros_context)
-    harness = Harness(second_context, {'wheel_torques': Float64MultiArray})
-    odometry = harness.publisher(Odometry, 'odom')
-    reference = harness.publisher(Odometry, 'reference')
-    executors = spin_pair(controller, ros_context, harness, second_context)
+def test_controller_answers_each_stamp_once_with_the_law(
+        ros_context, executor, topic_probe, spin_until):
+    executor.add_node(ControllerNode(context=ros_context))
+    torques = topic_probe('wheel_torques', Float64MultiArray)
+    odometry = publisher(topic_probe, Odometry, 'odom')
+    reference = publisher(topic_probe, Odometry, 'reference')
     cart = make_odometry('odom', 'base_link')
     target = make_odometry('odom', 'reference')
     sample = Circle().sample(0.25)
     pose, twist = (0.3, 1.1, 0.2), (0.5, 0.1, 0.1)
-    try:
-        spin_both(executors, lambda: odometry.get_subscription_count() == 1
-                  and reference.get_subscription_count() == 1)
-        # A reference of another stamp is not an answerable pair.
-        reference.publish(fill_odometry(target, time_from_ns(0), sample.pose, sample.twist))
-        stamp = time_from_ns(250_000_000)
-        odometry.publish(fill_odometry(cart, stamp, pose, twist))
-        reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
-        odometry.publish(fill_odometry(cart, stamp, pose, twist))  # a repeat: no second answer
-        spin_both(executors, lambda: len(harness.received['wheel_torques']) >= 1)
-        law = PaperLaw(CartParameters(), 1000.0, 100.0)
-        expected = law.torque(pose, world_velocity(pose, twist),
-                              ReferenceSample(sample.pose, sample.twist, (0.0, 0.0, 0.0)))
-        np.testing.assert_allclose(harness.received['wheel_torques'][0].data, expected,
-                                   rtol=1e-9)
-        # The next stamp is answered; the repeat of the last one never was.
-        stamp = time_from_ns(251_000_000)
-        odometry.publish(fill_odometry(cart, stamp, pose, twist))
-        reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
-        spin_both(executors, lambda: len(harness.received['wheel_torques']) >= 2)
-        assert len(harness.received['wheel_torques']) == 2
-    finally:
-        controller.destroy_node()
-        harness.node.destroy_node()
+    spin_until(lambda: odometry.get_subscription_count() == 1
+               and reference.get_subscription_count() == 1, what='the controller subscribed')
+    # A reference of another stamp is not an answerable pair.
+    reference.publish(fill_odometry(target, time_from_ns(0), sample.pose, sample.twist))
+    stamp = time_from_ns(250_000_000)
+    odometry.publish(fill_odometry(cart, stamp, pose, twist))
+    reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
+    odometry.publish(fill_odometry(cart, stamp, pose, twist))  # a repeat: no second answer
+    spin_until(lambda: len(torques) >= 1, what='a torque')
+    law = PaperLaw(CartParameters(), 1000.0, 100.0)
+    expected = law.torque(pose, world_velocity(pose, twist),
+                          ReferenceSample(sample.pose, sample.twist, (0.0, 0.0, 0.0)))
+    np.testing.assert_allclose(torques.messages[0].data, expected, rtol=1e-9)
+    # The next stamp is answered; the repeat of the last one never was.
+    stamp = time_from_ns(251_000_000)
+    odometry.publish(fill_odometry(cart, stamp, pose, twist))
+    reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
+    spin_until(lambda: len(torques) >= 2, what='a second torque')
+    assert len(torques) == 2
 
 
 @pytest.mark.parametrize('feedforward', [False, True])
@@ -247,117 +207,94 @@ def test_io_linearization_needs_point_c_ahead_of_the_axle(ros_context):
     ('figure_eight', {'size': 3.0, 'period': 12.0}),
     ('sinusoid', {'linear_velocity': 1.0, 'amplitude': 0.4, 'period': 4.0}),
 ])
-def test_reference_shapes_answer_the_clock(ros_context, second_context, shape, values):
+def test_reference_shapes_answer_the_clock(
+        ros_context, executor, topic_probe, spin_until, shape, values):
     overrides = [Parameter('shape', value=shape), Parameter('initial_pose', value=[1.0, 2.0, 0.5])]
     overrides += [Parameter(name, value=value) for name, value in values.items()]
-    reference = ReferenceNode(context=ros_context, parameter_overrides=overrides)
-    harness = Harness(second_context, {'reference': Odometry})
-    clock = harness.publisher(Clock, '/clock')
-    executors = spin_pair(reference, ros_context, harness, second_context)
-    try:
-        spin_both(executors, lambda: clock.get_subscription_count() == 1)
-        clock.publish(Clock(clock=time_from_ns(2_250_000_000)))
-        spin_both(executors, lambda: len(harness.received['reference']) == 1)
-        _, pose, twist = planar_from_odometry(harness.received['reference'][0])
-        expected = make_reference(shape, initial_pose=(1.0, 2.0, 0.5), **values).sample(2.25)
-        np.testing.assert_allclose(pose[:2], expected.pose[:2], atol=1e-12)
-        assert wrap_angle(pose[2] - expected.pose[2]) == pytest.approx(0.0, abs=1e-9)
-        np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
-    finally:
-        reference.destroy_node()
-        harness.node.destroy_node()
+    executor.add_node(ReferenceNode(context=ros_context, parameter_overrides=overrides))
+    reference = topic_probe('reference', Odometry)
+    clock = publisher(topic_probe, Clock, '/clock')
+    spin_until(lambda: clock.get_subscription_count() == 1, what='the reference on /clock')
+    clock.publish(Clock(clock=time_from_ns(2_250_000_000)))
+    spin_until(lambda: len(reference) == 1, what='a reference')
+    _, pose, twist = planar_from_odometry(reference.messages[0])
+    expected = make_reference(shape, initial_pose=(1.0, 2.0, 0.5), **values).sample(2.25)
+    np.testing.assert_allclose(pose[:2], expected.pose[:2], atol=1e-12)
+    assert wrap_angle(pose[2] - expected.pose[2]) == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(twist, expected.twist, atol=1e-12)
 
 
-def test_chase_reference_passes_the_target_on(ros_context, second_context):
-    reference = ReferenceNode(context=ros_context, parameter_overrides=[
-        Parameter('shape', value='chase'), Parameter('target_topic', value='/leader/odom')])
-    harness = Harness(second_context, {'reference': Odometry})
-    target = harness.publisher(Odometry, '/leader/odom')
-    executors = spin_pair(reference, ros_context, harness, second_context)
+def test_chase_reference_passes_the_target_on(ros_context, executor, topic_probe, spin_until):
+    executor.add_node(ReferenceNode(context=ros_context, parameter_overrides=[
+        Parameter('shape', value='chase'), Parameter('target_topic', value='/leader/odom')]))
+    reference = topic_probe('reference', Odometry)
+    target = publisher(topic_probe, Odometry, '/leader/odom')
     leader = make_odometry('odom', 'leader/base_link')
-    try:
-        spin_both(executors, lambda: target.get_subscription_count() == 1)
-        target.publish(fill_odometry(leader, time_from_ns(7), (1.0, 2.0, 0.3), (1.0, 0.1, 0.1)))
-        leader.pose.pose.orientation.w = 5.0  # not a unit quaternion: dropped
-        target.publish(leader)
-        target.publish(fill_odometry(leader, time_from_ns(8), (1.1, 2.0, 0.3), (1.0, 0.1, 0.1)))
-        spin_both(executors, lambda: len(harness.received['reference']) == 2)
-        stamps = [planar_from_odometry(m)[0] for m in harness.received['reference']]
-        assert stamps == [7, 8]
-        assert harness.received['reference'][0].child_frame_id == 'reference'
-    finally:
-        reference.destroy_node()
-        harness.node.destroy_node()
+    spin_until(lambda: target.get_subscription_count() == 1, what='the reference on the target')
+    target.publish(fill_odometry(leader, time_from_ns(7), (1.0, 2.0, 0.3), (1.0, 0.1, 0.1)))
+    leader.pose.pose.orientation.w = 5.0  # not a unit quaternion: dropped
+    target.publish(leader)
+    target.publish(fill_odometry(leader, time_from_ns(8), (1.1, 2.0, 0.3), (1.0, 0.1, 0.1)))
+    spin_until(lambda: len(reference) == 2, what='two references')
+    assert [planar_from_odometry(m)[0] for m in reference.messages] == [7, 8]
+    assert reference.messages[0].child_frame_id == 'reference'
 
 
-def test_controller_saturates_its_command(ros_context, second_context):
-    controller = ControllerNode(context=ros_context, parameter_overrides=[
-        Parameter('max_torque', value=20.0)])
-    harness = Harness(second_context, {'wheel_torques': Float64MultiArray})
-    odometry = harness.publisher(Odometry, 'odom')
-    reference = harness.publisher(Odometry, 'reference')
-    executors = spin_pair(controller, ros_context, harness, second_context)
-    try:
-        spin_both(executors, lambda: odometry.get_subscription_count() == 1
-                  and reference.get_subscription_count() == 1)
-        sample = Circle().sample(0.0)
-        reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
-                                        sample.pose, sample.twist))
-        odometry.publish(fill_odometry(make_odometry('odom', 'base_link'), time_from_ns(0),
-                                       (0.1, 1.0, 0.0), (0.0, 0.0, 0.0)))
-        spin_both(executors, lambda: len(harness.received['wheel_torques']) == 1)
-        # Unsaturated this is (512.5, -387.5) N m (see wheel_torques.png of the paper run).
-        assert list(harness.received['wheel_torques'][0].data) == [20.0, -20.0]
-    finally:
-        controller.destroy_node()
-        harness.node.destroy_node()
+def test_controller_saturates_its_command(ros_context, executor, topic_probe, spin_until):
+    executor.add_node(ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('max_torque', value=20.0)]))
+    torques = topic_probe('wheel_torques', Float64MultiArray)
+    odometry = publisher(topic_probe, Odometry, 'odom')
+    reference = publisher(topic_probe, Odometry, 'reference')
+    spin_until(lambda: odometry.get_subscription_count() == 1
+               and reference.get_subscription_count() == 1, what='the controller subscribed')
+    sample = Circle().sample(0.0)
+    reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
+                                    sample.pose, sample.twist))
+    odometry.publish(fill_odometry(make_odometry('odom', 'base_link'), time_from_ns(0),
+                                   (0.1, 1.0, 0.0), (0.0, 0.0, 0.0)))
+    spin_until(lambda: len(torques) == 1, what='a torque')
+    # Unsaturated this is (512.5, -387.5) N m (see wheel_torques.png of the paper run).
+    assert list(torques.messages[0].data) == [20.0, -20.0]
 
 
-def test_plant_stops_as_diverged_beyond_the_error_bound(ros_context, second_context):
+def test_plant_stops_as_diverged_beyond_the_error_bound(
+        ros_context, executor, topic_probe, spin_until):
     plant = PlantNode(context=ros_context, parameter_overrides=[
         Parameter('max_position_error', value=0.5)])
-    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
-    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
-    reference = harness.publisher(Odometry, 'reference')
-    executors = spin_pair(plant, ros_context, harness, second_context)
-    try:
-        spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and torques.get_subscription_count() == 1)
-        # The plant reads reference from its first torque on (see PlantNode._watch_reference).
-        assert reference.get_subscription_count() == 0
-        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 2
-                  and reference.get_subscription_count() == 1)
-        reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
-                                        (3.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
-        spin_both(executors, lambda: plant._reference_position is not None)
-        torques.publish(Float64MultiArray(data=[0.0, 0.0]))
-        spin_both(executors, plant.done.done)
-        assert plant.done.result() == 'diverged' and plant.exit_code == 3
-        assert len(harness.received['odom']) == 2  # nothing published after the stop
-    finally:
-        plant.destroy_node()
-        harness.node.destroy_node()
+    executor.add_node(plant)
+    odom, _ = topic_probe('odom', Odometry), topic_probe('/clock', Clock)
+    torques = publisher(topic_probe, Float64MultiArray, 'wheel_torques')
+    reference = publisher(topic_probe, Odometry, 'reference')
+    spin_until(lambda: len(odom) == 1 and torques.get_subscription_count() == 1,
+               what='step 0')
+    # The plant reads reference from its first torque on (see PlantNode._watch_reference).
+    assert reference.get_subscription_count() == 0
+    torques.publish(Float64MultiArray(data=[0.0, 0.0]))
+    spin_until(lambda: len(odom) == 2 and reference.get_subscription_count() == 1,
+               what='step 1 and the plant on reference')
+    reference.publish(fill_odometry(make_odometry('odom', 'reference'), time_from_ns(0),
+                                    (3.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+    spin_until(lambda: plant._reference_position is not None, what='the reference taken')
+    torques.publish(Float64MultiArray(data=[0.0, 0.0]))
+    spin_until(plant.done.done, what='the plant stopped')
+    assert plant.done.result() == 'diverged' and plant.exit_code == 3
+    assert len(odom) == 2  # nothing published after the stop
 
 
-def test_plant_limits_the_torque_it_applies(ros_context, second_context):
-    plant = PlantNode(context=ros_context, parameter_overrides=[
+def test_plant_limits_the_torque_it_applies(ros_context, executor, topic_probe, spin_until):
+    executor.add_node(PlantNode(context=ros_context, parameter_overrides=[
         Parameter('max_torque', value=1.0), Parameter('linear_friction', value=10.0),
-        Parameter('initial_velocity', value=[1.0, 0.0])])
-    harness = Harness(second_context, {'odom': Odometry, '/clock': Clock})
-    torques = harness.publisher(Float64MultiArray, 'wheel_torques')
-    executors = spin_pair(plant, ros_context, harness, second_context)
-    try:
-        spin_both(executors, lambda: len(harness.received['odom']) == 1
-                  and torques.get_subscription_count() == 1)
-        torques.publish(Float64MultiArray(data=[100.0, 100.0]))
-        spin_both(executors, lambda: len(harness.received['odom']) == 2)
-        _, _, twist = planar_from_odometry(harness.received['odom'][1])
-        # m v_dot = 2 * 1 N m / rho - b_v v = 40 - 10 N at v = 1 m/s.
-        assert twist[0] == pytest.approx(1.0 + 1e-3 * 30.0 / 10.0, rel=1e-3)
-    finally:
-        plant.destroy_node()
-        harness.node.destroy_node()
+        Parameter('initial_velocity', value=[1.0, 0.0])]))
+    odom, _ = topic_probe('odom', Odometry), topic_probe('/clock', Clock)
+    torques = publisher(topic_probe, Float64MultiArray, 'wheel_torques')
+    spin_until(lambda: len(odom) == 1 and torques.get_subscription_count() == 1,
+               what='step 0')
+    torques.publish(Float64MultiArray(data=[100.0, 100.0]))
+    spin_until(lambda: len(odom) == 2, what='step 1')
+    _, _, twist = planar_from_odometry(odom.messages[1])
+    # m v_dot = 2 * 1 N m / rho - b_v v = 40 - 10 N at v = 1 m/s.
+    assert twist[0] == pytest.approx(1.0 + 1e-3 * 30.0 / 10.0, rel=1e-3)
 
 
 def test_lockstep_diagnostics_say_what_the_nodes_do(cart_loop, topic_probe, spin_until):
@@ -378,7 +315,7 @@ def test_lockstep_diagnostics_say_what_the_nodes_do(cart_loop, topic_probe, spin
 
 
 def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(
-        ros_context, second_context, monkeypatch):
+        ros_context, executor, peer, monkeypatch):
     """
     Send step 0 again to a reference and a controller that missed it.
 
@@ -389,29 +326,24 @@ def test_a_stranger_subscribed_first_does_not_stall_the_lockstep_loop(
     """
     monkeypatch.setattr(PlantNode, 'STALL_PERIOD', 0.1)
     duration = 0.2
-    stranger = Harness(second_context, {'odom': Odometry, '/clock': Clock})
+    TopicProbe(peer.node, 'odom', Odometry)
+    clock = TopicProbe(peer.node, '/clock', Clock)
     plant = PlantNode(context=ros_context, parameter_overrides=[
         Parameter('duration', value=duration)])
-    executors = spin_pair(plant, ros_context, stranger, second_context)
-    try:
-        spin_both(executors, lambda: len(stranger.received['/clock']) == 1)
-        reference, controller = ReferenceNode(context=ros_context), ControllerNode(
-            context=ros_context)
-        executors[0].add_node(reference)
-        executors[0].add_node(controller)
-        executors[0].spin_until_future_complete(plant.done, timeout_sec=30.0)
-        assert plant.done.result() == 'finished'
-        cart = CartParameters()
-        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, False), Circle(),
-                                   (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
-        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-9, atol=1e-12)
-    finally:
-        for node in (plant, stranger.node, *executors[0].get_nodes()):
-            node.destroy_node()
+    executor.add_node(plant)
+    peer.spin_until(lambda: len(clock) == 1, what="the stranger's step 0")
+    executor.add_node(ReferenceNode(context=ros_context))
+    executor.add_node(ControllerNode(context=ros_context))
+    executor.spin_until_future_complete(plant.done, timeout_sec=30.0)
+    assert plant.done.result() == 'finished'
+    cart = CartParameters()
+    expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, False), Circle(),
+                               (0.1, 1.0, 0.0, 0.0, 0.0), 1e-3, duration + 1e-3)
+    np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-9, atol=1e-12)
 
 
 def test_a_stranger_subscribed_is_not_taken_for_the_recorder(
-        ros_context, second_context, tmp_path):
+        ros_context, second_context, executor, peer, tmp_path):
     """
     Start a controller with wait_for_recorder only once the recorder is there.
 
@@ -421,28 +353,31 @@ def test_a_stranger_subscribed_is_not_taken_for_the_recorder(
     from tiny_decoupling.tools.recorder import Recorder
     controller = ControllerNode(context=ros_context, parameter_overrides=[
         Parameter('wait_for_recorder', value=True)])
-    peers = Harness(second_context, {'wheel_torques': Float64MultiArray})  # the plant
-    stranger = Harness(second_context, {'wheel_torques': Float64MultiArray})
-    executors = spin_pair(controller, ros_context, peers, second_context)
-    executors[1].add_node(stranger.node)
+    executor.add_node(controller)
+    TopicProbe(peer.node, 'wheel_torques', Float64MultiArray)  # the plant
+    stranger = rclpy.create_node('stranger', context=second_context)
+    TopicProbe(stranger, 'wheel_torques', Float64MultiArray)
+    peer.executor.add_node(stranger)
     started = lambda: any(sub.topic_name == '/odom' for sub in controller.subscriptions)  # noqa
     recorder = None
     try:
-        spin_both(executors, lambda: controller._publisher.get_subscription_count() == 2)
+        peer.spin_until(lambda: controller._publisher.get_subscription_count() == 2,
+                        what='the plant and the stranger matched')
         # Matched twice, as the gate asks: ten more of its polls see no recorder yet.
         polls = controller._gate._waited + 10
-        spin_both(executors, lambda: controller._gate._waited >= polls)
+        peer.spin_until(lambda: controller._gate._waited >= polls, what='ten more polls')
         assert not started()
         recorder = Recorder(tmp_path / 'bag', {'/wheel_torques': None}, context=second_context)
-        executors[1].add_node(recorder)
-        spin_both(executors, started)
+        peer.executor.add_node(recorder)
+        peer.spin_until(started, what='the controller started')
     finally:
-        for node in (controller, peers.node, stranger.node, recorder):
+        for node in (stranger, recorder):
             if node is not None:
                 node.destroy_node()
 
 
-def test_a_best_effort_lockstep_fleet_runs_to_its_end_and_tracks(ros_context):
+def test_a_best_effort_lockstep_fleet_runs_to_its_end_and_tracks(
+        ros_context, executor, spin_until):
     """
     Run a fleet of two carts with ``qos_reliability: best_effort`` as a reliable one runs.
 
@@ -460,19 +395,14 @@ def test_a_best_effort_lockstep_fleet_runs_to_its_end_and_tracks(ros_context):
         parameter_overrides=[Parameter(name, value=value)
                              for name, value in spec.parameters.items()]) for spec in specs]
     plants = [node for node in nodes if isinstance(node, PlantNode)]
-    executor = make_test_executor(ros_context)
     for node in nodes:
         executor.add_node(node)
-    try:
-        spin_until(executor, lambda: all(plant.done.done() for plant in plants), 60.0)
-        cart = CartParameters()
-        expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, True), Circle(),
-                                   (*start.pose, start.twist[0], start.twist[2]), 1e-3,
-                                   duration + 1e-3)
-        for plant in plants:
-            assert plant.done.result() == 'finished' and plant.step_index == 300
-            np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
-            assert math.dist(plant.state[:2], Circle().sample(duration).pose[:2]) < 1e-3
-    finally:
-        for node in nodes:
-            node.destroy_node()
+    spin_until(lambda: all(plant.done.done() for plant in plants), 60.0, 'both plants done')
+    cart = CartParameters()
+    expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0, True), Circle(),
+                               (*start.pose, start.twist[0], start.twist[2]), 1e-3,
+                               duration + 1e-3)
+    for plant in plants:
+        assert plant.done.result() == 'finished' and plant.step_index == 300
+        np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
+        assert math.dist(plant.state[:2], Circle().sample(duration).pose[:2]) < 1e-3

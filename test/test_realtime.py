@@ -3,7 +3,6 @@
 import math
 import time
 
-from conftest import make_test_executor
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import pytest
@@ -23,50 +22,42 @@ REALTIME = [Parameter('mode', value='realtime'), Parameter('input_timeout', valu
 
 
 class Bench:
-    """The node under test on the package's executor, the test's own node on the plain one."""
+    """The node under test on the test's executor, fed and heard by the test's own node."""
 
-    def __init__(self, node, node_context, harness_context, subscriptions):
-        self.node = node
-        self.harness = rclpy.create_node('harness', context=harness_context)
-        self.received = {topic: [] for topic in subscriptions}
-        for topic, msg_type in subscriptions.items():
-            self.harness.create_subscription(
-                msg_type, topic, lambda msg, topic=topic: self.received[topic].append(msg),
-                CONTROL_QOS)
-        self.executors = [make_test_executor(node_context),
-                          make_test_executor(harness_context, 'single')]
-        self.executors[0].add_node(node)
-        self.executors[1].add_node(self.harness)
+    def __init__(self, executor, topic_probe, spin_until, node, heard):
+        executor.add_node(node)
+        self.node, self._spin_until = node, spin_until
+        self.harness = topic_probe.node
+        self.received = {topic: topic_probe(topic, msg_type).messages
+                         for topic, msg_type in heard.items()}
+
+    def publisher(self, msg_type, topic, qos=CONTROL_QOS):
+        return self.harness.create_publisher(msg_type, topic, qos)
 
     def now(self):
         return self.harness.get_clock().now()
 
     def spin(self, condition, timeout=20.0):
-        """Spin both sides in short turns, so that neither's timers wait on the other."""
-        deadline = time.monotonic() + timeout
-        while not condition():
-            if time.monotonic() > deadline:
-                pytest.fail(f'condition not met within {timeout} s')
-            self.executors[0].spin_once(timeout_sec=0.001)
-            self.executors[1].spin_once(timeout_sec=0.001)
-
-    def close(self):
-        self.node.destroy_node()
-        self.harness.destroy_node()
+        self._spin_until(condition, timeout)
 
 
 @pytest.fixture
-def controller_bench(ros_context, second_context):
+def bench(executor, topic_probe, spin_until):
+    """Return a factory of benches, each of a node and the topics the test hears of it."""
+    return lambda node, heard: Bench(executor, topic_probe, spin_until, node, heard)
+
+
+@pytest.fixture
+def controller_bench(ros_context, bench):
     controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME + [
         Parameter('law', value='io_linearization'), Parameter('inertia', value=15.0)])
-    bench = Bench(controller, ros_context, second_context,
-                  {'wheel_torques': Float64MultiArray, '/diagnostics': DiagnosticArray})
-    bench.odom = bench.harness.create_publisher(Odometry, 'odom', CONTROL_QOS)
-    bench.reference = bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
+    bench = bench(controller, {'wheel_torques': Float64MultiArray,
+                               '/diagnostics': DiagnosticArray})
+    bench.odom = bench.publisher(Odometry, 'odom')
+    bench.reference = bench.publisher(Odometry, 'reference')
     bench.spin(lambda: bench.odom.get_subscription_count() == 1
                and bench.reference.get_subscription_count() == 1)
-    yield bench
-    bench.close()
+    return bench
 
 
 def publish_inputs(bench, stamp=None, cart_pose=(0.1, 1.0, 0.0), reference_offset=(0.0, 0.0)):
@@ -168,59 +159,48 @@ def test_bad_input_never_reaches_the_wheels(controller_bench, case):
     assert after and all(torque == good for torque in after)
 
 
-def test_commands_are_saturated_rate_limited_and_in_joint_order(ros_context, second_context):
+def test_commands_are_saturated_rate_limited_and_in_joint_order(ros_context, bench):
     controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME + [
         Parameter('max_torque', value=50.0), Parameter('max_torque_rate', value=10000.0),
         Parameter('joints', value=['left_wheel_joint', 'right_wheel_joint'])])
-    bench = Bench(controller, ros_context, second_context,
-                  {'wheel_torques': Float64MultiArray})
-    bench.odom = bench.harness.create_publisher(Odometry, 'odom', CONTROL_QOS)
-    bench.reference = bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
-    try:
-        bench.spin(lambda: bench.odom.get_subscription_count() == 1
-                   and bench.reference.get_subscription_count() == 1)
-        publish_inputs(bench)
-        bench.spin(lambda: len(torques(bench)) >= 10)
-        sent = torques(bench)[:10]
-        # Unlimited the paper law asks for (512.5, -387.5): [left, right] order, ramped at
-        # 10 N m per 1 ms period, then held at the 50 N m limit.
-        assert sent[0] == pytest.approx((-10.0, 10.0))
-        assert sent[1] == pytest.approx((-20.0, 20.0))
-        assert sent[9] == pytest.approx((-50.0, 50.0))
-    finally:
-        bench.close()
+    bench = bench(controller, {'wheel_torques': Float64MultiArray})
+    bench.odom = bench.publisher(Odometry, 'odom')
+    bench.reference = bench.publisher(Odometry, 'reference')
+    bench.spin(lambda: bench.odom.get_subscription_count() == 1
+               and bench.reference.get_subscription_count() == 1)
+    publish_inputs(bench)
+    bench.spin(lambda: len(torques(bench)) >= 10)
+    sent = torques(bench)[:10]
+    # Unlimited the paper law asks for (512.5, -387.5): [left, right] order, ramped at
+    # 10 N m per 1 ms period, then held at the 50 N m limit.
+    assert sent[0] == pytest.approx((-10.0, 10.0))
+    assert sent[1] == pytest.approx((-20.0, 20.0))
+    assert sent[9] == pytest.approx((-50.0, 50.0))
 
 
-def test_incompatible_qos_is_reported(ros_context, second_context, capfd):
+def test_incompatible_qos_is_reported(ros_context, bench, capfd):
     controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME)
-    bench = Bench(controller, ros_context, second_context, {'wheel_torques': Float64MultiArray})
-    best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-    bench.harness.create_publisher(Odometry, 'odom', best_effort)
-    bench.harness.create_publisher(Odometry, 'reference', CONTROL_QOS)
-    try:
-        bench.spin(lambda: 'incompatible QoS (RELIABILITY)' in capfd.readouterr().err)
-    finally:
-        bench.close()
+    bench = bench(controller, {'wheel_torques': Float64MultiArray})
+    bench.publisher(Odometry, 'odom', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    bench.publisher(Odometry, 'reference')
+    bench.spin(lambda: 'incompatible QoS (RELIABILITY)' in capfd.readouterr().err)
 
 
-def test_plant_applies_zero_torque_when_the_torques_stop(ros_context, second_context):
+def test_plant_applies_zero_torque_when_the_torques_stop(ros_context, bench):
     plant = PlantNode(context=ros_context, parameter_overrides=[
         Parameter('mode', value='realtime'), Parameter('torque_timeout', value=0.2),
         Parameter('publish_rate', value=200.0)])
-    bench = Bench(plant, ros_context, second_context, {'joint_states': JointState})
-    torque = bench.harness.create_publisher(Float64MultiArray, 'wheel_torques', CONTROL_QOS)
-    bench.harness.create_subscription(Odometry, 'odom', lambda msg: None, CONTROL_QOS)
-    try:
-        bench.spin(lambda: torque.get_subscription_count() == 1
-                   and len(bench.received['joint_states']) > 0)
-        torque.publish(Float64MultiArray(data=[1.0, 1.0]))
-        bench.spin(lambda: any(list(msg.effort) == [1.0, 1.0]
-                               for msg in bench.received['joint_states']))
-        bench.spin(lambda: list(bench.received['joint_states'][-1].effort) == [0.0, 0.0])
-        efforts = [tuple(msg.effort) for msg in bench.received['joint_states']]
-        applied = [index for index, effort in enumerate(efforts) if effort == (1.0, 1.0)]
-        # Held for about torque_timeout (0.2 s at 200 Hz: about 40 samples), then zero.
-        assert 10 <= len(applied) <= 80
-        assert all(effort == (0.0, 0.0) for effort in efforts[applied[-1] + 1:])
-    finally:
-        bench.close()
+    bench = bench(plant, {'joint_states': JointState, 'odom': Odometry})
+    torque = bench.publisher(Float64MultiArray, 'wheel_torques')
+    bench.spin(lambda: torque.get_subscription_count() == 1
+               and len(bench.received['joint_states']) > 0)
+    torque.publish(Float64MultiArray(data=[1.0, 1.0]))
+    bench.spin(lambda: any(list(msg.effort) == [1.0, 1.0]
+                           for msg in bench.received['joint_states']))
+    bench.spin(lambda: list(bench.received['joint_states'][-1].effort) == [0.0, 0.0])
+    efforts = [tuple(msg.effort) for msg in bench.received['joint_states']]
+    applied = [index for index, effort in enumerate(efforts) if effort == (1.0, 1.0)]
+    # Held for about torque_timeout (0.2 s at 200 Hz: about 40 samples), then zero.
+    assert 10 <= len(applied) <= 80
+    assert all(effort == (0.0, 0.0) for effort in efforts[applied[-1] + 1:])

@@ -5,11 +5,13 @@ Installing the package registers this module with pytest (entry point ``pytest11
 project's tests have these fixtures without a conftest of their own:
 
 - ``ros_context``: a fresh, initialised rclpy Context, shut down after the test;
-- ``executor``: the package's executor on that context, shut down after the test;
+- ``executor``: the package's executor on that context; after the test the nodes on it are
+  destroyed and it is shut down;
 - ``cart_loop``: ``cart_loop(params_file=None, overrides=None, duration=None, law=None)``
   composes plant, reference and controller in lockstep in the test's process; its
   ``run(seconds)`` returns the numbers ``summary.json`` holds;
 - ``topic_probe``: ``topic_probe(topic, msg_type, raw=False)`` collects what a topic carries;
+  ``topic_probe.node`` is the test's own node, for the publishers a test feeds a node with;
 - ``spin_until``: ``spin_until(predicate, timeout=10.0)`` spins the executor until the
   predicate holds, and fails the test with what the probes saw when the time runs out.
 
@@ -86,13 +88,21 @@ def ros_context() -> Any:
 
 @pytest.fixture
 def executor(ros_context: Any) -> Any:
-    """Yield the package's EventsExecutor on the test's context, shut down after the test."""
+    """
+    Yield the package's EventsExecutor on the test's context.
+
+    After the test, the nodes still on it are destroyed and it is shut down: a test adds
+    the nodes under test and leaves their end to the fixture.
+    """
     from tiny_decoupling.nodes.session import make_executor
 
     spinner = make_executor(ros_context)
     try:
         yield spinner
     finally:
+        for node in spinner.get_nodes():
+            spinner.remove_node(node)
+            node.destroy_node()
         spinner.shutdown()
 
 
@@ -138,15 +148,20 @@ class ProbeNode:
         self._node = None
         self.probes: List[TopicProbe] = []
 
-    def __call__(self, topic: str, msg_type: Any, raw: bool = False,
-                 qos: Any = None) -> TopicProbe:
-        """Return a probe collecting ``topic`` (see :class:`TopicProbe`)."""
+    @property
+    def node(self) -> Any:
+        """Return the test's node: it holds the probes, and a test's publishers go on it."""
         if self._node is None:
             import rclpy
 
             self._node = rclpy.create_node('topic_probe', context=self._context)
             self._executor.add_node(self._node)
-        probe = TopicProbe(self._node, topic, msg_type, raw, qos)
+        return self._node
+
+    def __call__(self, topic: str, msg_type: Any, raw: bool = False,
+                 qos: Any = None) -> TopicProbe:
+        """Return a probe collecting ``topic`` (see :class:`TopicProbe`)."""
+        probe = TopicProbe(self.node, topic, msg_type, raw, qos)
         self.probes.append(probe)
         return probe
 

@@ -12,13 +12,14 @@ from pathlib import Path
 import struct
 import subprocess
 import sys
+import time
 from types import SimpleNamespace
 
-from conftest import make_test_executor, spin_until
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
@@ -41,6 +42,7 @@ STRING = 'std_msgs/msg/String'
 BLOB = 'std_msgs/msg/UInt8MultiArray'
 REPOSITORY = Path(__file__).resolve().parents[1]
 TIMEOUT = 60.0
+SPIN_TIMEOUT = 20.0  # s, for what the recorder in this process awaits
 
 
 def odometry(index):
@@ -75,7 +77,7 @@ def third_context():
 
 @pytest.mark.parametrize('order', ['stray first', 'real first', 'stray gone before'])
 def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
-        ros_context, second_context, third_context, tmp_path, order):
+        ros_context, executor, spin_until, second_context, third_context, tmp_path, order):
     """
     A String publisher on /odom changes nothing of /odom asked for as Odometry.
 
@@ -83,7 +85,6 @@ def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
     or its type hash.
     """
     recorder = Recorder(tmp_path / 'bag', {'/odom': ODOMETRY}, context=ros_context)
-    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     stray_node = rclpy.create_node('stray', context=second_context)
     real_node = rclpy.create_node('odometry', context=third_context)
@@ -93,9 +94,9 @@ def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
     try:
         if order != 'real first':
             stray = stray_node.create_publisher(String, '/odom', 10)
-            spin_until(executor, lambda: any(
+            spin_until(lambda: any(
                 STRING in types for name, types in recorder.get_topic_names_and_types()
-                if name == '/odom'))
+                if name == '/odom'), timeout=SPIN_TIMEOUT, what='the stray in the graph')
             # A discovery poll with only the stray in the graph: nothing to subscribe to.
             recorder._discover()
             assert recorder.matched_publishers() == {'/odom': 0}
@@ -105,11 +106,13 @@ def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
         real = real_node.create_publisher(Odometry, '/odom', best_effort)
         if order == 'real first':
             stray_node.create_publisher(String, '/odom', 10)
-        spin_until(executor, lambda: recorder.matched_publishers()['/odom'] == 1
-                   and real.get_subscription_count() == 1)
+        spin_until(lambda: recorder.matched_publishers()['/odom'] == 1
+                   and real.get_subscription_count() == 1, timeout=SPIN_TIMEOUT,
+                   what='the recorder matched with the real publisher')
         for index in range(5):
             real.publish(odometry(index))
-        spin_until(executor, lambda: recorder.message_counts['/odom'] == 5)
+        spin_until(lambda: recorder.message_counts['/odom'] == 5, timeout=SPIN_TIMEOUT,
+                   what='5 odometry messages recorded')
         [subscription] = recorder.subscriptions
         assert subscription.msg_type is Odometry
         assert subscription.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
@@ -130,16 +133,17 @@ def test_a_stray_publisher_of_another_type_does_not_take_the_topic(
 
 @pytest.mark.parametrize('topics', [None, ['/odom']], ids=['all', 'no type'])
 def test_without_a_type_the_first_one_seen_is_recorded_and_others_warned_about(
-        ros_context, second_context, third_context, tmp_path, capfd, topics):
+        ros_context, executor, spin_until, second_context, third_context, tmp_path, capfd,
+        topics):
     recorder = Recorder(tmp_path / 'bag', topics, context=ros_context)
-    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     node = rclpy.create_node('first', context=second_context)
     other_node = rclpy.create_node('second', context=third_context)
     try:
         first = node.create_publisher(String, '/odom', 10)
-        spin_until(executor, lambda: recorder.matched_publishers().get('/odom') == 1
-                   and first.get_subscription_count() == 1)
+        spin_until(lambda: recorder.matched_publishers().get('/odom') == 1
+                   and first.get_subscription_count() == 1, timeout=SPIN_TIMEOUT,
+                   what='the recorder matched with the String publisher')
         second = other_node.create_publisher(Odometry, '/odom', 10)
         errors = []
 
@@ -147,10 +151,12 @@ def test_without_a_type_the_first_one_seen_is_recorded_and_others_warned_about(
             errors.append(capfd.readouterr().err)
             return 'a publisher of /odom offers nav_msgs/msg/Odometry' in ''.join(errors)
 
-        spin_until(executor, warned)
+        spin_until(warned, timeout=SPIN_TIMEOUT,
+                   what='the warning about the Odometry publisher')
         first.publish(String(data='first'))
         second.publish(odometry(1))
-        spin_until(executor, lambda: recorder.message_counts['/odom'] == 1)
+        spin_until(lambda: recorder.message_counts['/odom'] == 1, timeout=SPIN_TIMEOUT,
+                   what='one message recorded')
         assert recorder.matched_publishers()['/odom'] == 1
         recorder.close()
     finally:
@@ -384,10 +390,9 @@ def test_metadata_that_cannot_be_written_leaves_no_half_file(tmp_path):
 
 @pytest.mark.parametrize('when', ['receiving', 'closing'])
 def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executor(
-        ros_context, second_context, tmp_path, when):
+        ros_context, executor, spin_until, second_context, tmp_path, when):
     recorder = Recorder(tmp_path / 'bag', {'/blob': BLOB}, chunk_size=16 * 1024,
                         context=ros_context)
-    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     node = rclpy.create_node('blobs', context=second_context)
     publisher = node.create_publisher(UInt8MultiArray, '/blob', QoSProfile(depth=100))
@@ -400,18 +405,21 @@ def test_the_recorder_node_stops_on_a_full_disk_without_raising_into_the_executo
             sent += 1
 
     try:
-        spin_until(executor, lambda: recorder.matched_publishers()['/blob'] == 1
-                   and publisher.get_subscription_count() == 1)
+        spin_until(lambda: recorder.matched_publishers()['/blob'] == 1
+                   and publisher.get_subscription_count() == 1, timeout=SPIN_TIMEOUT,
+                   what='the recorder matched with the blob publisher')
         publish(10)
-        spin_until(executor, lambda: recorder.message_counts['/blob'] == 10)
+        spin_until(lambda: recorder.message_counts['/blob'] == 10, timeout=SPIN_TIMEOUT,
+                   what='10 blobs recorded')
         stream = recorder._bag._files[-1].stream
         stream._file = FailingFile(stream._file, 30 * 1024 if when == 'receiving' else 0, True)
         if when == 'receiving':
             # The executor spins on: the error ends the recording, not the process.
             while not recorder.done.done():
                 publish(5)
-                spin_until(executor, lambda: recorder.done.done()
-                           or recorder.message_counts['/blob'] == sent)
+                spin_until(lambda: recorder.done.done()
+                           or recorder.message_counts['/blob'] == sent, timeout=SPIN_TIMEOUT,
+                           what='the recorder ended or holding every blob sent')
             assert recorder.failure is not None
         with pytest.raises(BagWriteError) as raised:
             recorder.on_exit()
@@ -472,8 +480,18 @@ def failure_lines(stderr):
     return [line for line in stderr.splitlines() if 'cannot write' in line]
 
 
+@pytest.fixture
+def plain_executor(ros_context):
+    """Yield a SingleThreadedExecutor on the test's context, shut down after the test."""
+    executor = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
+
+
 def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(
-        ros_context, small_disk):
+        ros_context, plain_executor, small_disk):
     out = small_disk / 'bag'
     process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.tools.recorder', '--topics', f'/blob:{BLOB}',
@@ -492,10 +510,13 @@ def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(
                 sent.append(len(sent))
 
     node.create_timer(0.01, publish)
-    executor = make_test_executor(ros_context, 'single')
-    executor.add_node(node)
+    plain_executor.add_node(node)
+    deadline = time.monotonic() + TIMEOUT
     try:
-        spin_until(executor, lambda: process.poll() is not None, timeout=TIMEOUT)
+        while process.poll() is None:
+            if time.monotonic() > deadline:
+                pytest.fail(f'the recorder did not end within {TIMEOUT:g} s', pytrace=False)
+            plain_executor.spin_once(timeout_sec=0.05)
         _, stderr = process.communicate(timeout=TIMEOUT)
     finally:
         if process.poll() is None:

@@ -45,6 +45,19 @@ def test_the_law_passed_in_is_the_one_that_runs(cart_loop):
 
 PROBE_TEST = """
 from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock
+
+from tiny_decoupling.nodes.reference import ReferenceNode
+
+
+def test_the_reference_answers_the_clock(ros_context, executor, topic_probe, spin_until):
+    executor.add_node(ReferenceNode(context=ros_context))
+    reference = topic_probe('reference', Odometry)
+    clock = topic_probe.node.create_publisher(Clock, '/clock', 10)
+    spin_until(lambda: clock.get_subscription_count() == 1, what='the reference on /clock')
+    clock.publish(Clock())
+    spin_until(lambda: len(reference) == 1, what='a reference')
+    assert reference.last.header.stamp.sec == 0
 
 
 def test_a_probe_sees_what_the_loop_publishes(cart_loop, topic_probe, spin_until):
@@ -79,7 +92,7 @@ def test_a_custom_law_object_runs_in_the_loop(pytester):
 def test_probes_and_spin_until_report_what_they_saw(pytester):
     pytester.makepyfile(test_probe=PROBE_TEST)
     result = pytester.runpytest_subprocess('-p', 'no:cacheprovider')
-    result.assert_outcomes(passed=1, failed=1)
+    result.assert_outcomes(passed=2, failed=1)
     result.stdout.fnmatch_lines(['*a million messages not met within 2 s; the probes saw:*',
                                  '*/odom: * messages, last *'])
 

@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 
-from conftest import make_test_executor, spin_until
 from mcap.reader import make_reader
 import numpy as np
 import pytest
@@ -120,13 +119,12 @@ def irregular_bag(tmp_path):
 
 
 class Session:
-    """A replay, a recorder and any other nodes on one context, spun by one executor."""
+    """A replay, a recorder and any other nodes on one context, spun by the test's executor."""
 
-    def __init__(self, context, tmp_path, recorded, **options):
-        self.context = context
+    def __init__(self, context, executor, spin_until, tmp_path, recorded, **options):
+        self.context, self.executor, self._spin_until = context, executor, spin_until
         self.recorder = Recorder(tmp_path / 'recorded', recorded, context=context)
         self.nodes = [self.recorder]
-        self.executor = make_test_executor(context)
         self.executor.add_node(self.recorder)
         self.replayer = None
         if options:
@@ -144,8 +142,9 @@ class Session:
 
     def run_to_end(self, expected, timeout=20.0):
         """Spin until the replay is done and the recorder has ``expected`` messages."""
-        spin_until(self.executor, lambda: self.replayer.done.done()
-                   and sum(self.recorder.message_counts.values()) >= expected, timeout)
+        self._spin_until(lambda: self.replayer.done.done()
+                         and sum(self.recorder.message_counts.values()) >= expected, timeout,
+                         what=f'the replay done and {expected} messages recorded')
         self.recorder.close()
         return list(read_messages(self.recorder.bag_directory))
 
@@ -155,12 +154,12 @@ class Session:
 
 
 @pytest.fixture
-def session(ros_context, tmp_path):
-    """Make Sessions on the test's context; their nodes are destroyed at the end."""
+def session(ros_context, executor, spin_until, tmp_path):
+    """Make Sessions on the test's context and executor; their nodes are destroyed at the end."""
     made = []
 
     def make(recorded, **options):
-        made.append(Session(ros_context, tmp_path, recorded, **options))
+        made.append(Session(ros_context, executor, spin_until, tmp_path, recorded, **options))
         return made[-1]
 
     yield make
@@ -257,19 +256,19 @@ def test_a_missing_bag_exits_with_2(tmp_path, capfd):
 # record -> replay -> record
 
 def test_paper_bag_through_the_cli_records_the_same_payloads_in_order(
-        paper_bag, ros_context, tmp_path):
+        paper_bag, ros_context, executor, spin_until, tmp_path):
     """The replay executable republishes a sim run; a recorder gets it back byte for byte."""
     original = list(read_messages(paper_bag))
     recorder = Recorder(tmp_path / 'again', bag_topics(paper_bag), context=ros_context)
-    executor = make_test_executor(ros_context)
     executor.add_node(recorder)
     process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.tools.replay', str(paper_bag),
          '--wait-for-subscribers', '1'], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         text=True)
     try:
-        spin_until(executor, lambda: process.poll() is not None
-                   and sum(recorder.message_counts.values()) >= len(original), timeout=30)
+        spin_until(lambda: process.poll() is not None
+                   and sum(recorder.message_counts.values()) >= len(original), timeout=30,
+                   what='the replay ended and every message recorded')
     finally:
         if process.poll() is None:
             process.kill()
@@ -338,15 +337,16 @@ def test_start_offset_and_duration_cut_the_window(session, irregular_bag):
 
 
 @pytest.mark.parametrize('buffer_messages', [BUFFER_MESSAGES, 2])
-def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer_messages):
+def test_loop_starts_again_after_the_last_message(
+        session, spin_until, irregular_bag, buffer_messages):
     """Laps follow each other without drift from memory; a reader thread re-reads the bag."""
     run = session(bag_topics(irregular_bag), bag=irregular_bag, rate=4.0, loop=True,
                   buffer_messages=buffer_messages)
     # From memory when the bag fits the buffer; else through the reader thread.
     assert run.replayer._source.streamed == (buffer_messages == 2)
     laps = 3
-    spin_until(run.executor,
-               lambda: run.recorder.message_counts['/wheel_torques'] >= laps * len(IRREGULAR_MS))
+    spin_until(lambda: run.recorder.message_counts['/wheel_torques'] >= laps * len(IRREGULAR_MS),
+               timeout=20.0, what=f'{laps} laps recorded')
     assert not run.replayer.done.done()
     run.recorder.close()
     recorded = list(read_messages(run.recorder.bag_directory))
@@ -361,12 +361,14 @@ def test_loop_starts_again_after_the_last_message(session, irregular_bag, buffer
     assert_spacing([m[2] for m in recorded[:len(intended)]], intended, run.replayer.timing())
 
 
-def test_clock_is_published_at_its_rate_and_before_chosen_topics(session, irregular_bag):
+def test_clock_is_published_at_its_rate_and_before_chosen_topics(
+        session, spin_until, irregular_bag):
     run = session({'/clock': None, '/wheel_torques': None}, bag=irregular_bag, rate=2.0,
                   clock_frequency=200.0, clock_topics=['/wheel_torques'])
     recorder, replayer = run.recorder, run.replayer
-    spin_until(run.executor, lambda: replayer.done.done() and recorder.message_counts == {
-        '/clock': replayer.clock_count, '/wheel_torques': len(IRREGULAR_MS)})
+    spin_until(lambda: replayer.done.done() and recorder.message_counts == {
+        '/clock': replayer.clock_count, '/wheel_torques': len(IRREGULAR_MS)}, timeout=20.0,
+        what='the replay done and every clock tick and torque recorded')
     recorder.close()
     recorded = list(read_messages(recorder.bag_directory))
     clock = [(log_time, ns_from_time(deserialize_message(data, Clock).clock))
@@ -385,20 +387,20 @@ def test_clock_is_published_at_its_rate_and_before_chosen_topics(session, irregu
     assert 1.4 < ratio < 2.6
 
 
-def test_transient_local_topic_is_replayed_transient_local(ros_context, paper_bag):
+def test_transient_local_topic_is_replayed_transient_local(
+        ros_context, executor, spin_until, paper_bag):
     """A subscriber that comes after the reference path was replayed still gets it."""
     replayer = replay.Replayer(paper_bag, topics=['/reference_path'], context=ros_context)
     probe = rclpy.create_node('late_joiner', context=ros_context)
-    executor = make_test_executor(ros_context)
     for node in (replayer, probe):
         executor.add_node(node)
     received = []
     try:
-        spin_until(executor, replayer.done.done)
+        spin_until(replayer.done.done, timeout=20.0, what='the replay done')
         probe.create_subscription(
             replay.message_class('nav_msgs/msg/Path'), '/reference_path', received.append,
             LATCHED_QOS, raw=True)
-        spin_until(executor, lambda: received)
+        spin_until(lambda: received, timeout=20.0, what='the reference path, latched')
         [(_, _, _, data)] = read_messages(paper_bag, ['/reference_path'])
         assert received == [data]
         [info] = probe.get_publishers_info_by_topic('/reference_path')
@@ -515,25 +517,22 @@ def test_every_message_of_a_split_bag_is_replayed_whatever_metadata_yaml_says(
 
 
 @pytest.mark.parametrize('signal_number', [signal.SIGINT, signal.SIGTERM])
-def test_a_looping_replay_stops_cleanly_on_a_signal(ros_context, irregular_bag, signal_number):
-    probe = rclpy.create_node('probe', context=ros_context)
-    received = []
-    probe.create_subscription(Float64MultiArray, '/wheel_torques', received.append, CONTROL_QOS)
-    executor = make_test_executor(ros_context)
-    executor.add_node(probe)
+def test_a_looping_replay_stops_cleanly_on_a_signal(
+        topic_probe, spin_until, irregular_bag, signal_number):
+    received = topic_probe('/wheel_torques', Float64MultiArray, qos=CONTROL_QOS).messages
     process = subprocess.Popen(
         [sys.executable, '-m', 'tiny_decoupling.tools.replay', str(irregular_bag), '--loop',
          '--rate', '10', '--wait-for-subscribers', '1'],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        spin_until(executor, lambda: len(received) > len(IRREGULAR_MS))  # a second lap
+        spin_until(lambda: len(received) > len(IRREGULAR_MS), timeout=20.0,
+                   what='a second lap')
         process.send_signal(signal_number)
         _, stderr = process.communicate(timeout=10)
     finally:
         if process.poll() is None:
             process.kill()
             process.communicate()
-        probe.destroy_node()
     assert process.returncode == 0, stderr
     assert 'Traceback' not in stderr and 'replayed' in stderr
 
@@ -541,7 +540,8 @@ def test_a_looping_replay_stops_cleanly_on_a_signal(ros_context, irregular_bag, 
 # ----------------------------------------------------------------------------------------------
 # A replayed reference drives a live controller and plant
 
-def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
+def test_replayed_reference_and_clock_drive_a_live_cart(
+        ros_context, executor, spin_until, paper_bag):
     """
     /clock and /reference of a sim run, replayed, drive a new cart through the live nodes.
 
@@ -564,11 +564,10 @@ def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
     replayer = replay.Replayer(paper_bag, topics=['/clock', '/reference'], qos_depth=depth,
                                wait_for_subscribers=1, context=ros_context)
     nodes = (plant, controller, replayer)
-    executor = make_test_executor(ros_context)
     for node in nodes:
         executor.add_node(node)
     try:
-        spin_until(executor, plant.done.done, timeout=20)
+        spin_until(plant.done.done, timeout=20, what='the plant finished')
         assert plant.done.result() == 'finished' and plant.step_index == 500
         cart = CartParameters()
         expected = run_closed_loop(cart, PaperLaw(cart, 1000.0, 100.0), Circle(), initial, 1e-3,
@@ -581,8 +580,8 @@ def test_replayed_reference_and_clock_drive_a_live_cart(ros_context, paper_bag):
             node.destroy_node()
 
 
-def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_context,
-                                                                         tmp_path):
+def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(
+        topic_probe, spin_until, tmp_path):
     """
     A replay of a message logged at 2**63 - 1 ns sleeps and stops on SIGTERM.
 
@@ -600,11 +599,7 @@ def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_con
         writer.write(connection, log_time,
                      typestore.serialize_cdr(string(data='x'), 'std_msgs/msg/String'))
     writer.close()
-    probe = rclpy.create_node('probe', context=ros_context)
-    received = []
-    probe.create_subscription(String, '/chatter', received.append, 10)
-    executor = make_test_executor(ros_context)
-    executor.add_node(probe)
+    received = topic_probe('/chatter', String, qos=10).messages
     process = subprocess.Popen([sys.executable, '-m', 'tiny_decoupling.tools.replay',
                                 str(tmp_path / 'far'), '--wait-for-subscribers', '1'],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -615,10 +610,12 @@ def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_con
         return (int(fields[11]) + int(fields[12])) / ticks
 
     try:
-        spin_until(executor, lambda: received or process.poll() is not None)
+        spin_until(lambda: received or process.poll() is not None, timeout=20.0,
+                   what='the first message or the replay ended')
         # The first message is out; the second is due in 292 years.
         before, started = cpu_seconds(), time.monotonic()
-        spin_until(executor, lambda: time.monotonic() - started > 1.0 or process.poll())
+        spin_until(lambda: time.monotonic() - started > 1.0 or process.poll(), timeout=20.0,
+                   what='a second of waiting')
         used = (cpu_seconds() - before) / (time.monotonic() - started)
         process.send_signal(signal.SIGTERM)
         _, stderr = process.communicate(timeout=20)
@@ -626,7 +623,6 @@ def test_a_replay_waiting_for_a_message_centuries_away_stops_on_a_signal(ros_con
         if process.poll() is None:
             process.kill()
             process.communicate()
-        probe.destroy_node()
     assert process.returncode == 0, stderr
     assert 'Traceback' not in stderr
     assert used < 0.5, f'{used:.0%} of a core while waiting'

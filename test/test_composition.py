@@ -80,17 +80,12 @@ def test_composed_fleet_runs_every_cart_in_one_lockstep(ros_context, executor, s
     assert [plant.get_namespace() for plant in plants] == ['/cart1', '/cart2', '/cart0']
     for node in nodes:
         executor.add_node(node)
-    try:
-        spin_until(lambda: all(plant.done.done() for plant in plants), timeout=60.0,
-                   what='the fleet finishing')
-        assert [plant.step_index for plant in plants] == [steps] * 3
-        expected = paper_state(0.3)
-        for plant in plants:
-            np.testing.assert_allclose(plant.state, expected, rtol=1e-6, atol=1e-8)
-    finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
+    spin_until(lambda: all(plant.done.done() for plant in plants), timeout=60.0,
+               what='the fleet finishing')
+    assert [plant.step_index for plant in plants] == [steps] * 3
+    expected = paper_state(0.3)
+    for plant in plants:
+        np.testing.assert_allclose(plant.state, expected, rtol=1e-6, atol=1e-8)
 
 
 def test_fleet_in_separate_processes(tmp_path):

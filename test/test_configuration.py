@@ -139,27 +139,23 @@ def test_integers_given_to_float_parameters_stay_doubles(ros_context, executor, 
                                 cli_args=['--ros-args', '-p', 'k0:=1000', '-p', 'mass:=12',
                                           '-p', 'reference_buffer:=32'])
     executor.add_node(controller)
-    try:
-        for name, value in (('k0', 1000.0), ('mass', 12.0)):
-            assert controller.get_parameter(name).type_ == Parameter.Type.DOUBLE
-            assert controller.get_parameter(name).value == value
-        assert controller.configuration.law.k0 == 1000.0
-        # An integer parameter stays an integer.
-        assert controller.get_parameter('reference_buffer').type_ == Parameter.Type.INTEGER
-        assert controller.set_parameters([Parameter('k0', value=2000)])[0].successful
-        assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
-        assert controller.configuration.law.k0 == 2000.0
-        # What `ros2 param set /controller k0 1000` sends: an INTEGER over the service.
-        client = AsyncParameterClient(peer.node, '/controller')
-        peer.spin_until(client.services_are_ready, what="the controller's parameter services")
-        future = client.set_parameters([Parameter('k0', value=1000)])
-        peer.spin_until(future.done, what='the answer to set_parameters')
-        assert future.result().results[0].successful
-        assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
-        assert controller.get_parameter('k0').value == 1000.0
-    finally:
-        executor.remove_node(controller)
-        controller.destroy_node()
+    for name, value in (('k0', 1000.0), ('mass', 12.0)):
+        assert controller.get_parameter(name).type_ == Parameter.Type.DOUBLE
+        assert controller.get_parameter(name).value == value
+    assert controller.configuration.law.k0 == 1000.0
+    # An integer parameter stays an integer.
+    assert controller.get_parameter('reference_buffer').type_ == Parameter.Type.INTEGER
+    assert controller.set_parameters([Parameter('k0', value=2000)])[0].successful
+    assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
+    assert controller.configuration.law.k0 == 2000.0
+    # What `ros2 param set /controller k0 1000` sends: an INTEGER over the service.
+    client = AsyncParameterClient(peer.node, '/controller')
+    peer.spin_until(client.services_are_ready, what="the controller's parameter services")
+    future = client.set_parameters([Parameter('k0', value=1000)])
+    peer.spin_until(future.done, what='the answer to set_parameters')
+    assert future.result().results[0].successful
+    assert controller.get_parameter('k0').type_ == Parameter.Type.DOUBLE
+    assert controller.get_parameter('k0').value == 1000.0
 
 
 def test_unknown_parameters_and_sections_are_warned_by_name(ros_context, tmp_path):

@@ -471,29 +471,24 @@ def test_the_recorder_keeps_whatever_bytes_come_and_closes_its_bag(
         '/clock': 'rosgraph_msgs/msg/Clock'}, context=ros_context)
     executor.add_node(recorder)
     sent = {topic: [] for topic in topics}
-    try:
-        peer.spin_until(lambda: all(
-            count == 1 for count in recorder.matched_publishers().values()),
-            what="the recorder matching the stranger's publishers")
-        for topic, (_, make_cases, valid) in topics.items():
-            # Every 13th case, the valid message last; what the middleware refuses to send
-            # (Fast DDS: payloads too short for a CDR header) never reaches anyone.
-            chosen = [data for index, (_, data, _) in enumerate(make_cases(valid))
-                      if index % 13 == 0] + [valid]
-            for data in chosen:
-                try:
-                    publishers[topic].publish(data)
-                except RCLError:
-                    continue
-                sent[topic].append(data)
-                peer.spin_until(lambda: recorder.message_counts[topic] == len(sent[topic]),
-                                what=f'the recorder holding case {len(sent[topic])} of {topic}')
-        recorder.close()
-        recorded = {topic: [] for topic in topics}
-        for topic, _, _, data in read_messages(tmp_path / 'bag'):
-            recorded[topic].append(bytes(data))
-        assert recorded == sent
-        assert sum(map(len, sent.values())) > 500
-    finally:
-        executor.remove_node(recorder)
-        recorder.destroy_node()
+    peer.spin_until(lambda: all(count == 1 for count in recorder.matched_publishers().values()),
+                    what="the recorder matching the stranger's publishers")
+    for topic, (_, make_cases, valid) in topics.items():
+        # Every 13th case, the valid message last; what the middleware refuses to send
+        # (Fast DDS: payloads too short for a CDR header) never reaches anyone.
+        chosen = [data for index, (_, data, _) in enumerate(make_cases(valid))
+                  if index % 13 == 0] + [valid]
+        for data in chosen:
+            try:
+                publishers[topic].publish(data)
+            except RCLError:
+                continue
+            sent[topic].append(data)
+            peer.spin_until(lambda: recorder.message_counts[topic] == len(sent[topic]),
+                            what=f'the recorder holding case {len(sent[topic])} of {topic}')
+    recorder.close()
+    recorded = {topic: [] for topic in topics}
+    for topic, _, _, data in read_messages(tmp_path / 'bag'):
+        recorded[topic].append(bytes(data))
+    assert recorded == sent
+    assert sum(map(len, sent.values())) > 500

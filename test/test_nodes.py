@@ -13,6 +13,7 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import PaperLaw, world_velocity, wrap_angle
+from tiny_decoupling.core.frames import axle_from_point_c
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import Circle, make_reference, ReferenceSample
 from tiny_decoupling.nodes.composition import run_nodes
@@ -102,6 +103,33 @@ def test_controller_answers_each_stamp_once_with_the_law(
     reference.publish(fill_odometry(target, stamp, sample.pose, sample.twist))
     spin_until(lambda: len(torques) >= 2, what='a second torque')
     assert len(torques) == 2
+
+
+@pytest.mark.parametrize('odom_point, reference_point', [('axle', 'c'), ('axle', 'axle')])
+def test_controller_reads_odometry_of_the_axle_as_of_point_c(
+        ros_context, executor, topic_probe, spin_until, odom_point, reference_point):
+    """Base_link at the axle (REP-105) gives the torque its point c, d ahead, gives."""
+    executor.add_node(ControllerNode(context=ros_context, parameter_overrides=[
+        Parameter('odom_point', value=odom_point),
+        Parameter('reference_point', value=reference_point)]))
+    torques = topic_probe('wheel_torques', Float64MultiArray)
+    odometry = publisher(topic_probe, Odometry, 'odom')
+    reference = publisher(topic_probe, Odometry, 'reference')
+    sample = Circle().sample(0.25)
+    pose, twist = (0.3, 1.1, 0.2), (0.5, 0.1, 0.1)  # point c's, d = 1 m
+    points = {'c': lambda p, t: (p, t), 'axle': lambda p, t: axle_from_point_c(p, t, 1.0)}
+    spin_until(lambda: odometry.get_subscription_count() == 1
+               and reference.get_subscription_count() == 1, what='the controller subscribed')
+    stamp = time_from_ns(250_000_000)
+    reference.publish(fill_odometry(make_odometry('odom', 'reference'), stamp,
+                                    *points[reference_point](sample.pose, sample.twist)))
+    odometry.publish(fill_odometry(make_odometry('odom', 'base_link'), stamp,
+                                   *points[odom_point](pose, twist)))
+    spin_until(lambda: len(torques) == 1, what='a torque')
+    law = PaperLaw(CartParameters(), 1000.0, 100.0)
+    expected = law.torque(pose, world_velocity(pose, twist),
+                          ReferenceSample(sample.pose, sample.twist, (0.0, 0.0, 0.0)))
+    np.testing.assert_allclose(torques.messages[0].data, expected, rtol=1e-9)
 
 
 @pytest.mark.parametrize('feedforward', [False, True])

@@ -30,6 +30,7 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.bags.cdr import Float64PairWriter
 from tiny_decoupling.core.control import delay_margin, LAWS, reference_acceleration, world_velocity
+from tiny_decoupling.core.frames import POINTS, to_point_c
 from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
 from tiny_decoupling.core.trajectory import ReferenceSample
 from tiny_decoupling.nodes.messages import PlanarReader
@@ -67,6 +68,11 @@ PARAMETERS = [
               read_only=True),
     Parameter('joints', WHEELS, 'Joint order of the command array (as the effort controller '
               'lists them)', read_only=True),
+    Parameter('odom_point', 'c', "What odom's pose describes: c, the paper's point c; axle, "
+              'REP-105 base_link at the axle centre (diff_drive_controller, odometry_node)',
+              choices=POINTS, read_only=True),
+    Parameter('reference_point', 'c', "What reference's pose describes: c or axle",
+              choices=POINTS, read_only=True),
 ] + CART_PARAMETERS + LOOP_PARAMETERS
 
 
@@ -140,6 +146,8 @@ class ControllerNode(ConfiguredNode):
         self._odometry_guard = InputGuard('odom', ordered=self._realtime)
         self._reference_guard = InputGuard('reference', ordered=self._realtime)
         self._readers = {'odom': PlanarReader(), 'reference': PlanarReader()}
+        self._points = {'odom': self.get_parameter('odom_point').value,
+                        'reference': self.get_parameter('reference_point').value}
         self._shaper = TorqueShaper()
         self.on_configuration(config)
         self._odometry = None    # (stamp_ns, pose, twist)
@@ -176,10 +184,19 @@ class ControllerNode(ConfiguredNode):
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
     def _parse(self, data: bytes, guard: InputGuard) -> Optional[Tuple[int, Any, Any]]:
-        """Return (stamp, pose, twist) of an input ``guard`` accepts, or None (dropped)."""
+        """
+        Return (stamp, pose, twist) of point c of an input ``guard`` accepts, or None (dropped).
+
+        Odometry of the axle centre is converted to point c with the controller's com_offset.
+        """
         now = (lambda: self.get_clock().now().nanoseconds) if self._realtime else (lambda: None)
-        return self.diagnostics.take(guard.name, data, self._readers[guard.name],
-                                     lambda *fields: guard.check(*fields, now()))
+        parsed = self.diagnostics.take(guard.name, data, self._readers[guard.name],
+                                       lambda *fields: guard.check(*fields, now()))
+        if parsed is None:
+            return None
+        stamp, pose, twist = parsed
+        return (stamp, *to_point_c(self._points[guard.name], pose, twist,
+                                   self.configuration.cart.com_offset))
 
     def _on_odometry(self, data: bytes) -> None:
         parsed = self._parse(data, self._odometry_guard)

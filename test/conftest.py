@@ -64,34 +64,3 @@ def peer(second_context, executor):
     finally:
         spun.close()
 
-
-# TRANSITION: removed once no test imports these
-_EXECUTORS = []
-
-
-def make_test_executor(context, kind=None):
-    """Return the package's executor (or ``kind``: 'single') on ``context``, shut at the end."""
-    from rclpy.executors import SingleThreadedExecutor
-
-    from tiny_decoupling.nodes.session import make_executor
-    executor = SingleThreadedExecutor(context=context) if kind == 'single' else make_executor(
-        context)
-    _EXECUTORS.append(executor)
-    return executor
-
-
-@pytest.fixture(autouse=True)
-def _shut_executors_down():
-    """Shut down every executor of the test: one left running would spin on and starve the rest."""
-    yield
-    while _EXECUTORS:
-        _EXECUTORS.pop().shutdown()
-
-
-def spin_until(executor, condition, timeout=20.0):
-    """Spin ``executor`` until ``condition()`` holds; fail the test after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f'condition not met within {timeout} s')
-        executor.spin_once(timeout_sec=0.05)

@@ -38,7 +38,7 @@ EXECUTORS = {'events': EventsExecutor, 'single': SingleThreadedExecutor}
 
 @pytest.fixture
 def context(ros_context):
-    """Return the test's rclpy context, from conftest.py."""
+    """Return the test's rclpy context, from the package's pytest plugin."""
     return ros_context
 
 

@@ -70,14 +70,14 @@ FIGURE_EIGHT = Motion(
 
 
 def dead_reckon(motion, rate=RATE, ticks=None, rate_noise=0.0, rates=False, window=1,
-                seed=0):
+                seed=0, duration=DURATION):
     """
     Run WheelOdometry on ``motion``'s wheels; return it, the times and the twist errors.
 
     ``ticks`` quantizes the angles to that many counts a revolution (floor, as an encoder
     counts), ``rate_noise`` adds Gaussian noise (rad/s) to the rates given when ``rates``.
     """
-    t = np.arange(int(round(DURATION * rate)) + 1) / rate
+    t = np.arange(int(round(duration * rate)) + 1) / rate
     right, left = motion.wheel_angles(t)
     if ticks:
         count = TAU / ticks
@@ -138,7 +138,7 @@ def test_quantized_angles_and_noisy_rates_do_not_drift():
 def test_a_rolling_window_trades_quantization_noise_for_lag():
     # 4096 counts a revolution read at 1 kHz: a count is 7.7 cm/s of one interval's speed.
     rms = {window: np.sqrt(np.mean(dead_reckon(FIGURE_EIGHT, rate=1000.0, ticks=4096,
-                                               window=window)[1][10:, 0] ** 2))
+                                               window=window, duration=5.0)[1][10:, 0] ** 2))
            for window in (1, 10)}
     assert rms[1] > 5 * rms[10]
     # At 100 Hz the same encoder needs no mean: the window's lag costs more than it saves.
@@ -158,7 +158,8 @@ def test_the_window_is_the_motion_over_its_duration_whatever_the_spacing():
 
 def test_twist_from_rates_when_given_and_finite_else_from_positions():
     odometry = WheelOdometry(RHO, R)
-    odometry.update(0, 0.0, 0.0)
+    assert not odometry.update(0, 0.0, 0.0, 10.0, 10.0)  # the start: the rates' twist
+    assert odometry.twist == pytest.approx((RHO * 10.0, 0.0, 0.0))
     odometry.update(10_000_000, 0.3, 0.1, 40.0, 20.0)
     assert odometry.twist == pytest.approx((RHO * 30.0, 0.0, RHO * 20.0 / (2 * R)))
     odometry.update(20_000_000, 0.6, 0.2, math.nan, 20.0)
@@ -280,7 +281,8 @@ def odometry_node(ros_context, executor, topic_probe, spin_until):
 def test_wheels_are_found_by_name_among_other_joints(odometry_node):
     node, odom, send = odometry_node()
     send(joint_state(0, {'caster': 5.0, 'left_wheel_joint': 1.0, 'right_wheel_joint': 2.0}))
-    assert len(odom) == 0  # the first only sets the start
+    # The first sets the start: answered with the initial pose, at rest.
+    assert planar_from_odometry(odom.last) == (0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     send(joint_state(100_000_000, {'left_wheel_joint': 3.0, 'arm': -1.0,
                                    'right_wheel_joint': 4.0, 'caster': 0.0}))
     stamp, pose, twist = planar_from_odometry(odom.last)
@@ -348,11 +350,24 @@ def test_bad_joint_states_are_dropped_counted_and_the_next_good_one_answered(odo
     for count, msg in enumerate(bad, 1):
         send(msg)
         assert node.diagnostics.drops.counts == {'joint_states': count}
-        assert len(odom) == 1
+        assert len(odom) == 2
     send(joint_state(20_000_000, dict(zip(WHEELS, (0.3, 0.3)))))
     stamp, pose, twist = planar_from_odometry(odom.last)
-    assert len(odom) == 2 and stamp == 20_000_000
+    assert len(odom) == 3 and stamp == 20_000_000
     assert pose == pytest.approx((RHO * 0.3, 0.0, 0.0)) and twist == pytest.approx((1.0, 0, 0))
+
+
+def test_the_same_joint_state_again_gets_the_same_answer(odometry_node):
+    """A lockstep plant sends a step again when its torque does not come."""
+    node, odom, send = odometry_node()
+    send(joint_state(0, dict(zip(WHEELS, (0.0, 0.0)))))
+    step = joint_state(10_000_000, dict(zip(WHEELS, (0.2, 0.1))))
+    send(step)
+    send(step)
+    assert len(odom) == 3 and odom.messages[1] == odom.messages[2]
+    assert node.diagnostics.drops.counts == {}
+    send(joint_state(10_000_000, dict(zip(WHEELS, (0.3, 0.1)))))  # same stamp, other angles
+    assert node.diagnostics.drops.counts == {'joint_states': 1} and len(odom) == 3
 
 
 def test_reset_service_puts_the_odometry_back_at_initial_pose(odometry_node, topic_probe,
@@ -406,13 +421,15 @@ def test_follows_the_lockstep_plant(cart_loop, executor, ros_context, topic_prob
     # Matched in the process as the plant is made, before step 0 is published.
     assert node.count_publishers('joint_states') == 1
     loop.run(1.0)
-    # Steps 0 to 999: the first joint state starts the odometry, each other is answered.
-    spin_until(lambda: len(odom) == len(plant) - 1 == 999, what='an odom for each step')
+    # Steps 0 to 999, each answered: the first at the initial pose.
+    spin_until(lambda: len(odom) == len(plant) == 1000, what='an odom for each step')
     assert node.diagnostics.drops.counts == {}
     truth = {stamp: (pose, twist)
              for stamp, pose, twist in map(planar_from_odometry, plant.messages)}
     position, heading, speed = [], [], []
-    for stamp, pose, twist in map(planar_from_odometry, odom.messages):
+    stamp, pose, twist = planar_from_odometry(odom.messages[0])
+    assert (stamp, twist) == (0, (0.0, 0.0, 0.0)) and pose == pytest.approx((0.1, 1.0, 0.0))
+    for stamp, pose, twist in map(planar_from_odometry, odom.messages[1:]):
         true_pose, true_twist = truth[stamp]
         position.append(math.dist(pose[:2], true_pose[:2]))
         heading.append(abs(pose[2] - true_pose[2]))

@@ -39,6 +39,11 @@ __all__ = ['STRAIGHT_THRESHOLD', 'WheelOdometry']
 STRAIGHT_THRESHOLD = 1e-6
 
 
+def _plausible(v: float, w: float) -> bool:
+    """Say whether a cart can move at speed ``v`` (m/s) and turn rate ``w`` (rad/s)."""
+    return abs(v) <= MAX_PLAUSIBLE_SPEED and abs(w) <= MAX_PLAUSIBLE_TURN_RATE
+
+
 class WheelOdometry:
     """
     The pose and twist of a differential-drive cart from samples of its two wheel angles.
@@ -136,10 +141,11 @@ class WheelOdometry:
         Take one sample of the wheels: angles in rad, rates (optional) in rad/s.
 
         Return True when it closed an interval (the pose and twist moved on), False for the
-        first sample, which only sets where the intervals start. Raise ValueError, the state
-        unchanged, for non-finite angles and for a stamp not after the newest one. A
-        sample that would move the cart faster than any cart moves
-        (:data:`~tiny_decoupling.core.guards.MAX_PLAUSIBLE_SPEED`, an encoder reset or a
+        first sample, which only sets where the intervals start: the pose stays, the twist is
+        that of the rates if given, else zero. Raise ValueError, the state unchanged, for
+        non-finite angles and for a stamp not after the newest one. A sample that would move
+        the cart faster than any cart moves
+        (:data:`~tiny_decoupling.core.guards.MAX_PLAUSIBLE_SPEED`: an encoder reset, a
         glitch) raises ValueError too, and the intervals start afresh from it, the pose kept.
         """
         if not (math.isfinite(right_angle) and math.isfinite(left_angle)):
@@ -148,43 +154,46 @@ class WheelOdometry:
         if last is not None and stamp_ns <= last and not self._restarted:
             what = 'repeats' if stamp_ns == last else 'is older than'
             raise ValueError(f'stamp {stamp_ns} ns {what} the newest one ({last} ns)')
+        rates = self._rates_twist(right_rate, left_rate)
         if last is None or stamp_ns <= last:
-            self._start(stamp_ns, right_angle, left_angle)
+            self._start(stamp_ns, right_angle, left_angle, rates)
             return False
         dt = (stamp_ns - last) * 1e-9
-        rho, half_track = self.wheel_radius, self.half_track
         d_right, d_left = right_angle - self._angles[0], left_angle - self._angles[1]
-        ds = 0.5 * rho * (d_right + d_left)
-        d_theta = 0.5 * rho * (d_right - d_left) / half_track
-        if (right_rate is not None and left_rate is not None
-                and math.isfinite(right_rate) and math.isfinite(left_rate)):
-            v = 0.5 * rho * (right_rate + left_rate)
-            w = 0.5 * rho * (right_rate - left_rate) / half_track
-        else:
-            v, w = ds / dt, d_theta / dt
-        if not (abs(ds) <= MAX_PLAUSIBLE_SPEED * dt and abs(v) <= MAX_PLAUSIBLE_SPEED
-                and abs(d_theta) <= MAX_PLAUSIBLE_TURN_RATE * dt
-                and abs(w) <= MAX_PLAUSIBLE_TURN_RATE):
-            self._start(stamp_ns, right_angle, left_angle)
+        ds = 0.5 * self.wheel_radius * (d_right + d_left)
+        d_theta = 0.5 * self.wheel_radius * (d_right - d_left) / self.half_track
+        v, w = rates or (ds / dt, d_theta / dt)
+        if not (_plausible(ds / dt, d_theta / dt) and _plausible(v, w)):
+            self._start(stamp_ns, right_angle, left_angle, None)
             raise ValueError(
-                f'wheels moved by ({d_right:.3g}, {d_left:.3g}) rad at rates ({v:.3g} m/s, '
-                f'{w:.3g} rad/s) in {dt:.3g} s, which no cart does; odometry goes on from there')
+                f'wheels turned by ({d_right:.3g}, {d_left:.3g}) rad in {dt:.3g} s at '
+                f'({v:.3g} m/s, {w:.3g} rad/s), as no cart does; odometry goes on from there')
         self._integrate(ds, d_theta)
         self._motion.append((dt, v * dt, w * dt))
-        if self.window == 1:
-            self.axle_twist = (v, 0.0, w)
-        else:
+        if self.window > 1:
             duration = sum(entry[0] for entry in self._motion)
-            self.axle_twist = (sum(entry[1] for entry in self._motion) / duration, 0.0,
-                               sum(entry[2] for entry in self._motion) / duration)
+            v = sum(entry[1] for entry in self._motion) / duration
+            w = sum(entry[2] for entry in self._motion) / duration
+        self.axle_twist = (v, 0.0, w)
         self.stamp_ns, self._angles = stamp_ns, (right_angle, left_angle)
         return True
 
-    def _start(self, stamp_ns: int, right_angle: float, left_angle: float) -> None:
-        """Start the intervals at this sample: the pose kept, the twist at rest."""
+    def _rates_twist(self, right_rate: Optional[float],
+                     left_rate: Optional[float]) -> Optional[Tuple[float, float]]:
+        """Return (v, w) of the wheel rates, or None unless both are given and finite."""
+        if (right_rate is None or left_rate is None
+                or not (math.isfinite(right_rate) and math.isfinite(left_rate))):
+            return None
+        return (0.5 * self.wheel_radius * (right_rate + left_rate),
+                0.5 * self.wheel_radius * (right_rate - left_rate) / self.half_track)
+
+    def _start(self, stamp_ns: int, right_angle: float, left_angle: float,
+               rates: Optional[Tuple[float, float]]) -> None:
+        """Start the intervals at this sample: the pose kept, the twist the rates' or zero."""
         self.stamp_ns, self._angles = stamp_ns, (right_angle, left_angle)
         self._restarted = False
-        self.axle_twist = (0.0, 0.0, 0.0)
+        v, w = rates if rates and _plausible(*rates) else (0.0, 0.0)
+        self.axle_twist = (v, 0.0, w)
         self._motion.clear()
 
     def _integrate(self, ds: float, d_theta: float) -> None:

@@ -3,8 +3,9 @@ Wheel odometry of a differential-drive cart: joint_states in, odom out.
 
 Dead reckoning from the wheel encoders as ros2_control's diff_drive_controller does it
 (:class:`tiny_decoupling.core.odometry.WheelOdometry`): the two wheel joints are found by
-name in any sensor_msgs/JointState (in any order, other joints ignored), each joint state
-after the first closes an interval and gives one nav_msgs/Odometry stamped with its stamp.
+name in any sensor_msgs/JointState (in any order, other joints ignored), and each joint
+state is answered with one nav_msgs/Odometry at its stamp: the first with the initial pose,
+each other at the end of the interval it closes.
 It runs alike on sim time (the plant's lockstep steps: each joint state is transformed as it
 comes) and on wall time (a real cart's joint_state_broadcaster), with no start gate.
 
@@ -133,10 +134,12 @@ class OdometryNode(ConfiguredNode):
     Dead reckoning of the cart from its wheel joints: joint_states in, odom out.
 
     Each joint state is judged, integrated and answered with one odom at its stamp; the first
-    only sets where the intervals start. Refused, counted on /diagnostics and warned about
-    (throttled): a joint state without both wheel joints, with fewer positions than names,
-    with a non-finite wheel position, with a stamp not after the newest one, or with wheels
-    that moved as no cart moves (:meth:`WheelOdometry.update`).
+    sets where the intervals start, and is answered with the initial pose. The very same
+    joint state again (a lockstep plant sending a step again) gets the same answer again.
+    Refused, counted on /diagnostics and warned about (throttled): a joint state without
+    both wheel joints, with fewer positions than names, with a non-finite wheel position,
+    with a stamp not after the newest one, or with wheels that moved as no cart moves
+    (:meth:`WheelOdometry.update`).
     """
 
     REFUSING_FOR = 1.0  # s of wall time the status says 'refusing' after the last refusal
@@ -150,6 +153,7 @@ class OdometryNode(ConfiguredNode):
         self._names: Optional[List[str]] = None  # the joint names the indices are of
         self._indices = (0, 1)  # of the right and left wheel in those names
         self._refused_at = -math.inf  # monotonic time of the last refusal
+        self._answered = (None, b'')  # the newest sample taken, and the odom it was answered
         self._writer = OdometryWriter(self.get_parameter('frame_id').value,
                                       self.get_parameter('child_frame_id').value)
         self.on_configuration(config)
@@ -204,25 +208,33 @@ class OdometryNode(ConfiguredNode):
     def _on_joint_state(self, msg: JointState) -> None:
         try:
             sample = self._wheel_sample(msg)
-            moved = self.odometry.update(*sample)
+            if sample == self._answered[0]:
+                # The same joint state again: a lockstep plant sends a step again when its
+                # torque does not come, for the odom of it may not have reached the
+                # controller. It gets the same answer.
+                self._publisher.publish(self._answered[1])
+                self.published += 1
+                return
+            self.odometry.update(*sample)
         except ValueError as error:
             self.diagnostics.drop('joint_states', str(error))
             self._refused_at = time.monotonic()
             self.diagnostics.report(Diagnostics.WARN, 'refusing joint states')
             return
-        if moved:
-            pose, twist = self.odometry.reported()
-            data = self._writer.pack(sample[0], pose, twist)
-            if self._covariances is not None:
-                data = with_covariances(data, *self._covariances)
-            self._publisher.publish(data)
-            self.published += 1
+        pose, twist = self.odometry.reported()
+        data = self._writer.pack(sample[0], pose, twist)
+        if self._covariances is not None:
+            data = with_covariances(data, *self._covariances)
+        self._publisher.publish(data)
+        self._answered = (sample, data)
+        self.published += 1
         if time.monotonic() - self._refused_at >= self.REFUSING_FOR:
             self.diagnostics.report(Diagnostics.OK, 'running')
 
     def _on_reset(self, request: Trigger.Request,
                   response: Trigger.Response) -> Trigger.Response:
         self.odometry.reset()
+        self._answered = (None, b'')
         x, y, theta = self.odometry.initial_pose
         response.success = True
         response.message = (f'odometry of the {self.configuration.point} reset to initial_pose '

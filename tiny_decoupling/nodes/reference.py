@@ -9,29 +9,53 @@ was not foreseen (the first two, or after an irregular one) is answered for itse
 The whole path is published once, latched, on ``reference_path`` for RViz and Foxglove.
 With ``shape: chase`` the reference is another cart: each message on ``target_topic`` is
 passed on as the reference, stamp and all.
+
+Two shapes are driven from the ROS world (:mod:`tiny_decoupling.core.commanded`,
+:mod:`tiny_decoupling.core.path_following`), on the reference's own time (sim time in
+lockstep, the time since the start in realtime):
+
+- ``twist``: the reference cart drives as commanded on ``cmd_vel`` (geometry_msgs/Twist)
+  and ``cmd_vel_stamped`` (geometry_msgs/TwistStamped), within the velocity and
+  acceleration limits, and comes to rest ``cmd_vel_timeout`` after the newest command;
+- ``path``: it drives along the newest nav_msgs/Path on ``path`` (heard from latched and
+  volatile publishers alike), or along ``path_waypoints`` from the start.
+
+For both, ``reference_path`` shows the motion planned from the newest input to rest.
 """
 
+from collections import deque
 from dataclasses import dataclass
 import math
 import sys
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
+from tiny_decoupling.core.commanded import MotionLimits, TwistReference
 from tiny_decoupling.core.guards import InputGuard
+from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
 from tiny_decoupling.nodes.messages import PlanarReader, time_from_ns
 from tiny_decoupling.nodes.qos import LATCHED_QOS
 from tiny_decoupling.nodes.runtime import (
-    ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
+    ConfigurationError, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
 from tiny_decoupling.nodes.session import run
 
+DRIVEN_SHAPES = ('twist', 'path')
+LIMIT_NAMES = ('max_linear_velocity', 'max_angular_velocity', 'max_linear_acceleration',
+               'max_angular_acceleration')
+
 PARAMETERS = [
-    Parameter('shape', 'circle', 'Reference motion; chase follows target_topic',
-              choices=SHAPES + ('chase',), read_only=True),
+    Parameter('shape', 'circle', 'Reference motion; chase follows target_topic, twist drives '
+              'as cmd_vel commands, path along the newest path',
+              choices=SHAPES + ('chase',) + DRIVEN_SHAPES, read_only=True),
     Parameter('linear_velocity', 2.5,
               'Forward speed v_r of the circle, line or sinusoid (m/s)', -100.0, 100.0),
     Parameter('angular_velocity', 1.0, 'Yaw rate w_r of the circle (rad/s)', -100.0, 100.0),
@@ -48,6 +72,19 @@ PARAMETERS = [
     Parameter('path_duration', 0.0,
               'Time span drawn on reference_path (s); 0 draws one period (10 s if none)',
               0.0, 1e5),
+    Parameter('max_linear_velocity', 1.0, 'Twist and path: largest |v| of the axle (m/s)',
+              0.0, 1e3),
+    Parameter('max_angular_velocity', 1.0, 'Twist and path: largest |w| (rad/s)', 0.0, 1e3),
+    Parameter('max_linear_acceleration', 1.0, 'Twist and path: largest |dv/dt| (m/s^2)',
+              0.0, 1e4),
+    Parameter('max_angular_acceleration', 2.0, 'Twist and path: largest |dw/dt| (rad/s^2)',
+              0.0, 1e4),
+    Parameter('cmd_vel_timeout', 0.5, 'Twist: come to rest when no command came for this '
+              "long, on the reference's time (s)", 0.0, 1e4),
+    Parameter('path_smoothing', 0.1, 'Path: standard deviation of the Gaussian that smooths '
+              'each path along its length (m); 0 does not smooth', 0.0, 100.0),
+    Parameter('path_waypoints', [], 'Path: a path driven from the start, [x0, y0, x1, y1, '
+              '...] (m), as if received then', read_only=True),
     Parameter('mode', 'lockstep', 'lockstep: answer each /clock tick; realtime: publish on '
               'wall time at publish_rate', choices=('lockstep', 'realtime'), read_only=True),
     Parameter('publish_rate', 100.0, 'Realtime: rate of the reference (Hz)', 1e-3, 1e6,
@@ -58,20 +95,40 @@ PARAMETERS = [
     Parameter('child_frame_id', 'reference', 'Frame of the reference cart', read_only=True),
 ] + LOOP_PARAMETERS
 
+# Declared by the node itself: a list of doubles with an empty default (see _declare_waypoints).
+_WAYPOINTS = next(spec for spec in PARAMETERS if spec.name == 'path_waypoints')
+_TABLE = [spec for spec in PARAMETERS if spec is not _WAYPOINTS]
+# The transient-local subscription of paths, as Nav2's planner server publishes them.
+_LATCHED_PATH_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+_VOLATILE_PATH_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+
 
 @dataclass(frozen=True)
 class ReferenceConfiguration:
-    """The reference motion (None when chasing) and how much of it to draw."""
+    """The reference motion (None when chasing or driven) and how much of it to draw."""
 
     trajectory: Any  # a trajectory of tiny_decoupling.core.trajectory, with sample(t)
     path_duration: float
+    shape: str = 'circle'
+    limits: MotionLimits = MotionLimits()
+    cmd_vel_timeout: float = 0.5
+    path_smoothing: float = 0.1
 
     @staticmethod
     def build(values: Dict[str, Any]) -> 'ReferenceConfiguration':
         """Build and validate from parameter values (ValueError names a bad one)."""
         shape = values['shape']
-        if shape == 'chase':
-            return ReferenceConfiguration(None, 0.0)
+        limits = MotionLimits(**{name: values[name] for name in LIMIT_NAMES})
+        if not values['cmd_vel_timeout'] > 0.0:
+            raise ValueError(f'cmd_vel_timeout must be > 0, got {values["cmd_vel_timeout"]!r}')
+        driven = {'shape': shape, 'limits': limits, 'cmd_vel_timeout': values['cmd_vel_timeout'],
+                  'path_smoothing': values['path_smoothing']}
+        if shape == 'chase' or shape in DRIVEN_SHAPES:
+            return ReferenceConfiguration(None, 0.0, **driven)
         values = dict(values, initial_pose=tuple(values['initial_pose']))
         trajectory = make_reference(shape, **values)
         span = values['path_duration']
@@ -80,16 +137,50 @@ class ReferenceConfiguration:
             span = {'circle': 2.0 * math.pi / w if w > 1e-9 else 10.0,
                     'figure_eight': values['period'], 'sinusoid': values['period']}.get(
                         shape, 10.0)
-        return ReferenceConfiguration(trajectory, span)
+        return ReferenceConfiguration(trajectory, span, **driven)
+
+
+def velocity_command(twist: Twist) -> Tuple[float, float]:
+    """Return (v, w) = (linear.x, angular.z) of a Twist, or raise ValueError if not finite."""
+    linear, angular = twist.linear, twist.angular
+    values = (linear.x, linear.y, linear.z, angular.x, angular.y, angular.z)
+    if not all(map(math.isfinite, values)):
+        raise ValueError('velocity command has a non-finite field')
+    return linear.x, angular.z
+
+
+class PathReader:
+    """Read serialized nav_msgs/Path into points; refuse a frame other than the reference's."""
+
+    MAX_POSES = 100_000
+
+    def __init__(self, frame_id: str):
+        self.frame_id = frame_id
+
+    def __call__(self, data: bytes) -> List[Tuple[float, float]]:
+        """Return the (x, y) of the path's poses, or raise ValueError saying why not."""
+        try:
+            message = deserialize_message(data, Path)
+        except Exception as error:  # the serializer raises its own, undocumented types
+            raise ValueError(f'path does not deserialize ({error})') from None
+        frame = message.header.frame_id
+        if frame not in ('', self.frame_id):
+            raise ValueError(f"path is in frame '{frame}', the reference in '{self.frame_id}' "
+                             "(no transform here: set frame_id to the path's frame)")
+        if len(message.poses) > self.MAX_POSES:
+            raise ValueError(f'path has {len(message.poses)} poses, more than {self.MAX_POSES}')
+        return [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
 
 
 class ReferenceNode(ConfiguredNode):
     """The target cart: /clock in; reference and reference_path out."""
 
     PATH_POINTS = 400
+    DRAW_PERIOD = 0.2    # s of the reference's time between drawings of a twist plan
+    SEEN_PATHS = 8       # paths remembered to drop the second copy of (two subscriptions)
 
     def __init__(self, **kwargs: Any):
-        super().__init__('reference', PARAMETERS, ReferenceConfiguration.build, **kwargs)
+        super().__init__('reference', _TABLE, ReferenceConfiguration.build, **kwargs)
         get = self.get_parameter
         self._frames = (get('frame_id').value, get('child_frame_id').value)
         self._message = OdometryWriter(*self._frames)
@@ -98,6 +189,11 @@ class ReferenceNode(ConfiguredNode):
         self._target_guard = InputGuard('target odometry', ordered=False)
         self._last_tick = None       # ns of the previous /clock tick
         self._published_ahead = None  # ns of the reference published a step ahead
+        self._started_ns = None
+        self._motion = self._driven_motion(self._declare_waypoints())
+        self._draw_pending, self._drawn_at = False, -math.inf
+        self._seen_paths: deque = deque(maxlen=self.SEEN_PATHS)
+        self._read_path = PathReader(self._frames[0])
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self.diagnostics = Diagnostics(self)
@@ -105,20 +201,108 @@ class ReferenceNode(ConfiguredNode):
         self.start_when_matched([(self._publisher, get('reference_subscribers').value)],
                                 self._subscribe)
 
+    @property
+    def motion(self) -> Optional[Any]:
+        """Return the driven reference (TwistReference or PathReference), or None."""
+        return self._motion
+
+    def _declare_waypoints(self) -> Any:
+        """
+        Declare path_waypoints and return its points (None if empty).
+
+        Declared here, not from the table: a table's empty list is a string array, and this is
+        a list of numbers (integers taken as doubles), possibly empty.
+        """
+        descriptor = _WAYPOINTS.descriptor()
+        descriptor.dynamic_typing = True
+        try:
+            value = self.declare_parameter(_WAYPOINTS.name, None, descriptor).value
+            return waypoints_from_parameter(value if value is not None else [])
+        except (ParameterException, ValueError, TypeError) as error:
+            self.destroy_node()
+            raise ConfigurationError(str(error)) from None
+
+    def _driven_motion(self, waypoints: Any) -> Optional[Any]:
+        """Return the reference driven from the ROS world, for shape twist or path."""
+        config = self.configuration
+        pose = tuple(self.parameter_value('initial_pose'))
+        d = self.parameter_value('com_offset')
+        try:
+            if config.shape == 'twist':
+                return TwistReference(config.limits, config.cmd_vel_timeout, pose, d)
+            if config.shape == 'path':
+                return PathReference(config.limits, config.path_smoothing, pose, d, waypoints)
+        except ValueError as error:
+            self.destroy_node()
+            raise ConfigurationError(str(error)) from None
+        return None
+
     def on_configuration(self, configuration: ReferenceConfiguration) -> None:
-        """Redraw the path of a motion changed at run time."""
+        """Apply limits changed at run time from the reference's current time; redraw."""
+        motion = self._motion
+        if isinstance(motion, TwistReference):
+            if (motion.limits, motion.timeout) != (configuration.limits,
+                                                   configuration.cmd_vel_timeout):
+                motion.reconfigure(configuration.limits, configuration.cmd_vel_timeout)
+        elif isinstance(motion, PathReference):
+            if (motion.limits, motion.smoothing) != (configuration.limits,
+                                                     configuration.path_smoothing):
+                motion.reconfigure(configuration.limits, configuration.path_smoothing)
         self._publish_path()
 
     def _subscribe(self) -> None:
         self.diagnostics.report(Diagnostics.OK, 'publishing')
-        if self.configuration.trajectory is None:
+        shape = self.configuration.shape
+        if shape == 'chase':
             self.create_control_subscription(
                 Odometry, self.get_parameter('target_topic').value, self._on_target)
-        elif self.get_parameter('mode').value == 'realtime':
+            return
+        if shape == 'twist':
+            self.create_control_subscription(
+                Twist, 'cmd_vel', lambda message: self._on_command('cmd_vel', message),
+                raw=False)
+            self.create_control_subscription(
+                TwistStamped, 'cmd_vel_stamped',
+                lambda message: self._on_command('cmd_vel_stamped', message.twist), raw=False)
+        elif shape == 'path':
+            # A transient-local subscription hears the latched path of a transient-local
+            # publisher (Nav2's planner), but no volatile publisher; a volatile one hears
+            # both, live. Both, then, and the second copy of a message dropped.
+            self.create_subscription(
+                Path, 'path', self._on_path, _LATCHED_PATH_QOS, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _: None))
+            self.create_subscription(Path, 'path', self._on_path, _VOLATILE_PATH_QOS, raw=True)
+        if self.get_parameter('mode').value == 'realtime':
             self._started_ns = self.get_clock().now().nanoseconds
             self.create_wall_timer(1.0 / self.get_parameter('publish_rate').value, self._on_timer)
         else:
             self.create_control_subscription(Clock, '/clock', self._on_clock)
+
+    def _reference_time(self) -> float:
+        """Return the reference's time now (s): of the newest tick, or since the start."""
+        if self._started_ns is not None:
+            return (self.get_clock().now().nanoseconds - self._started_ns) * 1e-9
+        return 0.0 if self._last_tick is None else self._last_tick * 1e-9
+
+    def _on_command(self, stream: str, twist: Twist) -> None:
+        command = self.diagnostics.take(stream, twist, velocity_command)
+        if command is not None:
+            self._motion.command(self._reference_time(), *command)
+            self._draw_pending = True
+
+    def _on_path(self, data: bytes) -> None:
+        if data in self._seen_paths:  # the same message through the other subscription
+            return
+        self._seen_paths.append(data)
+        points = self.diagnostics.take('path', data, self._read_path)
+        if points is None:
+            return
+        try:
+            self._motion.set_path(self._reference_time(), points)
+        except ValueError as error:
+            self.diagnostics.drop('path', str(error))
+            return
+        self._publish_path()
 
     def _on_target(self, data: bytes) -> None:
         target = self.diagnostics.take('target odometry', data, self._read_target,
@@ -144,27 +328,43 @@ class ReferenceNode(ConfiguredNode):
         self._last_tick = tick
 
     def _publish_at(self, stamp: int, t: float) -> None:
-        sample = self.configuration.trajectory.sample(t)
+        source = self._motion if self._motion is not None else self.configuration.trajectory
+        sample = source.sample(t)
         self._publisher.publish(self._message.pack(stamp, sample.pose, sample.twist))
+        if self._draw_pending and t - self._drawn_at >= self.DRAW_PERIOD:
+            self._publish_path()
 
     def _publish_path(self) -> None:
+        if self._motion is not None:
+            motion = self._motion
+            start = motion.time if math.isfinite(motion.time) else 0.0
+            span = max(motion.rest_time - start, 0.0)
+            self._draw_pending, self._drawn_at = False, start
+            count = self.PATH_POINTS if span > 0.0 else 0
+            times = [start + span * i / max(count, 1) for i in range(count + 1)]
+            self._path_publisher.publish(self._drawing(times, motion.preview))
+            return
         config = self.configuration
         if config.trajectory is None:
             return
+        times = [config.path_duration * i / self.PATH_POINTS for i in range(self.PATH_POINTS + 1)]
+        self._path_publisher.publish(self._drawing(times, config.trajectory.sample))
+
+    def _drawing(self, times: Sequence[float], sample: Any) -> Path:
+        """Return the Path of point c's poses at ``times``, each stamped with its time."""
         frame = self._frames[0]
         path = Path()
         path.header.frame_id = frame
-        for i in range(self.PATH_POINTS + 1):
-            t = config.path_duration * i / self.PATH_POINTS
-            x, y, theta = config.trajectory.sample(t).pose
+        for t in times:
+            x, y, theta = sample(t).pose
             pose = PoseStamped()
             pose.header.frame_id = frame
-            pose.header.stamp = time_from_ns(int(round(t * 1e9)))
+            pose.header.stamp = time_from_ns(max(int(round(t * 1e9)), 0))
             pose.pose.position.x, pose.pose.position.y = x, y
             orientation = pose.pose.orientation
             orientation.z, orientation.w = math.sin(theta / 2), math.cos(theta / 2)
             path.poses.append(pose)
-        self._path_publisher.publish(path)
+        return path
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -21,6 +21,7 @@ No ROS here.
 """
 
 from bisect import bisect_right
+from dataclasses import replace
 import math
 from typing import Optional, Sequence, Tuple
 
@@ -40,8 +41,8 @@ GOAL_TOLERANCE = 0.01    # m: a path that ends nearer than this has nothing left
 BLEND_MIN = 0.5          # m: the shortest join of the current motion to a new path
 JOIN_TRIES = 5           # lengthenings of a join before the start speed is given up
 # Share of the acceleration limits the speed profile leaves for its speed-dependent terms,
-# and margins on |C'| and on the curvature terms, which it samples at three points a cell.
-_SHARE, _STRETCH_MARGIN, _MARGIN = 0.5, 1.0001, 1.02
+# and its margin on the curvature terms.
+_SHARE, _MARGIN = 0.5, 1.0 + 1e-3
 
 
 def waypoints_from_parameter(values: Sequence[float]) -> Optional[np.ndarray]:
@@ -108,7 +109,7 @@ def speed_profile(curve, grid: np.ndarray, goal: int, start_rate: float,
     The constraints, with speed v = u_dot |C'| and w = u_dot g (g = dtheta/du), are
     |v| <= v_max, |w| <= w_max, |v_dot| = |u_ddot |C'| + u_dot^2 (C'.C'')/|C'|| <= a_max and
     |w_dot| = |u_ddot g + u_dot^2 g'| <= alpha_max, each taken at its largest over a cell
-    (both ends and the middle); u_ddot is constant in a cell. Half of each acceleration limit
+    (see below); u_ddot is constant in a cell. Half of each acceleration limit
     is kept for the u_dot^2 terms. The rate starts at ``start_rate`` and is zero from grid
     index ``goal`` on; the usual forward and backward passes give the profile, and where the
     start is faster than they allow, braking at the linear limit from ``start_rate`` takes
@@ -117,10 +118,13 @@ def speed_profile(curve, grid: np.ndarray, goal: int, start_rate: float,
     """
     middles = 0.5 * (grid[:-1] + grid[1:])
     ends, centre = _geometry(curve, grid), _geometry(curve, middles)
+    # Each quantity's largest value in a cell: of its ends and middle, plus twice their
+    # second difference (the parabola through them rises by less between them), and for
+    # the curvature terms a margin for what a parabola does not see.
     speed, rate, rate_slope, along = (
-        np.maximum(np.maximum(end[:-1], end[1:]), middle) * (_STRETCH_MARGIN if k == 0
-                                                             else _MARGIN)
-        for k, (end, middle) in enumerate(zip(ends, centre)))
+        (np.maximum(np.maximum(end[:-1], end[1:]), middle)
+         + 2.0 * np.abs(end[:-1] - 2.0 * middle + end[1:])) * margin
+        for end, middle, margin in zip(ends, centre, (1.0, _MARGIN, _MARGIN, _MARGIN)))
     v_max, w_max = limits.max_linear_velocity, limits.max_angular_velocity
     a_max, alpha_max = limits.max_linear_acceleration, limits.max_angular_acceleration
     with np.errstate(divide='ignore'):
@@ -132,17 +136,21 @@ def speed_profile(curve, grid: np.ndarray, goal: int, start_rate: float,
     steps = np.diff(grid).tolist()
     speed, rate, rate_slope, along = (array.tolist() for array in (speed, rate, rate_slope, along))
 
-    def allowed(cell: int, square: float) -> float:
-        """Return the largest |u_ddot| in ``cell`` at u_dot^2 = ``square``."""
-        linear = (a_max - square * along[cell]) / speed[cell]
-        angular = ((alpha_max - square * rate_slope[cell]) / rate[cell] if rate[cell] > 0.0
-                   else math.inf)
-        return max(min(linear, angular), 0.0)
-
     def reach(cell: int, known: float) -> float:
-        """Return u_dot^2 reachable across ``cell`` from u_dot^2 = ``known``."""
-        candidate = known + 2.0 * allowed(cell, known) * steps[cell]
-        return known + 2.0 * allowed(cell, max(known, candidate)) * steps[cell]
+        """
+        Return the largest u_dot^2 at the far end of ``cell`` from u_dot^2 = ``known``.
+
+        The acceleration (s - known) / (2 step) must keep both limits at the faster end,
+        where they are tightest: s = known + 2 step (c - k s) for the linear limit (c =
+        a_max / |C'|, k = (C'.C'') / |C'|^2) and the angular one (c = alpha_max / g, k =
+        g' / g); the reachable s is the smaller of the two solutions.
+        """
+        twice = 2.0 * steps[cell]
+        best = (known + twice * a_max / speed[cell]) / (1.0 + twice * along[cell] / speed[cell])
+        if rate[cell] > 0.0:
+            best = min(best, (known + twice * alpha_max / rate[cell])
+                       / (1.0 + twice * rate_slope[cell] / rate[cell]))
+        return max(best, 0.0)
 
     count = len(grid)
     forward = [start_rate * start_rate] + [0.0] * (count - 1)
@@ -303,11 +311,17 @@ def _plan(start: float, state: AxleState, base, limits: MotionLimits):
     goal = remaining if remaining > GOAL_TOLERANCE else 0.0
     # Lengthen the join until the start speed can be kept within every limit (or give up
     # after a few tries: the linear brake then takes over where it must).
+    # Limits lowered below the current speed (at run time) call for braking, not a longer
+    # join: the join is judged with them raised to the current v and w.
+    relaxed = replace(limits, max_linear_velocity=max(limits.max_linear_velocity, speed),
+                      max_angular_velocity=max(limits.max_angular_velocity, abs(state.w)))
     for _ in range(JOIN_TRIES):
         blend = _regular_blend(base, sigma, join, length)
         grid = _grid(base, sigma, blend, goal, speed, limits)
-        profile, feasible = speed_profile(blend, grid, int(np.searchsorted(grid, goal)),
-                                          speed, limits)
+        goal_index = int(np.searchsorted(grid, goal))
+        profile, feasible = speed_profile(blend, grid, goal_index, speed, limits)
+        if not feasible and relaxed != limits:
+            feasible = speed_profile(blend, grid, goal_index, speed, relaxed)[1]
         if feasible:
             break
         length = blend.length * 1.6

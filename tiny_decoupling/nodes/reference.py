@@ -193,6 +193,7 @@ class ReferenceNode(ConfiguredNode):
         self._motion = self._driven_motion(self._declare_waypoints())
         self._draw_pending, self._drawn_at = False, -math.inf
         self._seen_paths: deque = deque(maxlen=self.SEEN_PATHS)
+        self.duplicate_paths = 0  # second copies of a path, heard on both subscriptions
         self._read_path = PathReader(self._frames[0])
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
@@ -292,6 +293,7 @@ class ReferenceNode(ConfiguredNode):
 
     def _on_path(self, data: bytes) -> None:
         if data in self._seen_paths:  # the same message through the other subscription
+            self.duplicate_paths += 1
             return
         self._seen_paths.append(data)
         points = self.diagnostics.take('path', data, self._read_path)

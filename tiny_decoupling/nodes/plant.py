@@ -2,9 +2,14 @@
 The simulated cart: integrates the platform dynamics and publishes odometry.
 
 In ``lockstep`` mode the plant owns time: it publishes /clock, odom and joint_states for
-step k, waits for the wheel torques of step k, integrates one control period with them held,
-and goes on with step k + 1. Runs are deterministic and as fast as the loop allows. In
-``realtime`` mode it integrates on a wall-clock timer with the newest torque held.
+step k, waits for the wheel torques of step k, integrates N control periods with them held
+(N = round(1 / (publish_rate * control_period)), 1 by default), and goes on with step k + 1.
+Runs are deterministic and as fast as the loop allows. In ``realtime`` mode it integrates on
+a wall-clock timer with the newest torque held.
+
+The cart is ideal unless told otherwise; as a real cart under ros2_control it can have
+lagging motors and Coulomb friction (core/model.py), encoders that count ticks, noisy wheel
+rates and late sensors (core/sensors.py). Odom is the truth at its stamp (``odom_point``).
 """
 
 from dataclasses import dataclass
@@ -23,8 +28,11 @@ from tiny_decoupling.bags.cdr import (
     ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp)
 from tiny_decoupling.core.closed_loop import divergence
 from tiny_decoupling.core.control import saturate
+from tiny_decoupling.core.frames import POINTS
 from tiny_decoupling.core.guards import implausible, InputGuard
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
+from tiny_decoupling.core.sensors import (
+    CartSensors, delay_in_steps, DelayLine, LockstepDelay, SimulatedCart)
 from tiny_decoupling.nodes.messages import PlanarReader, wheel_torques
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter,
@@ -50,8 +58,23 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('max_position_error', 5.0,
               'Stop as diverged when point c is farther than this from the reference (m); '
               '0: no bound', 0.0, 1e9),
-    Parameter('publish_rate', 1000.0, 'Realtime: odometry and joint_states rate (Hz)', 1e-3,
-              1e6, read_only=True),
+    Parameter('publish_rate', 1000.0, 'Rate of odom and joint_states (Hz); lockstep: a step '
+              '(publish, wait for the torque, integrate with it held) is N = round(1 / (publish_'
+              'rate * control_period)) >= 1 control periods', 1e-3, 1e6, read_only=True),
+    Parameter('encoder_resolution', 0, 'Encoder ticks per wheel revolution: joint_states '
+              'positions floored to a whole tick; 0: exact', 0, 1_000_000_000),
+    Parameter('joint_velocity_noise', 0.0, 'Standard deviation of the Gaussian noise on '
+              'joint_states velocities (rad/s)', 0.0, 1e6),
+    Parameter('sensor_delay', 0.0, 'Publish odom and joint_states this late (s), stamped at '
+              "measurement; lockstep: whole steps, at most the controller's reference_buffer - 2",
+              0.0, 60.0, read_only=True),
+    Parameter('actuator_time_constant', 0.0, 'Lag T of the applied wheel torque behind the '
+              'command (s), joint_states effort; 0: none', 0.0, 1e3),
+    Parameter('coulomb_friction', 0.0, 'Coulomb friction torque at each wheel, against its '
+              'rotation (N m); 0: none', 0.0, 1e6),
+    Parameter('seed', 0, 'Seed of the joint velocity noise', 0, 2**31 - 1, read_only=True),
+    Parameter('odom_point', 'c', "What odom describes: c, the paper's point c; axle, REP-105 "
+              'base_link at the axle centre', choices=POINTS, read_only=True),
     Parameter('torque_timeout', 0.1, 'Realtime: apply zero torque when no torque came for '
               'this long (s)', 1e-4, 60.0),
     Parameter('publish_clock', True, 'Own sim time and publish /clock (lockstep); false: '
@@ -81,6 +104,13 @@ class PlantConfiguration:
     friction: Tuple[float, float]
     max_torque: float
     max_position_error: float
+    publish_every: int  # N: control periods per published step
+    sensor_delay: float
+    delay_steps: int  # lockstep: sensor_delay in published steps
+    encoder_resolution: int
+    joint_velocity_noise: float
+    actuator_time_constant: float
+    coulomb_friction: float
 
     @staticmethod
     def build(values: Dict[str, Any]) -> 'PlantConfiguration':
@@ -96,12 +126,30 @@ class PlantConfiguration:
         if values['follower_topics'] and not values['publish_clock']:
             raise ValueError('follower_topics needs publish_clock: only the clock owner waits')
         period = values['control_period']
+        every = max(1, int(round(1.0 / (values['publish_rate'] * period))))
+        delay, delay_steps = values['sensor_delay'], 0
+        if delay > 0.0 and values['mode'] == 'lockstep':
+            # The clock owner paces its followers by the stamps of their odometry.
+            if not values['publish_clock'] or values['follower_topics']:
+                raise ValueError('sensor_delay in lockstep needs a plant that owns time and '
+                                 'has no follower_topics')
+            delay_steps = delay_in_steps(delay, every * period)
         return PlantConfiguration(
             cart=cart, initial_state=tuple(pose + velocity), control_period=period,
             substeps=values['substeps'], mode=values['mode'],
             steps=int(round(values['duration'] / period)),
             friction=(values['linear_friction'], values['angular_friction']),
-            max_torque=values['max_torque'], max_position_error=values['max_position_error'])
+            max_torque=values['max_torque'], max_position_error=values['max_position_error'],
+            publish_every=every, sensor_delay=delay, delay_steps=delay_steps,
+            encoder_resolution=values['encoder_resolution'],
+            joint_velocity_noise=values['joint_velocity_noise'],
+            actuator_time_constant=values['actuator_time_constant'],
+            coulomb_friction=values['coulomb_friction'])
+
+
+def _integrator(config: PlantConfiguration) -> CartIntegrator:
+    return CartIntegrator(config.cart, config.substeps, config.friction,
+                          config.actuator_time_constant, config.coulomb_friction)
 
 
 class PlantNode(ConfiguredNode):
@@ -109,7 +157,7 @@ class PlantNode(ConfiguredNode):
     The cart, simulated: wheel_torques in; /clock, odom and joint_states out.
 
     Lockstep, step k: publish /clock (if this plant owns time), odom and joint_states of t_k;
-    on the torque of step k integrate one period and go on with k + 1. A plant with
+    on the torque of step k integrate N control periods and go on with k + 1. A plant with
     ``publish_clock: false`` publishes step k when /clock reaches t_k instead, and the clock
     owner publishes t_k + 1 only once every plant in ``follower_topics`` has published t_k,
     so several carts run in one deterministic lockstep.
@@ -120,19 +168,26 @@ class PlantNode(ConfiguredNode):
 
     def __init__(self, **kwargs: Any):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
-        self.on_configuration(self.configuration)
         self._set_initial_state()
+        self.on_configuration(self.configuration)
         self._create_topics()
         self._gate = self._create_start_gate()
 
     def _set_initial_state(self) -> None:
         """Put the cart at its start, at step 0, with no torque yet and no reference."""
-        config = self.configuration
-        self.state = config.initial_state
+        config, get = self.configuration, self.get_parameter
+        self.cart = SimulatedCart(config.initial_state, _integrator(config), CartSensors(
+            config.cart, get('odom_point').value, seed=get('seed').value))
         self.step_index = 0
         self._period_ns = int(round(config.control_period * 1e9))
-        self._wheel_angles = [0.0, 0.0]
-        self._torque = (0.0, 0.0)
+        self._step_ns = self._period_ns * config.publish_every  # sim time of a lockstep step
+        self._torque = (0.0, 0.0)  # the command, held
+        self._published = None  # odom and joint_states of the step published last (lockstep)
+        # Measurements held back by sensor_delay, on steps (lockstep) or on wall time.
+        delay, lockstep = config.sensor_delay > 0.0, config.mode == 'lockstep'
+        self._lockstep_delay = LockstepDelay(config.delay_steps) if delay and lockstep else None
+        self._wall_delay = (DelayLine(round(config.sensor_delay * 1e9))
+                            if delay and not lockstep else None)
         self._awaiting_torque = False
         self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._torque_refused = ''  # why the newest torque message was refused, if it was
@@ -201,10 +256,16 @@ class PlantNode(ConfiguredNode):
                 Odometry, 'reference', self._on_reference)
 
     def on_configuration(self, configuration: PlantConfiguration) -> None:
-        """Model parameters changed at run time: integrate with the new cart from now on."""
+        """Model parameters changed at run time: integrate and measure the new cart from now on."""
         self.warn_once_if_not_physical(configuration.cart)
-        self._integrator = CartIntegrator(configuration.cart, configuration.substeps,
-                                          configuration.friction)
+        self.cart.drive_with(_integrator(configuration), self._torque)
+        self.cart.sensors.configure(configuration.cart, configuration.encoder_resolution,
+                                    configuration.joint_velocity_noise)
+
+    @property
+    def state(self) -> Tuple[float, ...]:
+        """Return the true (x, y, theta, v, w) of point c now."""
+        return self.cart.state
 
     @property
     def sim_time_ns(self) -> int:
@@ -241,8 +302,7 @@ class PlantNode(ConfiguredNode):
         self._awaiting_torque = False
         self._torque = torque
         self.diagnostics.report(Diagnostics.OK, 'running')
-        self._advance()
-        if self.done.done():
+        if not self._advance_step():
             return
         if self._owns_clock:
             self._publish_step_when_followers_ready()
@@ -282,22 +342,25 @@ class PlantNode(ConfiguredNode):
         if not self._awaiting_torque and self._clock_step >= self.step_index:
             self._publish_step()
 
+    def _advance_step(self) -> bool:
+        """Integrate the N control periods of a lockstep step; return False if the run is over."""
+        self._advance()
+        for _ in range(self.configuration.publish_every - 1):
+            if self.done.done():
+                return False
+            self._advance()
+        return not self.done.done()
+
     def _advance(self) -> None:
         """Integrate one control period with the held torque; stop if the run is over."""
-        period = self.configuration.control_period
-        before = self.state
-        self.state = self._integrator.step(self.state, self._torque, period)
-        rho, half_track = self.configuration.cart.wheel_radius, self.configuration.cart.half_track
-        # Wheel angles: trapezoid on the wheel rates (v +/- R w) / rho, exact under a held torque.
-        v_mean, w_mean = 0.5 * (before[3] + self.state[3]), 0.5 * (before[4] + self.state[4])
-        self._wheel_angles[0] += period * (v_mean + half_track * w_mean) / rho
-        self._wheel_angles[1] += period * (v_mean - half_track * w_mean) / rho
+        config = self.configuration
+        period = config.control_period
+        state = self.cart.advance(self._torque, period)
         self.step_index += 1
-        steps = self.configuration.steps
-        x, y, theta, v, w = self.state
-        reason = (divergence(self.state, self._reference_position or (x, y),
-                             self.configuration.max_position_error)
-                  or implausible((x, y, theta), (v, self.configuration.cart.com_offset * w, w)))
+        steps = config.steps
+        x, y, theta, v, w = state
+        reason = (divergence(state, self._reference_position or (x, y), config.max_position_error)
+                  or implausible((x, y, theta), (v, config.cart.com_offset * w, w)))
         if reason:
             self.stop_reason = f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped'
             self.get_logger().error(self.stop_reason)
@@ -346,45 +409,64 @@ class PlantNode(ConfiguredNode):
             self.get_logger().warning(
                 f'no torque for step {self.step_index} within {self.STALL_PERIOD:g} s: '
                 'publishing it again', throttle_duration_sec=10.0)
-            self._publish_state(self.sim_time_ns)
+            self._publish_state(self._published, self.sim_time_ns)
         self._unanswered = self.step_index
 
     def _publish_step_when_followers_ready(self) -> None:
-        previous = self.sim_time_ns - self._period_ns
+        previous = self.sim_time_ns - self._step_ns
         if all(stamp >= previous for stamp in self._followers.values()):
             self._publish_step()
 
     def _publish_step(self) -> None:
         """Publish the current step (lockstep) and wait for its torque."""
+        now = self.sim_time_ns
+        measured = self._measure(now)
+        if self._lockstep_delay is not None:
+            measured = self._lockstep_delay.push(measured)
+            while measured is None:
+                # The sensor delay builds up (see LockstepDelay): this step publishes /clock
+                # only, and the cart goes on at once with the torque held.
+                self._clock_publisher.publish(self._clock_message.pack(now))
+                if not self._advance_step():
+                    return
+                now = self.sim_time_ns
+                measured = self._lockstep_delay.push(self._measure(now))
         self._awaiting_torque = True
-        self._publish_state(self.sim_time_ns)
+        self._published = measured
+        self._publish_state(measured, now)
 
-    def _publish_state(self, stamp: int) -> None:
-        """
-        Publish odom, /clock (lockstep, owning time) and joint_states at ``stamp`` (ns).
+    def _measure(self, stamp: int) -> Tuple[bytes, bytes]:
+        """Return odom and joint_states of the cart as it is, stamped ``stamp`` (ns)."""
+        cart = self.cart
+        pose, twist, positions, rates = cart.sensors.measure(cart.state, cart.wheel_angles)
+        return (self._odometry.pack(stamp, pose, twist), self._joint_state.pack(
+            stamp, positions, rates, cart.integrator.applied_torque(self._torque)))
 
-        Odom goes first, for the controller's answer is what the loop waits for.
-        """
-        x, y, theta, v, w = self.state
-        cart = self.configuration.cart
-        self._odometry_publisher.publish(
-            self._odometry.pack(stamp, (x, y, theta), (v, cart.com_offset * w, w)))
+    def _publish_state(self, measured: Tuple[bytes, bytes], clock_ns: int) -> None:
+        """Publish odom, /clock at ``clock_ns`` (lockstep, owning time) and joint_states."""
+        odometry, joint_state = measured
+        # Odom first: the controller's answer to it is what the loop waits for.
+        self._odometry_publisher.publish(odometry)
         if self._clock_publisher is not None:
-            self._clock_publisher.publish(self._clock_message.pack(stamp))
-        wheel_rates = ((v + cart.half_track * w) / cart.wheel_radius,
-                       (v - cart.half_track * w) / cart.wheel_radius)
-        self._joint_publisher.publish(
-            self._joint_state.pack(stamp, self._wheel_angles, wheel_rates, self._torque))
+            self._clock_publisher.publish(self._clock_message.pack(clock_ns))
+        self._joint_publisher.publish(joint_state)
+
+    def _publish_measurement(self) -> None:
+        """Realtime: measure the cart, and publish what sensor_delay lets out now."""
+        now = self.get_clock().now().nanoseconds
+        measured = self._measure(now)
+        if self._wall_delay is not None:
+            self._wall_delay.push(now, measured)
+            measured = self._wall_delay.due(now)
+        if measured is not None:
+            self._publish_state(measured, now)
 
     def _start_realtime(self) -> None:
         self._started_at = time.monotonic()
         self._timed_out = False
-        period = self.configuration.control_period
-        rate = self.get_parameter('publish_rate').value
-        self._publish_every = max(1, int(round(1.0 / (rate * period))))
-        self.create_wall_timer(period, self._realtime_tick)
+        self.create_wall_timer(self.configuration.control_period, self._realtime_tick)
         self._last_tick = time.monotonic()
-        self._publish_state(self.get_clock().now().nanoseconds)
+        self._publish_measurement()
 
     def _realtime_tick(self) -> None:
         """Integrate the wall time since the last tick, in control periods; publish."""
@@ -403,9 +485,9 @@ class PlantNode(ConfiguredNode):
             self._advance()
             if self.done.done():
                 return
-            published |= self.step_index % self._publish_every == 0
+            published |= self.step_index % self.configuration.publish_every == 0
         if published:
-            self._publish_state(self.get_clock().now().nanoseconds)
+            self._publish_measurement()
 
     def _watch_torques(self) -> None:
         """Real time: apply zero torque once the torques stop coming, and say so."""

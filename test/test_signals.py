@@ -183,7 +183,7 @@ SIGNALS = {
 
 @pytest.mark.parametrize('signals', SIGNALS.values(), ids=SIGNALS)
 @pytest.mark.parametrize('executable', [
-    'plant_node', 'reference_node', 'controller_node', 'recorder', 'replay'])
+    'plant_node', 'reference_node', 'controller_node', 'odometry_node', 'recorder', 'replay'])
 def test_signals_end_every_executable_cleanly(witness, tmp_path, executable, signals):
     node, executor = witness
     first, second = signals
@@ -191,6 +191,7 @@ def test_signals_end_every_executable_cleanly(witness, tmp_path, executable, sig
         'plant_node': ['--ros-args', '-p', 'mode:=realtime'],
         'reference_node': ['--ros-args', '-p', 'mode:=realtime'],
         'controller_node': [],
+        'odometry_node': [],
         'recorder': ['--topics', '/odom', '--out', str(tmp_path / 'bag'), '--ros-args', '-p',
                      'flush_period:=0.1'],
         'replay': [str(write_bag(tmp_path / 'replayed')), '--loop'],
@@ -205,6 +206,7 @@ def test_signals_end_every_executable_cleanly(witness, tmp_path, executable, sig
     up = {'plant_node': lambda: node.count_publishers('/joint_states') > 0,
           'reference_node': lambda: node.count_publishers('/reference') > 0,
           'controller_node': lambda: node.count_subscribers('/reference') > 0,
+          'odometry_node': lambda: node.count_subscribers('/joint_states') > 0,
           'recorder': lambda: odometry.get_subscription_count() > 0,
           'replay': lambda: node.count_publishers('/signals/torques') > 0}[executable]
     try:

@@ -17,6 +17,7 @@ EXECUTABLES = {
     'plant_node': 'tiny_decoupling.nodes.plant',
     'reference_node': 'tiny_decoupling.nodes.reference',
     'controller_node': 'tiny_decoupling.nodes.controller',
+    'odometry_node': 'tiny_decoupling.nodes.odometry',
     'recorder': 'tiny_decoupling.tools.recorder',
     'sim': 'tiny_decoupling.tools.sim',
     'plot': 'tiny_decoupling.tools.plot',

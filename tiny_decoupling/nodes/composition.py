@@ -78,21 +78,31 @@ class NodeSpec:
         return NodeSpec(**dict(fields, remaps=tuple(map(tuple, fields['remaps']))))
 
 
-def run_nodes(carts: int = 1, duration: Optional[float] = None,
+def run_nodes(carts: int = 1, duration: Optional[float] = None, odometry: bool = False,
               **parameters: Any) -> List[NodeSpec]:
     """
     Return the nodes of a run of ``carts`` carts.
 
     ``parameters`` are given to every node, and the plants stop after ``duration`` seconds
     of sim time if it is given. The reference node is listed first and the clock-owning plant
-    last, the order in which they are best started.
+    last, the order in which they are best started. With ``odometry`` (one cart), an
+    odometry node turns the plant's joint_states into the odom the controller reads, as on
+    a real cart, and the plant's exact odometry goes to ``ground_truth``.
     """
     if carts < 1:
         raise ValueError('a run needs at least one cart')
+    if odometry and carts != 1:
+        raise ValueError('a run with an odometry node has one cart')
     if duration is not None:
         return [NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, duration=duration)
                          if spec.kind == 'plant' else spec.parameters, spec.remaps)
-                for spec in run_nodes(carts, **parameters)]
+                for spec in run_nodes(carts, odometry=odometry, **parameters)]
+    if carts == 1 and odometry:
+        return [NodeSpec('reference', '', dict(parameters)),
+                NodeSpec('controller', '', dict(parameters)),
+                NodeSpec('odometry', '', dict(parameters)),
+                NodeSpec('plant', '', dict(parameters, odom_subscribers=0, joint_state_subscribers=1),
+                         (('odom', 'ground_truth'),))]
     if carts == 1:
         return [NodeSpec(kind, '', dict(parameters))
                 for kind in ('reference', 'controller', 'plant')]
@@ -110,7 +120,10 @@ def run_nodes(carts: int = 1, duration: Optional[float] = None,
 
 
 # The names of the package's nodes, as they appear in the sections of a params file.
-NODE_NAMES = ('plant', 'reference', 'controller', 'recorder', 'replay')
+NODE_NAMES = ('plant', 'reference', 'controller', 'odometry', 'recorder', 'replay')
+# The class of each kind of node a run has, in the module EXECUTABLES gives its executable.
+NODE_CLASSES = {'plant': 'PlantNode', 'reference': 'ReferenceNode',
+                'controller': 'ControllerNode', 'odometry': 'OdometryNode'}
 
 
 class ParamsFileError(ValueError):
@@ -267,11 +280,11 @@ def create_node(spec: NodeSpec, params_file: str, context: Any) -> Any:
     """Return the package's node of ``spec`` in this process, on ``context``."""
     from rclpy.parameter import Parameter
 
-    from tiny_decoupling.nodes.controller import ControllerNode
-    from tiny_decoupling.nodes.plant import PlantNode
-    from tiny_decoupling.nodes.reference import ReferenceNode
-    node_class = {'plant': PlantNode, 'reference': ReferenceNode,
-                  'controller': ControllerNode}[spec.kind]
+    import importlib
+
+    module = importlib.import_module(EXECUTABLES[f'{spec.kind}_node'])
+    node_class = NODE_CLASSES[spec.kind]
+    node_class = getattr(module, node_class)
     values = dict(node_parameters(params_file, spec.name), **spec.parameters)
     return node_class(
         context=context, namespace=spec.namespace or None, cli_args=spec.node_arguments,

@@ -391,30 +391,50 @@ def _read_rows(messages, topics):
     return rows, log_ns, notes
 
 
-def load_run(bag_dir: str | os.PathLike, namespace: str = '') -> RunData:
+def load_run(bag_dir: str | os.PathLike, namespace: str = '',
+             odom_topic: str = ODOM_TOPIC) -> RunData:
     """
     Read a run from a rosbag2 bag directory.
 
     A bag cut short gives the samples it holds. ``bag_dir`` holds metadata.yaml and the
-    .mcap files; for ``namespace`` and what is skipped, see :func:`run_from_messages`.
+    .mcap files; ``odom_topic`` is the cart's odometry (``ground_truth`` in a run whose
+    controller reads an odometry node's estimate); for ``namespace`` and what is skipped,
+    see :func:`run_from_messages`.
     """
     from tiny_decoupling.bags.reader import read_messages
 
-    return run_from_messages(read_messages(bag_dir, topics=list(_run_topics(namespace))),
-                             namespace, source=str(Path(bag_dir)))
+    topics = _run_topics(namespace, odom_topic)
+    return run_from_messages(read_messages(bag_dir, topics=list(topics)), namespace,
+                             source=str(Path(bag_dir)), odom_topic=odom_topic)
 
 
-def _run_topics(namespace: str) -> Dict[str, Tuple[str, str]]:
+def odometry_drift(estimate: RunData, truth: RunData) -> Dict[str, float | None]:
+    """
+    Return how far an odometry estimate of point c is from the truth, at equal stamps.
+
+    Both runs' odom arrays describe point c. Returns ``odometry_drift_m`` (at the last
+    common stamp) and ``max_odometry_drift_m``, None when no stamp is common.
+    """
+    _, mine, theirs = np.intersect1d(estimate.odom_time, truth.odom_time,
+                                     return_indices=True)
+    if not mine.size:
+        return {'odometry_drift_m': None, 'max_odometry_drift_m': None}
+    drift = np.hypot(estimate.odom_x[mine] - truth.odom_x[theirs],
+                     estimate.odom_y[mine] - truth.odom_y[theirs])
+    return {'odometry_drift_m': float(drift[-1]), 'max_odometry_drift_m': float(drift.max())}
+
+
+def _run_topics(namespace: str, odom_topic: str = ODOM_TOPIC) -> Dict[str, Tuple[str, str]]:
     """Return the run's topics in ``namespace``: name -> (group, type name)."""
     return {
-        resolve_topic(namespace, ODOM_TOPIC): ('odom', ODOM_TYPE),
+        resolve_topic(namespace, odom_topic): ('odom', ODOM_TYPE),
         resolve_topic(namespace, REFERENCE_TOPIC): ('reference', ODOM_TYPE),
         resolve_topic(namespace, TORQUE_TOPIC): ('torque', TORQUE_TYPE),
     }
 
 
 def run_from_messages(messages: Iterable[Tuple[str, str, int, bytes]], namespace: str = '',
-                      source: str = '') -> RunData:
+                      source: str = '', odom_topic: str = ODOM_TOPIC) -> RunData:
     """
     Make a run of serialized messages, as a bag holds them.
 
@@ -427,6 +447,8 @@ def run_from_messages(messages: Iterable[Tuple[str, str, int, bytes]], namespace
         Namespace of the cart's topics, '' for '/odom', '/cart1' for '/cart1/odom'.
     source : str
         Where the messages came from, for titles and messages.
+    odom_topic : str
+        The cart's odometry topic, relative to ``namespace``.
 
     Returns
     -------
@@ -435,7 +457,7 @@ def run_from_messages(messages: Iterable[Tuple[str, str, int, bytes]], namespace
         type or torque arrays of the wrong length are skipped with a note.
 
     """
-    rows, log_ns, notes = _read_rows(messages, _run_topics(namespace))
+    rows, log_ns, notes = _read_rows(messages, _run_topics(namespace, odom_topic))
     arrays = {}
     for group in ('odom', 'reference'):
         values = np.array(rows[group], dtype=float).reshape(-1, 6)

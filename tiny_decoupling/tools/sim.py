@@ -33,11 +33,13 @@ from rclpy.executors import Executor
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
+from tiny_decoupling.core.frames import from_point_c
 from tiny_decoupling.nodes.composition import (
-    closest_name, command, create_node, node_parameters, read_params_file, run_nodes,
+    closest_name, command, create_node, node_parameters, NodeSpec, read_params_file, run_nodes,
     section_matches, STEP_TOPICS, stop_processes)
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tiny_decoupling.nodes.lifetime import child_environment, StopSignals
+from tiny_decoupling.nodes.odometry import PARAMETERS as ODOMETRY_PARAMETERS
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
 from tiny_decoupling.nodes.reference import PARAMETERS as REFERENCE_PARAMETERS
 from tiny_decoupling.nodes.runtime import ConfigurationError
@@ -52,12 +54,14 @@ TOPICS = {
     '/reference_path': 'nav_msgs/msg/Path',
     '/wheel_torques': 'std_msgs/msg/Float64MultiArray',
 }
+# In a run with an odometry node, the plant's exact odometry: the cart as it is.
+GROUND_TRUTH = '/ground_truth'
 # Exit code of a plant that stopped a run because it diverged.
 PLANT_DIVERGED = 3
 # The parameters each node of a run declares (and rclpy's own).
 DECLARED = {kind: {spec.name for spec in table} | {'use_sim_time'} for kind, table in (
     ('plant', PLANT_PARAMETERS), ('reference', REFERENCE_PARAMETERS),
-    ('controller', CONTROLLER_PARAMETERS))}
+    ('controller', CONTROLLER_PARAMETERS), ('odometry', ODOMETRY_PARAMETERS))}
 
 
 class StopSpinning(Exception):
@@ -78,12 +82,14 @@ class Experiment:
         self.params_file = str(params_file)
         self.duration = duration
         self.out_dir = Path(out_dir)
-        self.period = control_period(params_file)
+        self.period = step_period(params_file)
         self.steps = int(round(duration / self.period))
+        self.odometry = has_odometry(params_file)
         self.context = context
         self.realtime = realtime
         self.in_process = in_process
-        self.recorder = Recorder(self.out_dir / 'bag', dict(TOPICS), context=context)
+        topics = dict(TOPICS, **{GROUND_TRUTH: TOPICS['/odom']} if self.odometry else {})
+        self.recorder = Recorder(self.out_dir / 'bag', topics, context=context)
         # A bag that cannot be written (disk full) ends the run, with the recorder's one line.
         self.recorder.done.add_done_callback(lambda _: self._fail(str(self.recorder.failure)))
         self.processes = {}  # kind: (Popen, log file)
@@ -99,8 +105,10 @@ class Experiment:
         logs.mkdir(parents=True, exist_ok=True)
         # Publishers as deep as the recorder's queues: a recorder that falls behind for a
         # moment loses nothing (reliable KEEP_LAST repairs only what is still in history).
-        specs = run_nodes(1, duration=self.duration, wait_for_recorder=True,
+        specs = run_nodes(1, duration=self.duration, odometry=self.odometry,
+                          wait_for_recorder=True,
                           qos_depth=QUEUE_DEPTH, mode='realtime' if self.realtime else 'lockstep')
+        specs = [odometry_start(spec, self.params_file) for spec in specs]
         for spec in specs:
             if self.in_process:
                 try:
@@ -227,10 +235,49 @@ class Experiment:
             print(file=sys.stderr)
 
 
+def plant_value(params_file: str, name: str) -> Any:
+    """Return the plant's parameter ``name`` in ``params_file``, or its default (ValueError)."""
+    spec = next(spec for spec in PLANT_PARAMETERS if spec.name == name)
+    return spec.coerce(node_parameters(params_file, '/plant').get(spec.name, spec.default))
+
+
 def control_period(params_file: str) -> float:
     """Return the plant's control_period in ``params_file``, or its default (ValueError)."""
-    spec = next(spec for spec in PLANT_PARAMETERS if spec.name == 'control_period')
-    return spec.coerce(node_parameters(params_file, '/plant').get(spec.name, spec.default))
+    return plant_value(params_file, 'control_period')
+
+
+def step_period(params_file: str) -> float:
+    """
+    Return the sim time between two lockstep steps (ValueError).
+
+    The plant publishes its sensors and waits for a torque every N control periods,
+    N = round(1 / (publish_rate * control_period)), at least 1.
+    """
+    period = control_period(params_file)
+    return period * max(1, round(1.0 / (plant_value(params_file, 'publish_rate') * period)))
+
+
+def odometry_start(spec: NodeSpec, params_file: str) -> NodeSpec:
+    """
+    Start the odometry of a simulated cart where the plant starts it, unless the file says.
+
+    The plant's ``initial_pose`` is point c's; the odometry node's is that of the point it
+    reports (``odom_point``), whose frame is the plant's.
+    """
+    values = node_parameters(params_file, '/odometry')
+    if spec.kind != 'odometry' or 'initial_pose' in values:
+        return spec
+    defaults = {parameter.name: parameter.default for parameter in ODOMETRY_PARAMETERS}
+    values = dict(defaults, **values)
+    pose, _ = from_point_c(values['odom_point'], plant_value(params_file, 'initial_pose'),
+                           (0.0, 0.0, 0.0), values['com_offset'])
+    return NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, initial_pose=list(pose)),
+                    spec.remaps)
+
+
+def has_odometry(params_file: str) -> bool:
+    """Say whether ``params_file`` has an ``odometry`` section: the run has an odometry node."""
+    return any(section_matches(key, '/odometry') for key, _ in read_params_file(params_file))
 
 
 def check_configuration(params_file: str, duration: float, out_dir: str) -> List[str]:
@@ -273,7 +320,7 @@ def configuration_warnings(params_file: str) -> List[str]:
     That is each section that applies to no node of the run, and each parameter it gives a
     node that the node does not declare.
     """
-    nodes = {spec.name: spec.kind for spec in run_nodes(1)}
+    nodes = {spec.name: spec.kind for spec in run_nodes(1, odometry=has_odometry(params_file))}
     warnings = []
     for key, _ in read_params_file(params_file):
         if not any(section_matches(key, name) for name in nodes):
@@ -349,8 +396,10 @@ def _summary(experiment: Experiment, outcome: str,
     """Return a run's summary and the run as read from its bag (RunFailed: steps missing)."""
     from tiny_decoupling.tools.analysis import load_run, summarize
     bag = experiment.out_dir / 'bag'
-    run = load_run(bag)
+    run = load_run(bag, odom_topic=GROUND_TRUTH if experiment.odometry else 'odom')
     summary = summarize(run)
+    if experiment.odometry:
+        summary.update(_drift(experiment.params_file, load_run(bag), run))
     summary.update(_timing(bag, experiment.steps, experiment.period, experiment.realtime))
     summary['diverged'] = experiment.divergence is not None
     summary['divergence_reason'] = experiment.divergence
@@ -362,6 +411,21 @@ def _summary(experiment: Experiment, outcome: str,
             summary['steps'] < experiment.steps):
         raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
     return summary, run
+
+
+def _drift(params_file: str, estimate: Any, truth: Any) -> Dict[str, Any]:
+    """Return the odometry node's drift from the ground truth (both of point c)."""
+    import numpy as np
+
+    from tiny_decoupling.tools.analysis import odometry_drift
+
+    defaults = {spec.name: spec.default for spec in ODOMETRY_PARAMETERS}
+    values = dict(defaults, **node_parameters(params_file, '/odometry'))
+    if values['odom_point'] == 'axle':
+        d = values['com_offset']
+        estimate.odom_x = estimate.odom_x + d * np.cos(estimate.odom_theta)
+        estimate.odom_y = estimate.odom_y + d * np.sin(estimate.odom_theta)
+    return odometry_drift(estimate, truth)
 
 
 def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[str, Any]:

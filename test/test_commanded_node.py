@@ -240,11 +240,19 @@ def test_bad_paths_are_dropped_and_counted(ros_context, executor, topic_probe, s
     ('path_waypoints', [0.0, 0.0, 1.0], 'path_waypoints must be pairs'),
     ('path_waypoints', [1.0, 1.0, 1.0, 1.0], 'path_waypoints: path needs two distinct'),
     ('path_waypoints', ['a', 'b'], 'path_waypoints'),
+    ('initial_pose', [0.0, math.nan, 0.0], 'initial_pose must be 3 finite numbers'),
+    ('initial_pose', [0.0, 0.0], 'initial_pose must be 3 finite numbers'),
 ])
 def test_bad_driven_parameters_are_refused_at_start(ros_context, name, value, words):
     with pytest.raises(ConfigurationError, match=words):
         ReferenceNode(context=ros_context, parameter_overrides=[
             Parameter('shape', value='path'), Parameter(name, value=value)])
+
+
+def test_a_bad_initial_pose_is_refused_at_run_time_too(ros_context, executor):
+    node = reference_node(ros_context, executor, shape='twist')
+    result = node.set_parameters([Parameter('initial_pose', value=[0.0, math.inf, 0.0])])[0]
+    assert not result.successful and 'initial_pose' in result.reason
 
 
 def test_limits_changed_at_run_time_apply_from_the_current_time(ros_context, executor):

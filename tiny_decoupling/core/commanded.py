@@ -118,9 +118,12 @@ def point_c_sample(state: AxleState, com_offset: float) -> ReferenceSample:
 
 def axle_at_rest(pose: Sequence[float], com_offset: float) -> AxleState:
     """Return the axle at rest of a cart whose point c is at ``pose`` = (x, y, theta)."""
-    x, y, theta = (float(value) for value in pose)
+    try:
+        x, y, theta = (float(value) for value in pose)
+    except (TypeError, ValueError):
+        x = y = theta = math.nan
     if not all(map(math.isfinite, (x, y, theta))):
-        raise ValueError(f'initial_pose must be 3 finite numbers, got {tuple(pose)!r}')
+        raise ValueError(f'initial_pose must be 3 finite numbers [x, y, theta], got {pose!r}')
     return AxleState(x - com_offset * math.cos(theta), y - com_offset * math.sin(theta), theta,
                      0.0, 0.0, 0.0, 0.0, 0.0)
 

@@ -38,7 +38,7 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
-from tiny_decoupling.core.commanded import MotionLimits, TwistReference
+from tiny_decoupling.core.commanded import axle_at_rest, MotionLimits, TwistReference
 from tiny_decoupling.core.guards import InputGuard
 from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
@@ -127,6 +127,8 @@ class ReferenceConfiguration:
             raise ValueError(f'cmd_vel_timeout must be > 0, got {values["cmd_vel_timeout"]!r}')
         driven = {'shape': shape, 'limits': limits, 'cmd_vel_timeout': values['cmd_vel_timeout'],
                   'path_smoothing': values['path_smoothing']}
+        if shape in DRIVEN_SHAPES:
+            axle_at_rest(values['initial_pose'], values['com_offset'])  # refuses a bad pose
         if shape == 'chase' or shape in DRIVEN_SHAPES:
             return ReferenceConfiguration(None, 0.0, **driven)
         values = dict(values, initial_pose=tuple(values['initial_pose']))

@@ -421,15 +421,24 @@ def test_follows_the_lockstep_plant(cart_loop, executor, ros_context, topic_prob
     # Matched in the process as the plant is made, before step 0 is published.
     assert node.count_publishers('joint_states') == 1
     loop.run(1.0)
-    # Steps 0 to 999, each answered: the first at the initial pose.
-    spin_until(lambda: len(odom) == len(plant) == 1000, what='an odom for each step')
+
+    # Steps 0 to 999, each answered: the first at the initial pose. A step the plant sends
+    # again (no torque within its stall period) is answered again, alike.
+    def stamps(probe):
+        return {(msg.header.stamp.sec, msg.header.stamp.nanosec) for msg in probe.messages}
+
+    spin_until(lambda: len(stamps(odom)) == 1000 and stamps(odom) == stamps(plant),
+               what='an odom for each step')
     assert node.diagnostics.drops.counts == {}
+    answers = {}
+    for msg in odom.messages:
+        assert answers.setdefault(planar_from_odometry(msg)[0], msg) == msg
     truth = {stamp: (pose, twist)
              for stamp, pose, twist in map(planar_from_odometry, plant.messages)}
     position, heading, speed = [], [], []
-    stamp, pose, twist = planar_from_odometry(odom.messages[0])
+    stamp, pose, twist = planar_from_odometry(answers[0])
     assert (stamp, twist) == (0, (0.0, 0.0, 0.0)) and pose == pytest.approx((0.1, 1.0, 0.0))
-    for stamp, pose, twist in map(planar_from_odometry, odom.messages[1:]):
+    for stamp, pose, twist in map(planar_from_odometry, list(answers.values())[1:]):
         true_pose, true_twist = truth[stamp]
         position.append(math.dist(pose[:2], true_pose[:2]))
         heading.append(abs(pose[2] - true_pose[2]))

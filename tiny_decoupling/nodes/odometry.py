@@ -54,7 +54,8 @@ PARAMETERS = [spec for spec in CART_PARAMETERS
     Parameter('twist_covariance_diagonal', ZERO_COVARIANCE,
               "Diagonal of the twist's covariance (v_x, v_y, v_z, w_x, w_y, w_z)"),
     Parameter('velocity_rolling_window_size', 1,
-              'Joint states the twist is averaged over (1: the newest interval only)',
+              'Joint states the twist is averaged over (1: the newest interval only; a mean '
+              'of N lags by (N - 1)/2 intervals, worth it for coarse encoders read fast)',
               1, 100000, read_only=True),
 ] + [spec for spec in LOOP_PARAMETERS if spec.name.startswith('qos_')]
 

@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.core.model import CartIntegrator, CartParameters, wheel_friction
 from tiny_decoupling.core.sensors import (
-    CartSensors, delay_in_steps, DelayLine, LockstepDelay, quantize, SimulatedCart)
+    CartSensors, delay_in_periods, DelayLine, LockstepDelay, quantize, SimulatedCart)
 from tiny_decoupling.nodes.messages import ns_from_time, planar_from_odometry
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.nodes.qos import CONTROL_QOS
@@ -162,17 +162,40 @@ def test_wheel_friction_decides_slide_stick_and_reversal():
     assert (f_r, f_l, stuck_r, stuck_l) == (limit, limit, False, False)
 
 
-def test_lockstep_delay_builds_up_then_publishes_each_measurement_steps_late():
-    assert [LockstepDelay(0).push(k) for k in range(5)] == [0, 1, 2, 3, 4]
-    delay = LockstepDelay(3)
-    published = [delay.push(k) for k in range(12)]
-    assert published == [0, None, 1, None, 2, None, 3, 4, 5, 6, 7, 8]
-    # Never two steps in a row without a measurement, each published once and in order.
+def lockstep_schedule(delay, per_step, steps):
+    """Return what each of ``steps`` lockstep steps publishes: the index it was taken at."""
+    schedule, published = LockstepDelay(delay, per_step), []
+    for index in range(steps * per_step + 1):
+        if schedule.measures_at(index):
+            schedule.push(index)
+        if index % per_step == 0:
+            published.append(schedule.publish())
+    return published
+
+
+@pytest.mark.parametrize('delay, per_step', [(0, 1), (0, 10), (3, 1), (4, 10), (14, 10),
+                                             (20, 10), (1, 3)])
+def test_lockstep_delay_builds_up_then_publishes_each_measurement_its_delay_late(
+        delay, per_step):
+    published = lockstep_schedule(delay, per_step, 40)
+    steady = [k for k, index in enumerate(published) if index == k * per_step - delay]
+    assert steady, published
+    # Under way, each step publishes the measurement of delay periods before.
+    assert steady == list(range(steady[0], len(published)))
+    # Building up: never two steps in a row without one, and none later than 2 delay (plus a
+    # step, when the delay is not whole steps).
     assert all(a is not None or b is not None for a, b in zip(published, published[1:]))
-    kept = [k for k in published if k is not None]
-    assert kept == list(range(len(kept)))
-    # From step 2 * steps on, the measurement of steps steps before.
-    assert all(published[k] == k - 3 for k in range(6, 12))
+    assert steady[0] * per_step <= 2 * delay + per_step
+    # Each measurement published once, in order, never before it was taken.
+    kept = [index for index in published if index is not None]
+    assert kept == sorted(set(kept))
+    assert all(index <= k * per_step for k, index in enumerate(published) if index is not None)
+
+
+def test_lockstep_delay_of_whole_steps_and_of_less_than_a_step():
+    assert lockstep_schedule(3, 1, 10) == [0, None, 1, None, 2, None, 3, 4, 5, 6, 7]
+    # 4 ms at 10 ms steps: nothing at 0; then the measurement of 6, 16, 26 ms.
+    assert lockstep_schedule(4, 10, 4) == [None, 6, 16, 26, 36]
 
 
 def test_delay_line_gives_the_newest_measurement_old_enough():
@@ -183,9 +206,9 @@ def test_delay_line_gives_the_newest_measurement_old_enough():
     assert line.due(5) == 'm0'
     assert line.due(5) is None  # given once
     assert line.due(11) == 'm6' and len(line) == 1  # m2 and m4 were too late: dropped
-    assert delay_in_steps(0.03, 0.01) == 3
-    with pytest.raises(ValueError, match='sensor_delay must be a whole number of steps'):
-        delay_in_steps(0.025, 0.01)
+    assert delay_in_periods(0.004, 0.001) == 4 and delay_in_periods(0.03, 0.01) == 3
+    with pytest.raises(ValueError, match='sensor_delay must be a whole number of control'):
+        delay_in_periods(0.0025, 0.001)
 
 
 def test_simulated_cart_counts_the_wheel_angles_and_keeps_the_lag_on_a_new_drivetrain():
@@ -304,6 +327,27 @@ def test_a_delayed_plant_publishes_each_measurement_at_its_stamp_d_later(plant_b
     assert bench.plant.state == pytest.approx(truth[published_at[-1] // 1_000_000], abs=1e-12)
 
 
+def test_a_delay_of_less_than_a_step_ticks_the_clock_at_each_measurement(plant_bench):
+    """100 Hz steps of 10 ms, 4 ms late: odom of 6, 16, 26 ms at 10, 20, 30 ms."""
+    bench = plant_bench(publish_rate=100.0, sensor_delay=0.004, **CART_VALUES)
+    for _ in range(4):
+        bench.answer((0.5, 0.5))
+    ms = 1_000_000
+    assert [(stamp, now) for stamp, now, _ in bench.steps] == [
+        (6 * ms, 10 * ms), (16 * ms, 20 * ms), (26 * ms, 30 * ms), (36 * ms, 40 * ms),
+        (46 * ms, 50 * ms)]
+    # Step 0 had no measurement yet: /clock only, and on at once. Each measurement's time
+    # is a tick too, for the reference of its stamp.
+    assert [ns_from_time(m.clock) // ms for m in bench.clock.messages] == [
+        0, 6, 10, 16, 20, 26, 30, 36, 40, 46, 50]
+    # No torque came before the first measurement went out: the first step held none.
+    integrator, state = CartIntegrator(CART), (0.1, 1.0, 0.0, 0.0, 0.0)
+    for k in range(46):
+        state = integrator.step(state, (0.5, 0.5) if k >= 10 else (0.0, 0.0), PERIOD)
+    _, pose, twist = planar_from_odometry(bench.odom.last)
+    assert pose == pytest.approx(state[:3], abs=1e-12) and twist[0] == pytest.approx(state[3])
+
+
 def test_plant_odometry_of_the_axle(plant_bench):
     bench = plant_bench(odom_point='axle', **CART_VALUES)
     for _ in range(5):
@@ -343,9 +387,9 @@ def test_plant_joint_states_of_encoders_noise_and_a_lagging_motor(plant_bench):
 
 
 @pytest.mark.parametrize('values, words', [
-    ({'sensor_delay': 0.0025}, 'sensor_delay must be a whole number of steps'),
-    ({'sensor_delay': 0.015, 'publish_rate': 100.0}, 'sensor_delay must be a whole number'),
+    ({'sensor_delay': 0.0025}, 'sensor_delay must be a whole number of control periods'),
     ({'sensor_delay': 0.002, 'publish_clock': False}, 'sensor_delay in lockstep needs'),
+    ({'sensor_delay': 0.002, 'follower_topics': ['/b/odom']}, 'sensor_delay in lockstep'),
     ({'coulomb_friction': -1.0}, 'coulomb_friction'),
     ({'actuator_time_constant': math.nan}, 'actuator_time_constant'),
     ({'odom_point': 'wheel'}, 'odom_point must be one of c, axle'),
@@ -367,11 +411,12 @@ def test_a_lagging_motor_set_at_run_time_starts_from_the_torque_applied(plant_be
     assert bench.joints.last.effort.tolist() == pytest.approx([2.0 * rise, 2.0 * rise])
 
 
-def test_a_loop_of_a_real_cart_with_every_effect_runs_and_tracks(cart_loop):
-    """100 Hz joint states, 20 ms late, ticks, noise, lag, friction: no stall, no divergence."""
+@pytest.mark.parametrize('delay', [0.004, 0.02])
+def test_a_loop_of_a_real_cart_with_every_effect_runs_and_tracks(cart_loop, delay):
+    """100 Hz joint states, late, ticks, noise, lag, friction: no stall, no divergence."""
     duration = 3.0
     plant = dict(CART_VALUES, initial_pose=[0.1, -0.1, 0.0], publish_rate=100.0,
-                 sensor_delay=0.02, encoder_resolution=4096, joint_velocity_noise=0.05,
+                 sensor_delay=delay, encoder_resolution=4096, joint_velocity_noise=0.05,
                  actuator_time_constant=0.01, coulomb_friction=0.15, linear_friction=3.0,
                  angular_friction=0.3, seed=1, max_position_error=1.0)
     controller = dict(CART_VALUES, law='io_linearization', k0=25.0, k1=10.0, feedforward=True)
@@ -383,10 +428,13 @@ def test_a_loop_of_a_real_cart_with_every_effect_runs_and_tracks(cart_loop):
     node = loop.nodes['plant']
     assert node.done.result() == 'finished' and not summary['diverged']
     assert node.step_index == 3000
-    # 300 steps of 10 ms; the odometry of the last 2 was still on its way at the end.
+    # 300 steps of 10 ms, each of a measurement of its own: those of the last steps were
+    # still on their way at the end.
     stamps = np.unique(loop.samples.odom_time)
-    np.testing.assert_allclose(stamps, 0.01 * np.arange(298), atol=1e-9)
-    assert len(loop.samples.torque_time) >= 297
+    late = math.ceil(delay / 0.01 - 1e-9)
+    first = late * 0.01 - delay
+    np.testing.assert_allclose(stamps, first + 0.01 * np.arange(300 - late), atol=1e-9)
+    assert len(loop.samples.torque_time) >= 299 - late
     assert summary['final_position_error_m'] < 0.05
     assert time.monotonic() - started < 30.0
 

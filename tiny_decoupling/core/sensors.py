@@ -20,7 +20,7 @@ from typing import Any, Deque, Optional, Sequence, Tuple
 from tiny_decoupling.core.frames import from_point_c, POINTS
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
 
-__all__ = ['CartSensors', 'DelayLine', 'delay_in_steps', 'LockstepDelay', 'quantize',
+__all__ = ['CartSensors', 'delay_in_periods', 'DelayLine', 'LockstepDelay', 'quantize',
            'SimulatedCart']
 
 
@@ -156,18 +156,14 @@ class SimulatedCart:
         return after
 
 
-def delay_in_steps(delay: float, step: float) -> int:
-    """
-    Return a sensor delay of ``delay`` s in lockstep steps of ``step`` s (ValueError).
-
-    A lockstep controller answers an odometry with the reference of its stamp, and there is
-    one for each step's time only: the delay must be a whole number of steps.
-    """
-    steps = delay / step
-    if not (math.isfinite(steps) and steps >= 0.0 and abs(steps - round(steps)) <= 1e-6):
-        raise ValueError(f'sensor_delay must be a whole number of steps in lockstep (a step is '
-                         f'{step:g} s: 1 / publish_rate in control periods), got {delay!r}')
-    return int(round(steps))
+def delay_in_periods(delay: float, period: float) -> int:
+    """Return a sensor delay of ``delay`` s in control periods of ``period`` s (ValueError)."""
+    periods = delay / period
+    if not (math.isfinite(periods) and periods >= 0.0
+            and abs(periods - round(periods)) <= 1e-6 * max(1.0, periods)):
+        raise ValueError(f'sensor_delay must be a whole number of control periods in lockstep '
+                         f'({period:g} s), got {delay!r}')
+    return int(round(periods))
 
 
 class DelayLine:
@@ -205,30 +201,42 @@ class DelayLine:
 
 class LockstepDelay:
     """
-    Measurements of lockstep steps, each published ``steps`` steps after it was taken.
+    Measurements of a lockstep plant, each published ``delay`` control periods after it is taken.
 
-    A lockstep step waits for the controller's answer to what it publishes, and the
-    controller answers a stamp once, so every published step must carry a measurement newer
-    than the last. Before ``steps`` steps have passed there is none that old. The delay is
-    therefore built up from zero: the first step publishes its own measurement, and from then
-    on every other step publishes the oldest one held (the steps between publish nothing and
-    wait for nothing) until the oldest is ``steps`` old; from step 2 ``steps`` on, each step
-    publishes the measurement of ``steps`` steps before. Every measurement is published
-    once, in order, stamped with its own time.
+    A step publishes every ``per_step`` control periods, the measurement taken ``delay``
+    periods before: the plant takes one at each period index i that :meth:`measures_at`
+    (i + delay a multiple of per_step) and pushes it with :meth:`push`, and each step
+    publishes what :meth:`publish` gives. A step waits for the controller's answer to what it publishes, and
+    the controller answers a stamp once, so every published step must carry a measurement
+    newer than the last; before ``delay`` has passed there is none that old. The delay is
+    therefore built up: while it is not reached, a step publishes the oldest measurement held
+    only if the step before published none, so a step that publishes nothing (and waits for
+    nothing) never follows another; then each step publishes the measurement of ``delay``
+    periods before. Every measurement is published once, in order, stamped with its time.
     """
 
-    def __init__(self, steps: int) -> None:
-        if steps < 0:
-            raise ValueError(f'the delay must be >= 0 steps, got {steps!r}')
-        self.steps = int(steps)
+    def __init__(self, delay: int, per_step: int) -> None:
+        if delay < 0 or per_step < 1:
+            raise ValueError(f'the delay must be >= 0 periods and a step >= 1 period, got '
+                             f'{delay!r} and {per_step!r}')
+        self.delay, self.per_step = int(delay), int(per_step)
+        # Held at a step besides the one it publishes, once the delay is reached.
+        self._in_flight = self.delay // self.per_step
         self._held: Deque[Any] = deque()
         self._published_last = False  # whether the previous step published a measurement
 
-    def push(self, measurement: Any) -> Optional[Any]:
-        """Hold this step's measurement; return the one this step publishes, or None."""
+    def measures_at(self, index: int) -> bool:
+        """Say whether a measurement is taken at control period ``index``."""
+        return (index + self.delay) % self.per_step == 0
+
+    def push(self, measurement: Any) -> None:
+        """Hold a measurement taken now."""
+        self._held.append(measurement)
+
+    def publish(self) -> Optional[Any]:
+        """Return the measurement this step publishes, or None (it publishes none)."""
         held = self._held
-        held.append(measurement)
-        if len(held) > self.steps or not self._published_last:
+        if held and (len(held) > self._in_flight or not self._published_last):
             self._published_last = True
             return held.popleft()
         self._published_last = False

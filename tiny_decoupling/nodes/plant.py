@@ -32,7 +32,7 @@ from tiny_decoupling.core.frames import POINTS
 from tiny_decoupling.core.guards import implausible, InputGuard
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
 from tiny_decoupling.core.sensors import (
-    CartSensors, delay_in_steps, DelayLine, LockstepDelay, SimulatedCart)
+    CartSensors, delay_in_periods, DelayLine, LockstepDelay, SimulatedCart)
 from tiny_decoupling.nodes.messages import PlanarReader, wheel_torques
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter,
@@ -66,8 +66,8 @@ PARAMETERS = CART_PARAMETERS + [
     Parameter('joint_velocity_noise', 0.0, 'Standard deviation of the Gaussian noise on '
               'joint_states velocities (rad/s)', 0.0, 1e6),
     Parameter('sensor_delay', 0.0, 'Publish odom and joint_states this late (s), stamped at '
-              "measurement; lockstep: whole steps, at most the controller's reference_buffer - 2",
-              0.0, 60.0, read_only=True),
+              'their measurement; lockstep: whole control periods, and /clock ticks at each '
+              'measurement too', 0.0, 60.0, read_only=True),
     Parameter('actuator_time_constant', 0.0, 'Lag T of the applied wheel torque behind the '
               'command (s), joint_states effort; 0: none', 0.0, 1e3),
     Parameter('coulomb_friction', 0.0, 'Coulomb friction torque at each wheel, against its '
@@ -106,7 +106,7 @@ class PlantConfiguration:
     max_position_error: float
     publish_every: int  # N: control periods per published step
     sensor_delay: float
-    delay_steps: int  # lockstep: sensor_delay in published steps
+    delay_periods: int  # lockstep: sensor_delay in control periods
     encoder_resolution: int
     joint_velocity_noise: float
     actuator_time_constant: float
@@ -127,29 +127,27 @@ class PlantConfiguration:
             raise ValueError('follower_topics needs publish_clock: only the clock owner waits')
         period = values['control_period']
         every = max(1, int(round(1.0 / (values['publish_rate'] * period))))
-        delay, delay_steps = values['sensor_delay'], 0
+        delay, delay_periods = values['sensor_delay'], 0
         if delay > 0.0 and values['mode'] == 'lockstep':
-            # The clock owner paces its followers by the stamps of their odometry.
-            if not values['publish_clock'] or values['follower_topics']:
-                raise ValueError('sensor_delay in lockstep needs a plant that owns time and '
-                                 'has no follower_topics')
-            delay_steps = delay_in_steps(delay, every * period)
+            if not values['publish_clock'] or values['follower_topics']:  # paced by odom stamps
+                raise ValueError('sensor_delay in lockstep needs publish_clock, no followers')
+            delay_periods = delay_in_periods(delay, period)
         return PlantConfiguration(
             cart=cart, initial_state=tuple(pose + velocity), control_period=period,
             substeps=values['substeps'], mode=values['mode'],
             steps=int(round(values['duration'] / period)),
             friction=(values['linear_friction'], values['angular_friction']),
             max_torque=values['max_torque'], max_position_error=values['max_position_error'],
-            publish_every=every, sensor_delay=delay, delay_steps=delay_steps,
+            publish_every=every, sensor_delay=delay, delay_periods=delay_periods,
             encoder_resolution=values['encoder_resolution'],
             joint_velocity_noise=values['joint_velocity_noise'],
             actuator_time_constant=values['actuator_time_constant'],
             coulomb_friction=values['coulomb_friction'])
 
-
-def _integrator(config: PlantConfiguration) -> CartIntegrator:
-    return CartIntegrator(config.cart, config.substeps, config.friction,
-                          config.actuator_time_constant, config.coulomb_friction)
+    def integrator(self) -> CartIntegrator:
+        """Return a CartIntegrator of this cart, its friction and its motors."""
+        return CartIntegrator(self.cart, self.substeps, self.friction,
+                              self.actuator_time_constant, self.coulomb_friction)
 
 
 class PlantNode(ConfiguredNode):
@@ -176,18 +174,18 @@ class PlantNode(ConfiguredNode):
     def _set_initial_state(self) -> None:
         """Put the cart at its start, at step 0, with no torque yet and no reference."""
         config, get = self.configuration, self.get_parameter
-        self.cart = SimulatedCart(config.initial_state, _integrator(config), CartSensors(
+        self.cart = SimulatedCart(config.initial_state, config.integrator(), CartSensors(
             config.cart, get('odom_point').value, seed=get('seed').value))
         self.step_index = 0
         self._period_ns = int(round(config.control_period * 1e9))
         self._step_ns = self._period_ns * config.publish_every  # sim time of a lockstep step
         self._torque = (0.0, 0.0)  # the command, held
         self._published = None  # odom and joint_states of the step published last (lockstep)
-        # Measurements held back by sensor_delay, on steps (lockstep) or on wall time.
-        delay, lockstep = config.sensor_delay > 0.0, config.mode == 'lockstep'
-        self._lockstep_delay = LockstepDelay(config.delay_steps) if delay and lockstep else None
-        self._wall_delay = (DelayLine(round(config.sensor_delay * 1e9))
-                            if delay and not lockstep else None)
+        # Measurements held back by sensor_delay: on steps (lockstep) or on wall time.
+        self._delay = None if config.sensor_delay == 0.0 else (
+            LockstepDelay(config.delay_periods, config.publish_every)
+            if config.mode == 'lockstep'
+            else DelayLine(round(config.sensor_delay * 1e9)))
         self._awaiting_torque = False
         self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._torque_refused = ''  # why the newest torque message was refused, if it was
@@ -198,7 +196,7 @@ class PlantNode(ConfiguredNode):
         # A reference that jumps by more than the divergence bound is not the cart diverging.
         self._reference_guard = InputGuard(
             'reference', max_jump=config.max_position_error,
-            max_lead=max(0.05, 2.0 * config.control_period))
+            max_lead=max(0.05, 2.0 * config.control_period * config.publish_every))
         self.done = Future()
         self.exit_code = 0
         self.stop_reason = None  # why the plant stopped a run early
@@ -245,12 +243,9 @@ class PlantNode(ConfiguredNode):
             needs, self._start_realtime if realtime else self._start_lockstep)
 
     def _watch_reference(self) -> None:
-        """
-        Subscribe to reference for max_position_error, once a torque has come.
-
-        The reference node's start gate counts the readers of reference and must count
-        controllers only, and a first torque means the reference has started.
-        """
+        """Subscribe to reference for max_position_error, once a torque has come."""
+        # The reference node's start gate counts the readers of reference and must count
+        # controllers only; a first torque means the reference has started.
         if self._reference_subscription is None and self.configuration.max_position_error > 0:
             self._reference_subscription = self.create_control_subscription(
                 Odometry, 'reference', self._on_reference)
@@ -258,7 +253,7 @@ class PlantNode(ConfiguredNode):
     def on_configuration(self, configuration: PlantConfiguration) -> None:
         """Model parameters changed at run time: integrate and measure the new cart from now on."""
         self.warn_once_if_not_physical(configuration.cart)
-        self.cart.drive_with(_integrator(configuration), self._torque)
+        self.cart.drive_with(configuration.integrator(), self._torque)
         self.cart.sensors.configure(configuration.cart, configuration.encoder_resolution,
                                     configuration.joint_velocity_noise)
 
@@ -344,12 +339,21 @@ class PlantNode(ConfiguredNode):
 
     def _advance_step(self) -> bool:
         """Integrate the N control periods of a lockstep step; return False if the run is over."""
-        self._advance()
-        for _ in range(self.configuration.publish_every - 1):
+        delay = self._delay
+        for _ in range(self.configuration.publish_every):
+            self._advance()
             if self.done.done():
                 return False
-            self._advance()
-        return not self.done.done()
+            if delay is not None and delay.measures_at(self.step_index):
+                self._take_measurement()
+        return True
+
+    def _take_measurement(self) -> None:
+        """Lockstep, delayed: measure the cart now, for a later step to publish."""
+        now = self.sim_time_ns
+        self._delay.push(self._measure(now))
+        if now % self._step_ns:  # a tick, for the reference the controller pairs it with
+            self._clock_publisher.publish(self._clock_message.pack(now))
 
     def _advance(self) -> None:
         """Integrate one control period with the held torque; stop if the run is over."""
@@ -382,6 +386,8 @@ class PlantNode(ConfiguredNode):
         self._watch_for_stalls()
         if self._owns_clock:
             self.diagnostics.report(Diagnostics.OK, 'running')
+            if self._delay is not None and self._delay.measures_at(0):
+                self._delay.push(self._measure(0))
             self._publish_step()
         else:
             self.diagnostics.report(Diagnostics.OK, 'running, following /clock')
@@ -392,11 +398,9 @@ class PlantNode(ConfiguredNode):
         Lockstep: send a step again that has waited a whole STALL_PERIOD for its torque.
 
         The start gate counts subscriptions, not who holds them: a stranger subscribed first
-        (``ros2 topic echo /clock``, a bridge that takes every topic) opens it before the
-        reference or the controller is matched, and they miss the first step, after which the
-        loop would wait for ever. A step sent again reaches them; the controller answers each
-        stamp once and the reference each tick, so a step that was not lost costs only the
-        duplicate messages.
+        (``ros2 topic echo /clock``, a bridge) opens it before the reference or the controller
+        is matched, and they miss the first step. Sent again, it reaches them; a step that was
+        not lost costs only duplicates (the controller answers each stamp once).
         """
         self._unanswered = None  # the step pending at the last tick of the watch
         self.create_wall_timer(self.STALL_PERIOD, self._publish_stalled_step)
@@ -419,21 +423,19 @@ class PlantNode(ConfiguredNode):
 
     def _publish_step(self) -> None:
         """Publish the current step (lockstep) and wait for its torque."""
-        now = self.sim_time_ns
-        measured = self._measure(now)
-        if self._lockstep_delay is not None:
-            measured = self._lockstep_delay.push(measured)
+        if self._delay is None:
+            measured = self._measure(self.sim_time_ns)
+        else:
+            measured = self._delay.publish()
             while measured is None:
-                # The sensor delay builds up (see LockstepDelay): this step publishes /clock
-                # only, and the cart goes on at once with the torque held.
-                self._clock_publisher.publish(self._clock_message.pack(now))
+                # The delay builds up (LockstepDelay): /clock only, and on with the torque.
+                self._clock_publisher.publish(self._clock_message.pack(self.sim_time_ns))
                 if not self._advance_step():
                     return
-                now = self.sim_time_ns
-                measured = self._lockstep_delay.push(self._measure(now))
+                measured = self._delay.publish()
         self._awaiting_torque = True
         self._published = measured
-        self._publish_state(measured, now)
+        self._publish_state(measured, self.sim_time_ns)
 
     def _measure(self, stamp: int) -> Tuple[bytes, bytes]:
         """Return odom and joint_states of the cart as it is, stamped ``stamp`` (ns)."""
@@ -455,9 +457,9 @@ class PlantNode(ConfiguredNode):
         """Realtime: measure the cart, and publish what sensor_delay lets out now."""
         now = self.get_clock().now().nanoseconds
         measured = self._measure(now)
-        if self._wall_delay is not None:
-            self._wall_delay.push(now, measured)
-            measured = self._wall_delay.due(now)
+        if self._delay is not None:
+            self._delay.push(now, measured)
+            measured = self._delay.due(now)
         if measured is not None:
             self._publish_state(measured, now)
 

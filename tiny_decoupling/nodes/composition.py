@@ -100,8 +100,9 @@ def run_nodes(carts: int = 1, duration: Optional[float] = None, odometry: bool =
     if carts == 1 and odometry:
         return [NodeSpec('reference', '', dict(parameters)),
                 NodeSpec('controller', '', dict(parameters)),
-                NodeSpec('odometry', '', dict(parameters)),
-                NodeSpec('plant', '', dict(parameters, odom_subscribers=0, joint_state_subscribers=1),
+                NodeSpec('odometry', '', dict(parameters, odom_subscribers=1)),
+                NodeSpec('plant', '', dict(parameters, odom_subscribers=0,
+                                           joint_state_subscribers=1),
                          (('odom', 'ground_truth'),))]
     if carts == 1:
         return [NodeSpec(kind, '', dict(parameters))

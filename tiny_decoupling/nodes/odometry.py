@@ -57,7 +57,9 @@ PARAMETERS = [spec for spec in CART_PARAMETERS
               'Joint states the twist is averaged over (1: the newest interval only; a mean '
               'of N lags by (N - 1)/2 intervals, worth it for coarse encoders read fast)',
               1, 100000, read_only=True),
-] + [spec for spec in LOOP_PARAMETERS if spec.name.startswith('qos_')]
+    Parameter('odom_subscribers', 0, 'Subscribers of odom to wait for before taking joint '
+              'states (the controller of a lockstep run)', 0, 1000, read_only=True),
+] + LOOP_PARAMETERS
 
 # The bytes of an Odometry after its frame ids: pose.pose (7 doubles), pose.covariance (36),
 # twist.twist (6), twist.covariance (36); the covariances' offsets in it.
@@ -160,10 +162,16 @@ class OdometryNode(ConfiguredNode):
         self.on_configuration(config)
         self._publisher = self.create_control_publisher(Odometry, 'odom')
         self.diagnostics = Diagnostics(self)
+        self._reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        # Listening to joint_states only once odom is heard: in a lockstep run the plant
+        # waits for this subscription, so that no step is answered into the void.
+        self.start_when_matched(
+            [(self._publisher, self.get_parameter('odom_subscribers').value)], self._subscribe)
+
+    def _subscribe(self) -> None:
         self.diagnostics.report(Diagnostics.OK, 'waiting for joint_states')
         self._subscription = self.create_control_subscription(
             JointState, 'joint_states', self._on_joint_state, raw=False)
-        self._reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
 
     def on_configuration(self, configuration: OdometryConfiguration) -> None:
         """Take changed dimensions, initial pose (for the next reset) and covariances."""

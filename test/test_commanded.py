@@ -231,12 +231,12 @@ def test_a_new_path_mid_way_takes_over_without_a_jump():
     motion = np.concatenate((before, after))
     assert_within_limits(motion, PATH_LIMITS)
     assert_continuous(motion, PATH_LIMITS)
-    # Once joined (after 3.1 m: to turn by 30 degrees at 1 m/s takes room when w <= 0.5
-    # rad/s), on the new path, and at rest at its end.
+    # Once joined (after 3.7 m: to turn by 30 degrees at 1 m/s takes room when w <= 0.5
+    # rad/s and w_dot <= 2 rad/s^2), on the new path, and at rest at its end.
     relative = after[:, :2] - start
     offsets = relative[:, 1] * heading[0] - relative[:, 0] * heading[1]
     along = relative @ heading
-    assert np.abs(offsets[along > 3.2]).max() < 1e-9
+    assert np.abs(offsets[along > 3.8]).max() < 1e-9
     np.testing.assert_allclose(after[-1, :2], new[-1], atol=1e-9)
 
 

@@ -249,11 +249,23 @@ class _Then:
         return self._first.state(t) if t < self._switch else self._then.state(t)
 
 
-def _blend_length(offset: float, misalignment: float, speed: float,
+def _blend_length(offset: float, misalignment: float, bend: float, speed: float,
                   limits: MotionLimits) -> float:
-    """Return how long (m) the join to a new curve is at first: longer for more to correct."""
-    turning_radius = max(speed / limits.max_angular_velocity, 0.3)
-    return max(BLEND_MIN, 4.0 * offset, 3.0 * misalignment * turning_radius)
+    """
+    Return how long (m) the join to a new curve is at first: longer for more to correct.
+
+    The join of length L adds a curvature of up to 7.5 |e0| / L^2 + 5.0 |delta| / L + |e2|
+    and a curvature rate of up to 52.5 |e0| / L^3 + 26.6 |delta| / L^2 + 7.35 |e2| / L (the
+    septic basis' peaks) for an offset e0, a heading error delta and a curvature error e2;
+    L is chosen so that each of them alone keeps w = v kappa and the v^2 kappa' part of
+    w_dot within their limits at the current speed, and so that the join is not steep.
+    """
+    w_max, alpha = limits.max_angular_velocity, limits.max_angular_acceleration
+    square = speed * speed
+    return max(BLEND_MIN, 4.0 * offset, math.sqrt(7.5 * offset * speed / w_max),
+               (105.0 * offset * square / alpha) ** (1 / 3),
+               3.0 * misalignment * max(speed / w_max, 0.3),
+               math.sqrt(53.0 * misalignment * square / alpha), 15.0 * bend * square / alpha)
 
 
 def _start_derivatives(state: AxleState, theta: float, moving: bool,
@@ -305,7 +317,7 @@ def _plan(start: float, state: AxleState, base, limits: MotionLimits):
     offset = (state.x - derivatives[0], state.y - derivatives[1])
     join = [offset] + [tuple(want - have for want, have in zip(wanted, derivatives[2 * k:]))
                        for k, wanted in enumerate(start_derivatives, start=1)]
-    length = _blend_length(distance, abs(misalignment), speed, limits)
+    length = _blend_length(distance, abs(misalignment), math.hypot(*join[2]), speed, limits)
     if remaining > GOAL_TOLERANCE:
         length = min(length, remaining)
     goal = remaining if remaining > GOAL_TOLERANCE else 0.0

@@ -252,7 +252,7 @@ def test_a_noisy_path_with_a_corner_is_smoothed_into_bounded_turning():
     distance = [min(abs(y) if x <= 2.0 else math.hypot(x - 2.0, y),
                     abs(x - 2.0) if y >= 0.0 else math.hypot(x - 2.0, y))
                 for x, y in motion[:, :2]]
-    assert max(distance) < 0.06  # the corner is cut (measured 3.6 cm), the rest followed
+    assert max(distance) < 0.06  # the corner is cut (measured 4.0 cm), the rest followed
     np.testing.assert_allclose(motion[-1, :2], noisy[-1], atol=1e-9)
 
 

@@ -28,6 +28,7 @@ paper's equation (5). Everything here is numpy or plain floats: no ROS.
 from collections.abc import Sequence
 from dataclasses import dataclass
 import math
+from typing import Optional
 
 import numpy as np
 
@@ -236,43 +237,51 @@ def wheel_friction(rates: Sequence[float], free_rates: Sequence[float], same: fl
     # The usual case first: both wheels turn, and go on turning through the step.
     s_r, s_l = _sign(rates[0]), _sign(rates[1])
     if s_r and s_l:
-        f_r, f_l = -limit * s_r, -limit * s_l
-        if (s_r * (free_r + h * (same * f_r + cross * f_l)) > 0.0
-                and s_l * (free_l + h * (cross * f_r + same * f_l)) > 0.0):
-            return f_r, f_l, False, False
-    bound = limit * (1.0 + 1e-12)
-    determinant = same * same - cross * cross
+        found = _friction_of(s_r, s_l, free_r, free_l, same, cross, limit, h)
+        if found is not None:
+            return found
     for mode_r, mode_l in _FRICTION_MODES:
-        if mode_r == mode_l == 0:  # both stick: the friction that ends both rates at zero
-            if determinant == 0.0:
-                continue
-            f_r = -(same * free_r - cross * free_l) / (h * determinant)
-            f_l = -(same * free_l - cross * free_r) / (h * determinant)
-            if abs(f_r) <= bound and abs(f_l) <= bound:
-                return f_r, f_l, True, True
-            continue
-        if mode_r == 0 or mode_l == 0:  # one sticks while the other slides
-            if same == 0.0:
-                continue
-            slides, free_stuck, free_sliding = ((mode_l, free_r, free_l) if mode_r == 0
-                                                else (mode_r, free_l, free_r))
-            f_sliding = -limit * slides
-            f_stuck = -(free_stuck / h + cross * f_sliding) / same
-            end = free_sliding + h * (same * f_sliding + cross * f_stuck)
-            if abs(f_stuck) <= bound and slides * end > 0.0:
-                return ((f_stuck, f_sliding, True, False) if mode_r == 0
-                        else (f_sliding, f_stuck, False, True))
-            continue
-        f_r, f_l = -limit * mode_r, -limit * mode_l
-        if (mode_r * (free_r + h * (same * f_r + cross * f_l)) > 0.0
-                and mode_l * (free_l + h * (cross * f_r + same * f_l)) > 0.0):
-            return f_r, f_l, False, False
+        found = _friction_of(mode_r, mode_l, free_r, free_l, same, cross, limit, h)
+        if found is not None:
+            return found
     # No combination holds (an indefinite mass matrix): stop what can be stopped.
+    determinant = same * same - cross * cross
     if determinant == 0.0:
         return 0.0, 0.0, False, False
     f_r = -(same * free_r - cross * free_l) / (h * determinant)
     f_l = -(same * free_l - cross * free_r) / (h * determinant)
     return max(-limit, min(limit, f_r)), max(-limit, min(limit, f_l)), False, False
+
+
+def _friction_of(mode_r: int, mode_l: int, free_r: float, free_l: float, same: float,
+                 cross: float, limit: float,
+                 h: float) -> Optional[tuple[float, float, bool, bool]]:
+    """Return wheel_friction's answer if the wheels move as the modes say, else None."""
+    bound = limit * (1.0 + 1e-12)
+    if mode_r == mode_l == 0:  # both stick: the friction that ends both rates at zero
+        determinant = same * same - cross * cross
+        if determinant == 0.0:
+            return None
+        f_r = -(same * free_r - cross * free_l) / (h * determinant)
+        f_l = -(same * free_l - cross * free_r) / (h * determinant)
+        return (f_r, f_l, True, True) if abs(f_r) <= bound and abs(f_l) <= bound else None
+    if mode_r == 0 or mode_l == 0:  # one sticks while the other slides
+        if same == 0.0:
+            return None
+        slides, free_stuck, free_sliding = ((mode_l, free_r, free_l) if mode_r == 0
+                                            else (mode_r, free_l, free_r))
+        f_sliding = -limit * slides
+        f_stuck = -(free_stuck / h + cross * f_sliding) / same
+        end = free_sliding + h * (same * f_sliding + cross * f_stuck)
+        if abs(f_stuck) > bound or slides * end <= 0.0:
+            return None
+        return ((f_stuck, f_sliding, True, False) if mode_r == 0
+                else (f_sliding, f_stuck, False, True))
+    f_r, f_l = -limit * mode_r, -limit * mode_l  # both slide, each on in its direction
+    if (mode_r * (free_r + h * (same * f_r + cross * f_l)) > 0.0
+            and mode_l * (free_l + h * (cross * f_r + same * f_l)) > 0.0):
+        return f_r, f_l, False, False
+    return None
 
 
 class CartIntegrator:

@@ -80,14 +80,15 @@ class CartSensors:
         self._dimensions = (cart.com_offset, cart.half_track, cart.wheel_radius)
 
     def measure(self, state: Sequence[float], wheel_angles: Sequence[float]) -> Tuple[
-            Tuple[float, float, float], Tuple[float, float, float], Tuple[float, float],
+            Tuple[float, float, float], Tuple[float, float, float], Sequence[float],
             Tuple[float, float]]:
         """
         Return the odometry's pose and twist and the (right, left) wheel positions and rates.
 
         ``state`` is the true (x, y, theta, v, w) of point c, ``wheel_angles`` the true
-        angles. The odometry is exact; the positions are what the encoders count, the rates
-        the true ones plus the noise (one draw per wheel and measurement).
+        angles. The odometry is exact; the positions are what the encoders count (with an
+        exact encoder, ``wheel_angles`` itself), the rates the true ones plus the noise (one
+        draw per wheel and measurement).
         """
         x, y, theta, v, w = state
         d, r, rho = self._dimensions
@@ -97,7 +98,7 @@ class CartSensors:
             pose, twist = from_point_c(self.odom_point, (x, y, theta), (v, d * w, w), d)
         ticks = self.encoder_resolution
         positions = ((quantize(wheel_angles[0], ticks), quantize(wheel_angles[1], ticks))
-                     if ticks else (wheel_angles[0], wheel_angles[1]))
+                     if ticks else wheel_angles)
         noise = self.velocity_noise
         if noise > 0.0:
             gauss = self._random.gauss

@@ -439,10 +439,11 @@ class PlantNode(ConfiguredNode):
 
     def _measure(self, stamp: int) -> Tuple[bytes, bytes]:
         """Return odom and joint_states of the cart as it is, stamped ``stamp`` (ns)."""
-        cart = self.cart
+        cart, motors = self.cart, self.cart.integrator
         pose, twist, positions, rates = cart.sensors.measure(cart.state, cart.wheel_angles)
-        return (self._odometry.pack(stamp, pose, twist), self._joint_state.pack(
-            stamp, positions, rates, cart.integrator.applied_torque(self._torque)))
+        efforts = motors.applied if motors.actuator_time_constant > 0.0 else self._torque
+        return (self._odometry.pack(stamp, pose, twist),
+                self._joint_state.pack(stamp, positions, rates, efforts))
 
     def _publish_state(self, measured: Tuple[bytes, bytes], clock_ns: int) -> None:
         """Publish odom, /clock at ``clock_ns`` (lockstep, owning time) and joint_states."""

@@ -78,6 +78,7 @@ class CartSensors:
         self.encoder_resolution = encoder_resolution
         self.velocity_noise = float(velocity_noise)
         self._dimensions = (cart.com_offset, cart.half_track, cart.wheel_radius)
+        self._exact = self.odom_point == 'c' and not encoder_resolution and not velocity_noise
 
     def measure(self, state: Sequence[float], wheel_angles: Sequence[float]) -> Tuple[
             Tuple[float, float, float], Tuple[float, float, float], Sequence[float],
@@ -92,6 +93,9 @@ class CartSensors:
         """
         x, y, theta, v, w = state
         d, r, rho = self._dimensions
+        if self._exact:  # the paper's cart, measured as it is: as fast as it can be
+            return (x, y, theta), (v, d * w, w), wheel_angles, ((v + r * w) / rho,
+                                                                (v - r * w) / rho)
         if self.odom_point == 'c':
             pose, twist = (x, y, theta), (v, d * w, w)
         else:

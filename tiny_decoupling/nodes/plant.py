@@ -339,8 +339,11 @@ class PlantNode(ConfiguredNode):
 
     def _advance_step(self) -> bool:
         """Integrate the N control periods of a lockstep step; return False if the run is over."""
-        delay = self._delay
-        for _ in range(self.configuration.publish_every):
+        delay, periods = self._delay, self.configuration.publish_every
+        if periods == 1 and delay is None:  # the paper's loop: as fast as it can be
+            self._advance()
+            return not self.done.done()
+        for _ in range(periods):
             self._advance()
             if self.done.done():
                 return False

@@ -206,12 +206,12 @@ class DelayLine:
 
 class LockstepDelay:
     """
-    Measurements of a lockstep plant, each published ``delay`` control periods after it is taken.
+    Measurements of a lockstep plant, each published ``delay`` control periods after it is made.
 
-    A step publishes every ``per_step`` control periods, the measurement taken ``delay``
-    periods before: the plant takes one at each period index i that :meth:`measures_at`
-    (i + delay a multiple of per_step) and pushes it with :meth:`push`, and each step
-    publishes what :meth:`publish` gives. A step waits for the controller's answer to what it publishes, and
+    A step publishes every ``per_step`` control periods the measurement made ``delay`` periods
+    before: the plant makes one at each period index i that :meth:`measures_at` (i + delay a
+    multiple of per_step) and hands it to :meth:`push`, and each step publishes what
+    :meth:`publish` gives. A step waits for the controller's answer to what it publishes, and
     the controller answers a stamp once, so every published step must carry a measurement
     newer than the last; before ``delay`` has passed there is none that old. The delay is
     therefore built up: while it is not reached, a step publishes the oldest measurement held

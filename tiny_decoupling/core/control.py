@@ -20,8 +20,8 @@ import numpy as np
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import ReferenceSample
 
-__all__ = ['delay_margin', 'IoLinearizationLaw', 'LAWS', 'PaperLaw', 'reference_acceleration',
-           'saturate', 'world_velocity', 'wrap_angle']
+__all__ = ['delay_margin', 'friction_torque', 'IoLinearizationLaw', 'LAWS', 'PaperLaw',
+           'reference_acceleration', 'saturate', 'world_velocity', 'wrap_angle']
 
 _TWO_PI = 2.0 * math.pi
 
@@ -87,6 +87,33 @@ def delay_margin(k0: float, k1: float) -> float:
         return math.inf
     crossover = math.sqrt(0.5 * (k1 * k1 + math.sqrt(k1 ** 4 + 4.0 * k0 * k0)))
     return math.atan2(k1 * crossover, k0) / crossover
+
+
+# Wheel rate (rad/s) below which the Coulomb friction compensated for ramps down to zero, so
+# that a cart asked to stand still is not pushed one way and the other.
+COULOMB_RAMP = 0.05
+
+
+def friction_torque(params: CartParameters, v: float, w: float,
+                    viscous: Sequence[float] = (0.0, 0.0),
+                    coulomb: float = 0.0) -> tuple[float, float]:
+    """
+    Return the wheel torques (tau_r, tau_l) that cancel the cart's friction at (v, w).
+
+    The friction is that of the plant's model: viscous b_v on the axle speed v and b_w on
+    the yaw rate w, m v_dot = (tau_r + tau_l)/rho - b_v v and (I - m d^2) w_dot =
+    R (tau_r - tau_l)/rho - b_w w, and a Coulomb torque tau_c at each wheel against its
+    rate (v +/- R w)/rho, ramped linearly to zero below COULOMB_RAMP. Evaluated at the
+    reference's (v, w) it is a feed-forward: smooth, with no measurement noise in it.
+    """
+    rho, half_track = params.wheel_radius, params.half_track
+    forward = 0.5 * rho * viscous[0] * v
+    turning = 0.5 * rho * viscous[1] * w / half_track
+    torques = [forward + turning, forward - turning]
+    if coulomb > 0.0:
+        for index, rate in enumerate(((v + half_track * w) / rho, (v - half_track * w) / rho)):
+            torques[index] += coulomb * max(-1.0, min(1.0, rate / COULOMB_RAMP))
+    return torques[0], torques[1]
 
 
 class PaperLaw:

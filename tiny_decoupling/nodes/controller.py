@@ -29,7 +29,8 @@ from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.bags.cdr import Float64PairWriter
-from tiny_decoupling.core.control import delay_margin, LAWS, reference_acceleration, world_velocity
+from tiny_decoupling.core.control import (
+    delay_margin, friction_torque, LAWS, reference_acceleration, world_velocity)
 from tiny_decoupling.core.frames import POINTS, to_point_c
 from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
 from tiny_decoupling.core.trajectory import ReferenceSample
@@ -73,6 +74,12 @@ PARAMETERS = [
               choices=POINTS, read_only=True),
     Parameter('reference_point', 'c', "What reference's pose describes: c or axle",
               choices=POINTS, read_only=True),
+    Parameter('linear_friction', 0.0, "The model's viscous friction b_v on the forward speed "
+              '(N s/m), compensated for at the reference speed', 0.0, 1e6),
+    Parameter('angular_friction', 0.0, "The model's viscous friction b_w on the yaw rate "
+              '(N m s), compensated for at the reference yaw rate', 0.0, 1e6),
+    Parameter('coulomb_friction', 0.0, "The model's Coulomb friction at each wheel (N m), "
+              "compensated for at the reference's wheel rates", 0.0, 1e6),
 ] + CART_PARAMETERS + LOOP_PARAMETERS
 
 
@@ -90,6 +97,8 @@ class ControllerConfiguration:
     max_odometry_jump: float
     max_clock_skew: float
     order: Tuple[int, int]  # command index -> 0 (right) or 1 (left)
+    viscous_friction: Tuple[float, float] = (0.0, 0.0)  # b_v, b_w of the model
+    coulomb_friction: float = 0.0
 
     @staticmethod
     def build(values: Dict[str, Any], law: Any = None) -> 'ControllerConfiguration':
@@ -111,7 +120,8 @@ class ControllerConfiguration:
             law, cart, (values['k0'], values['k1']), values['max_torque'],
             values['max_torque_rate'], values['input_timeout'], values['max_reference_jump'],
             values['max_odometry_jump'], values['max_clock_skew'],
-            tuple(wheels.index(name) for name in joints))
+            tuple(wheels.index(name) for name in joints),
+            (values['linear_friction'], values['angular_friction']), values['coulomb_friction'])
 
 
 def law_class(name: str) -> Type:
@@ -291,11 +301,20 @@ class ControllerNode(ConfiguredNode):
                                 **values)
 
     def _send_law_torque(self, reference: ReferenceSample, dt: float) -> bool:
-        """Send the law's torque for the newest odometry; if it is not finite, say so, send 0."""
+        """
+        Send the law's torque for the newest odometry, plus the friction's at the reference.
+
+        If the law's torque is not finite, say so and send zero.
+        """
         _, pose, twist = self._odometry
+        config = self.configuration
         try:
-            torque = self.configuration.law.torque(pose, world_velocity(pose, twist), reference)
+            torque = config.law.torque(pose, world_velocity(pose, twist), reference)
             finite = len(torque) == 2 and all(map(math.isfinite, torque))
+            if finite and (config.coulomb_friction or any(config.viscous_friction)):
+                friction = friction_torque(config.cart, reference.twist[0], reference.twist[2],
+                                           config.viscous_friction, config.coulomb_friction)
+                torque = (torque[0] + friction[0], torque[1] + friction[1])
             fault = 'a non-finite torque'
         except Exception as error:  # a law of the user's: the cart gets zero, the node lives
             finite, fault = False, f'an error: {type(error).__name__}: {error}'

@@ -84,6 +84,9 @@ PARAMETERS = CART_PARAMETERS + [
               '/clock; each step waits for all of them', read_only=True),
     Parameter('odom_subscribers', 1, 'Subscribers of odom to wait for before the first step',
               0, 1000, read_only=True),
+    Parameter('joint_state_subscribers', 0, 'Subscribers of joint_states to wait for before '
+              'the first step (an odometry node the controller reads)', 0, 1000,
+              read_only=True),
     Parameter('frame_id', 'odom', 'Frame of the published pose', read_only=True),
     Parameter('child_frame_id', 'base_link', 'Frame of the published twist', read_only=True),
     Parameter('joints', ['right_wheel_joint', 'left_wheel_joint'],
@@ -228,7 +231,8 @@ class PlantNode(ConfiguredNode):
         """Wait for the peers of this plant's mode, then start the run."""
         odom_subscribers = self.get_parameter('odom_subscribers').value
         realtime = self.configuration.mode == 'realtime'
-        needs = [(self._joint_publisher, 0)]  # a recorder's, if one is waited for
+        # An odometry node's (and a recorder's, if one is waited for).
+        needs = [(self._joint_publisher, self.get_parameter('joint_state_subscribers').value)]
         if realtime:
             # A simulated cart in real time starts moving once a controller is connected.
             needs += [(self._odometry_publisher, odom_subscribers), (self._torque_subscription, 1)]

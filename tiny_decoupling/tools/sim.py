@@ -84,6 +84,9 @@ class Experiment:
         self.out_dir = Path(out_dir)
         self.period = step_period(params_file)
         self.steps = int(round(duration / self.period))
+        # A plant's sensors sensor_delay late send as many fewer measurements in a run.
+        self.measurements = self.steps - (0 if realtime else math.ceil(
+            plant_value(params_file, 'sensor_delay') / self.period - 1e-9))
         self.odometry = has_odometry(params_file)
         self.context = context
         self.realtime = realtime
@@ -182,7 +185,7 @@ class Experiment:
         # The plant has stopped; wait for its last messages to reach the bag. What is still
         # missing after a grace period is reported by the summary.
         recorded = min(counts.get(topic, 0) for topic in STEP_TOPICS)
-        if recorded >= self.steps or time.monotonic() - self._plant_done_at > 2.0:
+        if recorded >= self.measurements or time.monotonic() - self._plant_done_at > 2.0:
             self._settle('finished')
 
     def _show_progress(self, clock_messages: int) -> None:
@@ -408,8 +411,9 @@ def _summary(experiment: Experiment, outcome: str,
     summary['node_exit_codes'] = {name: process.returncode
                                   for name, (process, _) in experiment.processes.items()}
     if summary['interrupted'] is None and not (summary['diverged'] or experiment.realtime) and (
-            summary['steps'] < experiment.steps):
-        raise RunFailed(f'only {summary["steps"]} of {experiment.steps} steps were recorded')
+            summary['steps'] < experiment.measurements):
+        raise RunFailed(f'only {summary["steps"]} of {experiment.measurements} steps were '
+                        'recorded')
     return summary, run
 
 

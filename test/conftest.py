@@ -63,4 +63,3 @@ def peer(second_context, executor):
         yield spun
     finally:
         spun.close()
-

@@ -230,6 +230,23 @@ def test_wheels_no_cart_can_turn_are_refused_and_the_odometry_goes_on_from_them(
     assert all(map(math.isfinite, odometry.pose + odometry.twist))
 
 
+def test_a_lone_sample_far_ahead_is_refused_and_a_true_gap_is_taken_when_confirmed():
+    """A stamp 100 s ahead, alone, would lock out every true sample after it as older."""
+    odometry = WheelOdometry(RHO, R)
+    odometry.update(0, 0.0, 0.0)
+    odometry.update(10_000_000, 0.2, 0.2)
+    with pytest.raises(ValueError, match='taken once the next one follows it'):
+        odometry.update(100_000_000_000, 5.0, 5.0)
+    assert odometry.update(20_000_000, 0.4, 0.4)  # the true stream goes on
+    assert odometry.axle_pose[0] == pytest.approx(RHO * 0.4)
+    # A true pause of 5 s: its first sample is held, the next one confirms it.
+    with pytest.raises(ValueError):
+        odometry.update(5_020_000_000, 0.5, 0.5)
+    assert odometry.update(5_030_000_000, 0.6, 0.6)
+    assert odometry.axle_pose[0] == pytest.approx(RHO * (0.4 + 0.1))  # the pause not integrated
+    assert odometry.axle_twist[0] == pytest.approx(RHO * 0.1 / 0.01)
+
+
 @pytest.mark.parametrize('arguments, what', [
     ((0.0, R), 'wheel_radius'), ((RHO, math.nan), 'half_track'),
     ((RHO, R, -1.0), 'com_offset'), ((RHO, R, 0.0, 'front'), 'point'),

@@ -37,6 +37,10 @@ __all__ = ['STRAIGHT_THRESHOLD', 'WheelOdometry']
 # rad of turn in one interval below which the arc is taken as a straight line at the mid
 # heading (diff_drive_controller's threshold).
 STRAIGHT_THRESHOLD = 1e-6
+# s: a sample this much later than the newest one is taken only once the next sample
+# confirms that the stream has moved on; alone it is a stranger's, or a corrupt stamp, which
+# would otherwise lock out every true sample after it as older.
+MAX_INTERVAL = 1.0
 
 
 def _plausible(v: float, w: float) -> bool:
@@ -80,6 +84,7 @@ class WheelOdometry:
         self.stamp_ns: Optional[int] = None  # of the newest sample taken
         self._angles = (0.0, 0.0)             # (right, left) of that sample, rad
         self._restarted = False
+        self._leap = None  # (stamp, angles) of a sample too far ahead, until one confirms it
         # Of each interval in the window: (dt, v dt, w dt).
         self._motion: deque = deque(maxlen=window)
         self.reset()
@@ -154,6 +159,14 @@ class WheelOdometry:
         if last is not None and stamp_ns <= last and not self._restarted:
             what = 'repeats' if stamp_ns == last else 'is older than'
             raise ValueError(f'stamp {stamp_ns} ns {what} the newest one ({last} ns)')
+        if last is not None and not self._restarted and (stamp_ns - last) * 1e-9 > MAX_INTERVAL:
+            leap, self._leap = self._leap, (stamp_ns, right_angle, left_angle)
+            if leap is None or not 0 < (stamp_ns - leap[0]) * 1e-9 <= MAX_INTERVAL:
+                raise ValueError(f'stamp {stamp_ns} ns is {(stamp_ns - last) * 1e-9:.3g} s after '
+                                 'the newest one: taken once the next one follows it')
+            self._start(*leap, None)  # the stream did move on: the intervals go on from there
+            last = leap[0]
+        self._leap = None
         rates = self._rates_twist(right_rate, left_rate)
         if last is None or stamp_ns <= last:
             self._start(stamp_ns, right_angle, left_angle, rates)

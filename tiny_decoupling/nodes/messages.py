@@ -7,7 +7,7 @@ data = [tau_right, tau_left], as ros2_control's effort forward-command controlle
 """
 
 import math
-from typing import Sequence, Tuple
+from typing import Any, Sequence, Tuple
 
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
@@ -16,6 +16,25 @@ from tiny_decoupling.bags.cdr import OdometryReader
 
 # (stamp_ns, (x, y, yaw), (v_x, v_y, w)): a planar odometry as the math core takes it.
 Planar = Tuple[int, Tuple[float, float, float], Tuple[float, float, float]]
+
+
+def deserialized(data: bytes, msg_type: Any) -> Any:
+    """Return the ``msg_type`` message of serialized ``data``, or raise ValueError saying why."""
+    from rclpy.serialization import deserialize_message
+
+    # The serializer reads any encapsulation as CDR; the package takes CDR only.
+    if data[:2] not in (b'\x00\x00', b'\x00\x01'):
+        raise ValueError(f'{msg_type.__name__} is not CDR (encapsulation {data[:2].hex()!r})')
+    try:
+        return deserialize_message(data, msg_type)
+    except Exception as error:  # the serializer raises its own, undocumented types
+        raise ValueError(f'{msg_type.__name__} does not deserialize ({error})') from None
+
+
+def check_stamp(stamp: Time, what: str) -> None:
+    """Raise ValueError if ``stamp`` is no time: negative, or nanoseconds beyond a second."""
+    if stamp.sec < 0 or stamp.nanosec >= 1_000_000_000:
+        raise ValueError(f'{what} stamp ({stamp.sec} s, {stamp.nanosec} ns) is not a time')
 
 
 def time_from_ns(nanoseconds: int) -> Time:

@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 from tiny_decoupling.bags.cdr import OdometryWriter
 from tiny_decoupling.core.frames import POINTS
 from tiny_decoupling.core.odometry import WheelOdometry
+from tiny_decoupling.nodes.messages import deserialized
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
 from tiny_decoupling.nodes.session import run
@@ -171,7 +172,7 @@ class OdometryNode(ConfiguredNode):
     def _subscribe(self) -> None:
         self.diagnostics.report(Diagnostics.OK, 'waiting for joint_states')
         self._subscription = self.create_control_subscription(
-            JointState, 'joint_states', self._on_joint_state, raw=False)
+            JointState, 'joint_states', self._on_joint_state)
 
     def on_configuration(self, configuration: OdometryConfiguration) -> None:
         """Take changed dimensions, initial pose (for the next reset) and covariances."""
@@ -214,9 +215,9 @@ class OdometryNode(ConfiguredNode):
         return (stamp.sec * 1_000_000_000 + stamp.nanosec, position[right], position[left],
                 *rates)
 
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _on_joint_state(self, data: bytes) -> None:
         try:
-            sample = self._wheel_sample(msg)
+            sample = self._wheel_sample(deserialized(data, JointState))
             if sample == self._answered[0]:
                 # The same joint state again: a lockstep plant sends a step again when its
                 # torque does not come, for the odom of it may not have reached the

@@ -34,7 +34,6 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
@@ -42,7 +41,8 @@ from tiny_decoupling.core.commanded import axle_at_rest, MotionLimits, TwistRefe
 from tiny_decoupling.core.guards import InputGuard
 from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
-from tiny_decoupling.nodes.messages import PlanarReader, time_from_ns
+from tiny_decoupling.nodes.messages import (
+    check_stamp, deserialized, PlanarReader, time_from_ns)
 from tiny_decoupling.nodes.qos import LATCHED_QOS
 from tiny_decoupling.nodes.runtime import (
     ConfigurationError, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
@@ -151,27 +151,37 @@ def velocity_command(twist: Twist) -> Tuple[float, float]:
     return linear.x, angular.z
 
 
+def stamped_twist(message: TwistStamped) -> Twist:
+    """Return the twist of a TwistStamped, or raise ValueError if its stamp is no time."""
+    check_stamp(message.header.stamp, 'velocity command')
+    return message.twist
+
+
 class PathReader:
     """Read serialized nav_msgs/Path into points; refuse a frame other than the reference's."""
 
     MAX_POSES = 100_000
+    MAX_COORDINATE = 1e6  # m: no map is larger; NaN fails the comparison too
 
     def __init__(self, frame_id: str):
         self.frame_id = frame_id
 
     def __call__(self, data: bytes) -> List[Tuple[float, float]]:
         """Return the (x, y) of the path's poses, or raise ValueError saying why not."""
-        try:
-            message = deserialize_message(data, Path)
-        except Exception as error:  # the serializer raises its own, undocumented types
-            raise ValueError(f'path does not deserialize ({error})') from None
+        message = deserialized(data, Path)
+        check_stamp(message.header.stamp, 'path')
         frame = message.header.frame_id
         if frame not in ('', self.frame_id):
             raise ValueError(f"path is in frame '{frame}', the reference in '{self.frame_id}' "
                              "(no transform here: set frame_id to the path's frame)")
         if len(message.poses) > self.MAX_POSES:
             raise ValueError(f'path has {len(message.poses)} poses, more than {self.MAX_POSES}')
-        return [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
+        points = [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
+        if not all(abs(x) <= self.MAX_COORDINATE and abs(y) <= self.MAX_COORDINATE
+                   for x, y in points):
+            raise ValueError(f'path has a position that is not finite or beyond '
+                             f'{self.MAX_COORDINATE:g} m')
+        return points
 
 
 class ReferenceNode(ConfiguredNode):
@@ -195,7 +205,8 @@ class ReferenceNode(ConfiguredNode):
         self._motion = self._driven_motion(self._declare_waypoints())
         self._draw_pending, self._drawn_at = False, -math.inf
         self._seen_paths: deque = deque(maxlen=self.SEEN_PATHS)
-        self.duplicate_paths = 0  # second copies of a path, heard on both subscriptions
+        self.duplicate_paths = 0  # second copies of a path: heard on both subscriptions, or resent
+        self._path_points = None  # of the path followed
         self._read_path = PathReader(self._frames[0])
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
@@ -261,12 +272,14 @@ class ReferenceNode(ConfiguredNode):
                 Odometry, self.get_parameter('target_topic').value, self._on_target)
             return
         if shape == 'twist':
+            # Raw, as every subscription of the package's nodes: bytes that do not
+            # deserialize are dropped, counted and warned about here, not in the middleware.
             self.create_control_subscription(
-                Twist, 'cmd_vel', lambda message: self._on_command('cmd_vel', message),
-                raw=False)
+                Twist, 'cmd_vel', lambda data: self._on_command(
+                    'cmd_vel', data, lambda message: message))
             self.create_control_subscription(
-                TwistStamped, 'cmd_vel_stamped',
-                lambda message: self._on_command('cmd_vel_stamped', message.twist), raw=False)
+                TwistStamped, 'cmd_vel_stamped', lambda data: self._on_command(
+                    'cmd_vel_stamped', data, stamped_twist))
         elif shape == 'path':
             # A transient-local subscription hears the latched path of a transient-local
             # publisher (Nav2's planner), but no volatile publisher; a volatile one hears
@@ -287,8 +300,10 @@ class ReferenceNode(ConfiguredNode):
             return (self.get_clock().now().nanoseconds - self._started_ns) * 1e-9
         return 0.0 if self._last_tick is None else self._last_tick * 1e-9
 
-    def _on_command(self, stream: str, twist: Twist) -> None:
-        command = self.diagnostics.take(stream, twist, velocity_command)
+    def _on_command(self, stream: str, data: bytes, twist_of: Any) -> None:
+        msg_type = Twist if stream == 'cmd_vel' else TwistStamped
+        command = self.diagnostics.take(stream, data, lambda data: velocity_command(
+            twist_of(deserialized(data, msg_type))))
         if command is not None:
             self._motion.command(self._reference_time(), *command)
             self._draw_pending = True
@@ -301,11 +316,15 @@ class ReferenceNode(ConfiguredNode):
         points = self.diagnostics.take('path', data, self._read_path)
         if points is None:
             return
+        if points == self._path_points:  # a planner's same plan again: the motion goes on
+            self.duplicate_paths += 1
+            return
         try:
             self._motion.set_path(self._reference_time(), points)
         except ValueError as error:
             self.diagnostics.drop('path', str(error))
             return
+        self._path_points = points
         self._publish_path()
 
     def _on_target(self, data: bytes) -> None:

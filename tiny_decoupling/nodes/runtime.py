@@ -198,11 +198,15 @@ class ConfiguredNode(Node):
                 incompatible_qos=lambda event: self._incompatible(topic, 'subscriber', event)))
 
     def create_control_subscription(self, msg_type: type, topic: str,
-                                    callback: Callable[[Any], None],
-                                    raw: bool = True) -> Subscription:
-        """Subscribe to a control topic (serialized if ``raw``), logging incompatible QoS."""
+                                    callback: Callable[[bytes], None]) -> Subscription:
+        """
+        Subscribe to a control topic, serialized, logging incompatible QoS.
+
+        Serialized: the node reads the bytes, and drops and counts what it cannot read, where
+        a typed subscription's middleware would only print an error.
+        """
         return self.create_subscription(
-            msg_type, topic, callback, self.control_qos(), raw=raw,
+            msg_type, topic, callback, self.control_qos(), raw=True,
             event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=lambda event: self._incompatible(topic, 'publisher', event)))
 

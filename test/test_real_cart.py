@@ -29,10 +29,10 @@ CART = CartParameters(mass=30.0, inertia=2.2, wheel_radius=0.1, half_track=0.25,
                       com_offset=0.2)
 
 
-def sim(params_file, duration, out):
+def sim(params_file, duration, out, *options):
     result = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params_file),
-         '--duration', str(duration), '--out', str(out), '--in-process'],
+         '--duration', str(duration), '--out', str(out), '--in-process', *options],
         capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     return json.loads((out / 'summary.json').read_text())
@@ -90,6 +90,15 @@ def test_real_cart_tracks_through_its_encoders_and_the_ground_truth_is_recorded(
     assert np.max(np.hypot(estimate.odom_x[mine] - axle_x, estimate.odom_y[mine] - axle_y)) < 1e-3
     frames = {topic for topic, _, _, _ in read_messages(bag, ['/odom', '/ground_truth'])}
     assert frames == {'/odom', '/ground_truth'}
+
+
+def test_the_chain_holds_in_real_time_on_wall_time(tmp_path):
+    """The same chain on wall time: 100 Hz joint states, a 1 kHz controller extrapolating."""
+    summary = sim(CONFIG / 'real_cart.yaml', 3.0, tmp_path, '--realtime')
+    assert not summary['diverged']
+    assert summary['final_position_error_m'] < 0.01
+    assert summary['odometry_drift_m'] < 1e-3
+    assert summary['command_spacing_median_ms'] == pytest.approx(1.0, rel=0.2)
 
 
 def test_the_cart_tracks_a_planners_path_and_stops_at_its_end(tmp_path):

@@ -403,7 +403,8 @@ def _summary(experiment: Experiment, outcome: str,
     summary = summarize(run)
     if experiment.odometry:
         summary.update(_drift(experiment.params_file, load_run(bag), run))
-    summary.update(_timing(bag, experiment.steps, experiment.period, experiment.realtime))
+    summary.update(_timing(bag, experiment.steps, experiment.period, experiment.realtime,
+                           controller_period(experiment.params_file)))
     summary['diverged'] = experiment.divergence is not None
     summary['divergence_reason'] = experiment.divergence
     # The signal that stopped the run before its end, if one did; how each node ended.
@@ -432,12 +433,19 @@ def _drift(params_file: str, estimate: Any, truth: Any) -> Dict[str, Any]:
     return odometry_drift(estimate, truth)
 
 
-def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[str, Any]:
+def controller_period(params_file: str) -> float:
+    """Return the controller's control_period in ``params_file``: its timer's in realtime."""
+    spec = next(spec for spec in CONTROLLER_PARAMETERS if spec.name == 'control_period')
+    return spec.coerce(node_parameters(params_file, '/controller').get(spec.name, spec.default))
+
+
+def _timing(bag_dir: Path, steps: int, period: float, realtime: bool,
+            command_period: float) -> Dict[str, Any]:
     """
     Return the wall time of the stepping, from the first step to the last torque received.
 
-    In realtime also how regularly the controller's timer sent its commands. One pass over
-    the bag.
+    In realtime also how regularly the controller's timer sent its commands, against its
+    ``command_period``. One pass over the bag.
     """
     import numpy as np
 
@@ -462,7 +470,7 @@ def _timing(bag_dir: Path, steps: int, period: float, realtime: bool) -> Dict[st
     }
     spacing = np.diff(np.array(torque_times, dtype=float) * 1e-9)
     if realtime and spacing.size:
-        jitter = np.abs(spacing - period)
+        jitter = np.abs(spacing - command_period)
         timing.update({
             'command_spacing_median_ms': float(np.median(spacing) * 1e3),
             'command_jitter_median_ms': float(np.median(jitter) * 1e3),

@@ -286,3 +286,23 @@ def test_realtime_cmd_vel_runs_on_wall_time(ros_context, executor, topic_probe, 
     # No more commands: 0.2 s later it brakes, at 5 m/s^2, to rest.
     spin_until(lambda: len(reference) > moving and speed() == 0.0, what='the stop')
     assert node.motion.target == (0.5, 0.0)
+
+
+def test_the_same_plan_again_keeps_the_motion(ros_context, executor, topic_probe, spin_until):
+    """A planner sends its plan again and again (Nav2 at its planner frequency): one motion."""
+    volatile = topic_probe.node.create_publisher(Path, 'path', VOLATILE)
+    drawings = topic_probe('reference_path', Path, qos=VOLATILE)
+    node = reference_node(ros_context, executor, shape='path')
+    ticks = Ticks(topic_probe, spin_until)
+    spin_until(lambda: volatile.get_subscription_count() >= 1, what='the node on path')
+    plan = path_message(test_path())
+    volatile.publish(plan)
+    spin_until(lambda: math.isfinite(node.motion.rest_time), what='the plan taken')
+    for k in range(50):
+        ticks.tick(k * STEP)
+    rest_time, drawn = node.motion.rest_time, len(drawings)
+    plan.header.stamp = time_from_ns(50 * STEP)  # the same poses, planned anew
+    volatile.publish(plan)
+    spin_until(lambda: node.duplicate_paths == 1, what='the plan heard again')
+    ticks.tick(50 * STEP)
+    assert node.motion.rest_time == rest_time and len(drawings) == drawn

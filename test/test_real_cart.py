@@ -101,6 +101,20 @@ def test_the_chain_holds_in_real_time_on_wall_time(tmp_path):
     assert summary['command_spacing_median_ms'] == pytest.approx(1.0, rel=0.2)
 
 
+def test_the_papers_gains_do_not_hold_on_the_real_cart(tmp_path):
+    """k0 = 1000, k1 = 100 tolerate 14.6 ms of loop delay; this cart's loop has some 25."""
+    document = yaml.safe_load((CONFIG / 'real_cart.yaml').read_text())
+    document['controller']['ros__parameters'].update(k0=1000.0, k1=100.0)
+    params = tmp_path / 'paper_gains.yaml'
+    params.write_text(yaml.safe_dump(document))
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params),
+         '--duration', '2', '--out', str(tmp_path / 'out'), '--in-process'],
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1
+    assert json.loads((tmp_path / 'out' / 'summary.json').read_text())['diverged']
+
+
 def test_the_cart_tracks_a_planners_path_and_stops_at_its_end(tmp_path):
     summary = sim(CONFIG / 'path.yaml', 12.0, tmp_path)
     assert not summary['diverged']

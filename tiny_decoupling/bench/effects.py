@@ -45,6 +45,8 @@ COLUMNS = (('final_position_error_m', 'final error (mm)', 1e3),
 FRICTION_MODEL = ('linear_friction', 'angular_friction', 'coulomb_friction')
 # Sensor delays (s) of the sweep that finds how much delay the gains tolerate.
 DELAYS = (0.03, 0.05, 0.07, 0.09)
+# The paper's gains (section V), which tolerate 14.6 ms of loop delay.
+PAPER_GAINS = (1000.0, 100.0)
 
 
 def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
@@ -52,7 +54,8 @@ def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
     Return (name, params document) of each run.
 
     They are the ideal cart, each effect alone, all of them, all of them with a controller
-    that does not compensate friction, and all of them with the sensors later and later.
+    that does not compensate friction, all of them with the sensors later and later, and
+    all of them with the paper's gains.
     """
     plant = document['plant']['ros__parameters']
     controller = document['controller']['ros__parameters']
@@ -68,6 +71,8 @@ def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
                  dict(controller, **dict.fromkeys(FRICTION_MODEL, 0.0))))
     runs += [(f'all, sensor_delay = {delay}', dict(plant, sensor_delay=delay), controller)
              for delay in DELAYS]
+    runs.append((f'all, the paper\'s gains k0 = {PAPER_GAINS[0]:g}, k1 = {PAPER_GAINS[1]:g}',
+                 plant, dict(controller, k0=PAPER_GAINS[0], k1=PAPER_GAINS[1])))
     return [(name, dict(document, plant={'ros__parameters': values},
                         controller={'ros__parameters': model}))
             for name, values, model in runs]

@@ -242,7 +242,10 @@ class CartLoop:
         classes = {'plant': PlantNode, 'reference': ReferenceNode, 'controller': ControllerNode}
         self.nodes: Dict[str, Any] = {}
         for name in CART_NODES:
-            values = dict(node_parameters(params_file, name)) if params_file else {}
+            # Each node starts once the loop's recorder hears it too, so none starts talking
+            # before its peers are there (the recorder would open their start gates alone).
+            values = {'wait_for_recorder': True}
+            values.update(node_parameters(params_file, name) if params_file else {})
             values.update(overrides.get(name, {}))
             extra = {}
             if name == 'plant' and duration is not None:
@@ -269,12 +272,21 @@ class CartLoop:
             self._reached.set_result(True)
 
     def _record(self, context: Any) -> Any:
-        """Subscribe to the loop's topics, keeping each message as a bag keeps it."""
+        """
+        Subscribe to the loop's topics as its recorder, keeping each message as a bag would.
+
+        The nodes' start gates wait for it on each topic they publish; it keeps the three
+        a run's numbers are made of.
+        """
         import rclpy
         from nav_msgs.msg import Odometry
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        node = rclpy.create_node('cart_loop_recorder', context=context)
+        from tiny_decoupling.nodes.runtime import StartGate
+
+        node = rclpy.create_node(StartGate.RECORDER, context=context)
         qos = self.nodes['plant'].control_qos()
         for topic, msg_type, type_name in (
                 ('odom', Odometry, 'nav_msgs/msg/Odometry'),
@@ -284,11 +296,16 @@ class CartLoop:
             node.create_subscription(
                 msg_type, topic, lambda data, name=name, type_name=type_name: self._keep(
                     name, type_name, data), qos, raw=True)
+        for topic, msg_type in (('/clock', Clock), ('joint_states', JointState)):
+            node.create_subscription(msg_type, topic, self._watch, qos, raw=True)
         self._executor.add_node(node)
         return node
 
     def _keep(self, topic: str, type_name: str, data: bytes) -> None:
         self._messages.append((topic, type_name, time.monotonic_ns(), data))
+        self._watch(data)
+
+    def _watch(self, _: bytes) -> None:
         if self.nodes['plant'].sim_time_ns >= self._target_ns:
             self._reach()
 

@@ -47,7 +47,7 @@ class OdometryDriver:
         self.node._subscribe()
         self.on = fuzzing.callbacks(self.node)
 
-    def round(self):
+    def valid_round(self):
         """Send the next joint state of both wheels turning 0.1 rad: odom of 0.1 rho ahead."""
         odometry = self.node.odometry
         stamp = (odometry.stamp_ns or 0) + 10 * MS  # after the newest stamp it took
@@ -69,7 +69,7 @@ def test_odometry_survives_any_joint_state(ros_context, request):
     driver = OdometryDriver(ros_context)
     try:
         fuzzing.fuzz(driver.node, driver.capture, '/joint_states', joint_state_cases,
-                     joint_state(0, (0.0, 0.0)), driver.round, request)
+                     joint_state(0, (0.0, 0.0)), driver.valid_round, request)
         assert driver.node.diagnostics.drops.counts['joint_states']
     finally:
         driver.node.destroy_node()
@@ -90,7 +90,7 @@ class DrivenReferenceDriver:
         self.tick = 0
         self.published = set()  # stamps of the references published
 
-    def round(self, command=None):
+    def valid_round(self, command=None):
         """Tick /clock (after ``command``, if given): a reference of the tick comes, finite."""
         if command is not None:
             self.on['/cmd_vel'](command)
@@ -145,8 +145,8 @@ def test_a_driven_reference_survives_any_command_or_path(ros_context, request, s
     make_cases = {'/cmd_vel': twist_cases, '/cmd_vel_stamped': cases,
                   '/path': path_cases}[topic]
     try:
-        fuzzing.fuzz(driver.node, driver.capture, topic, make_cases, valid, driver.round,
-                     request)
+        fuzzing.fuzz(driver.node, driver.capture, topic, make_cases, valid,
+                     driver.valid_round, request)
         assert driver.node.diagnostics.drops.counts[topic.lstrip('/')]
     finally:
         driver.node.destroy_node()

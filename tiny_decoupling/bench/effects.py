@@ -71,7 +71,7 @@ def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
                  dict(controller, **dict.fromkeys(FRICTION_MODEL, 0.0))))
     runs += [(f'all, sensor_delay = {delay}', dict(plant, sensor_delay=delay), controller)
              for delay in DELAYS]
-    runs.append((f'all, the paper\'s gains k0 = {PAPER_GAINS[0]:g}, k1 = {PAPER_GAINS[1]:g}',
+    runs.append((f"all, the paper's gains k0 = {PAPER_GAINS[0]:g}, k1 = {PAPER_GAINS[1]:g}",
                  plant, dict(controller, k0=PAPER_GAINS[0], k1=PAPER_GAINS[1])))
     return [(name, dict(document, plant={'ros__parameters': values},
                         controller={'ros__parameters': model}))

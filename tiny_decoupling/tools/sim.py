@@ -279,8 +279,12 @@ def odometry_start(spec: NodeSpec, params_file: str) -> NodeSpec:
 
 
 def has_odometry(params_file: str) -> bool:
-    """Say whether ``params_file`` has an ``odometry`` section: the run has an odometry node."""
-    return any(section_matches(key, '/odometry') for key, _ in read_params_file(params_file))
+    """
+    Say whether ``params_file`` has an ``odometry`` section: the run has an odometry node.
+
+    The section must name the node: a wildcard (``/**``) applies to one if it is there.
+    """
+    return any(key == '/odometry' for key, _ in read_params_file(params_file))
 
 
 def check_configuration(params_file: str, duration: float, out_dir: str) -> List[str]:

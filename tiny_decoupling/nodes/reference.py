@@ -21,16 +21,24 @@ lockstep, the time since the start in realtime):
   volatile publishers alike), or along ``path_waypoints`` from the start.
 
 For both, ``reference_path`` shows the motion planned from the newest input to rest.
+
+``excitation`` (:mod:`tiny_decoupling.core.excitation`) drives a multisine motion that excites
+the cart's dynamics for identification, within the four limits and ``excitation_radius`` of
+its start; ``reference_path`` shows the next ``path_duration`` s of it (one period if 0),
+drawn again every second of the reference's time. Its parameters cannot change while it
+runs (the motion would jump): they are refused at run time.
 """
 
 from collections import deque
 from dataclasses import dataclass
+from functools import lru_cache
 import math
 import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -38,6 +46,7 @@ from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
 from tiny_decoupling.core.commanded import axle_at_rest, MotionLimits, TwistReference
+from tiny_decoupling.core.excitation import Excitation, MAX_COMPONENTS
 from tiny_decoupling.core.guards import InputGuard
 from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
@@ -51,11 +60,16 @@ from tiny_decoupling.nodes.session import run
 DRIVEN_SHAPES = ('twist', 'path')
 LIMIT_NAMES = ('max_linear_velocity', 'max_angular_velocity', 'max_linear_acceleration',
                'max_angular_acceleration')
+# What an excitation is made of: fixed while it runs.
+EXCITATION_NAMES = LIMIT_NAMES + ('excitation_radius', 'excitation_band',
+                                  'excitation_components', 'excitation_seed', 'initial_pose',
+                                  'com_offset')
 
 PARAMETERS = [
     Parameter('shape', 'circle', 'Reference motion; chase follows target_topic, twist drives '
-              'as cmd_vel commands, path along the newest path',
-              choices=SHAPES + ('chase',) + DRIVEN_SHAPES, read_only=True),
+              'as cmd_vel commands, path along the newest path, excitation excites the '
+              "cart's dynamics for identification",
+              choices=SHAPES + ('chase',) + DRIVEN_SHAPES + ('excitation',), read_only=True),
     Parameter('linear_velocity', 2.5,
               'Forward speed v_r of the circle, line or sinusoid (m/s)', -100.0, 100.0),
     Parameter('angular_velocity', 1.0, 'Yaw rate w_r of the circle (rad/s)', -100.0, 100.0),
@@ -72,19 +86,27 @@ PARAMETERS = [
     Parameter('path_duration', 0.0,
               'Time span drawn on reference_path (s); 0 draws one period (10 s if none)',
               0.0, 1e5),
-    Parameter('max_linear_velocity', 1.0, 'Twist and path: largest |v| of the axle (m/s)',
+    Parameter('max_linear_velocity', 1.0,
+              'Twist, path and excitation: largest |v| of the axle (m/s)', 0.0, 1e3),
+    Parameter('max_angular_velocity', 1.0, 'Twist, path and excitation: largest |w| (rad/s)',
               0.0, 1e3),
-    Parameter('max_angular_velocity', 1.0, 'Twist and path: largest |w| (rad/s)', 0.0, 1e3),
-    Parameter('max_linear_acceleration', 1.0, 'Twist and path: largest |dv/dt| (m/s^2)',
-              0.0, 1e4),
-    Parameter('max_angular_acceleration', 2.0, 'Twist and path: largest |dw/dt| (rad/s^2)',
-              0.0, 1e4),
+    Parameter('max_linear_acceleration', 1.0,
+              'Twist, path and excitation: largest |dv/dt| (m/s^2)', 0.0, 1e4),
+    Parameter('max_angular_acceleration', 2.0,
+              'Twist, path and excitation: largest |dw/dt| (rad/s^2)', 0.0, 1e4),
     Parameter('cmd_vel_timeout', 0.5, 'Twist: come to rest when no command came for this '
               "long, on the reference's time (s)", 0.0, 1e4),
     Parameter('path_smoothing', 0.1, 'Path: standard deviation of the Gaussian that smooths '
               'each path along its length (m); 0 does not smooth', 0.0, 100.0),
     Parameter('path_waypoints', [], 'Path: a path driven from the start, [x0, y0, x1, y1, '
               '...] (m), as if received then', read_only=True),
+    Parameter('excitation_radius', 2.0, 'Excitation: the axle never leaves this distance of '
+              'its start (m)', 0.0, 1e4),
+    Parameter('excitation_band', [0.1, 2.0], 'Excitation: frequencies [low, high] (Hz) of '
+              'its sines, harmonics of low; the motion repeats every 1 / low s'),
+    Parameter('excitation_components', 6, 'Excitation: sines in each of v and w',
+              1, MAX_COMPONENTS),
+    Parameter('excitation_seed', 0, "Excitation: seed of the sines' phases", 0, 2 ** 31 - 1),
     Parameter('mode', 'lockstep', 'lockstep: answer each /clock tick; realtime: publish on '
               'wall time at publish_rate', choices=('lockstep', 'realtime'), read_only=True),
     Parameter('publish_rate', 100.0, 'Realtime: rate of the reference (Hz)', 1e-3, 1e6,
@@ -131,6 +153,13 @@ class ReferenceConfiguration:
             axle_at_rest(values['initial_pose'], values['com_offset'])  # refuses a bad pose
         if shape == 'chase' or shape in DRIVEN_SHAPES:
             return ReferenceConfiguration(None, 0.0, **driven)
+        if shape == 'excitation':
+            trajectory = _excitation(
+                limits, values['excitation_radius'], tuple(values['excitation_band']),
+                values['excitation_components'], values['excitation_seed'],
+                tuple(values['initial_pose']), values['com_offset'])
+            return ReferenceConfiguration(trajectory, values['path_duration'] or trajectory.period,
+                                          **driven)
         values = dict(values, initial_pose=tuple(values['initial_pose']))
         trajectory = make_reference(shape, **values)
         span = values['path_duration']
@@ -140,6 +169,11 @@ class ReferenceConfiguration:
                     'figure_eight': values['period'], 'sinusoid': values['period']}.get(
                         shape, 10.0)
         return ReferenceConfiguration(trajectory, span, **driven)
+
+
+# The same values, the same excitation: built once (its design takes ~0.1 s), not at every
+# parameter change the node validates and applies.
+_excitation = lru_cache(maxsize=4)(Excitation)
 
 
 def velocity_command(twist: Twist) -> Tuple[float, float]:
@@ -189,6 +223,7 @@ class ReferenceNode(ConfiguredNode):
 
     PATH_POINTS = 400
     DRAW_PERIOD = 0.2    # s of the reference's time between drawings of a twist plan
+    ROLLING_PERIOD = 1.0  # s of the reference's time between drawings of an excitation
     SEEN_PATHS = 8       # paths remembered to drop the second copy of (two subscriptions)
 
     def __init__(self, **kwargs: Any):
@@ -204,6 +239,10 @@ class ReferenceNode(ConfiguredNode):
         self._started_ns = None
         self._motion = self._driven_motion(self._declare_waypoints())
         self._draw_pending, self._drawn_at = False, -math.inf
+        # An excitation is drawn ahead of the newest time published, again and again.
+        self._rolling, self._newest = self.configuration.shape == 'excitation', 0.0
+        if self._rolling:
+            self.add_on_set_parameters_callback(self._keep_excitation)
         self._seen_paths: deque = deque(maxlen=self.SEEN_PATHS)
         self.duplicate_paths = 0  # second copies of a path: heard on both subscriptions, or resent
         self._path_points = None  # of the path followed
@@ -250,6 +289,16 @@ class ReferenceNode(ConfiguredNode):
             self.destroy_node()
             raise ConfigurationError(str(error)) from None
         return None
+
+    def _keep_excitation(self, changes: List[Any]) -> SetParametersResult:
+        """Refuse a run-time change of what the running excitation is made of."""
+        changed = [parameter.name for parameter in changes if parameter.name in EXCITATION_NAMES
+                   and _plain(parameter.value) != _plain(self.parameter_value(parameter.name))]
+        if changed:
+            return SetParametersResult(successful=False, reason=(
+                f'{", ".join(changed)} cannot change while shape excitation runs: its motion '
+                'would jump (set it at start)'))
+        return SetParametersResult(successful=True)
 
     def on_configuration(self, configuration: ReferenceConfiguration) -> None:
         """Apply limits changed at run time from the reference's current time; redraw."""
@@ -356,6 +405,10 @@ class ReferenceNode(ConfiguredNode):
         self._publisher.publish(self._message.pack(stamp, sample.pose, sample.twist))
         if self._draw_pending and t - self._drawn_at >= self.DRAW_PERIOD:
             self._publish_path()
+        elif self._rolling and t > self._newest:
+            self._newest = t
+            if t - self._drawn_at >= self.ROLLING_PERIOD:
+                self._publish_path()
 
     def _publish_path(self) -> None:
         if self._motion is not None:
@@ -370,7 +423,10 @@ class ReferenceNode(ConfiguredNode):
         config = self.configuration
         if config.trajectory is None:
             return
-        times = [config.path_duration * i / self.PATH_POINTS for i in range(self.PATH_POINTS + 1)]
+        start = self._newest if self._rolling else 0.0
+        self._drawn_at = start
+        times = [start + config.path_duration * i / self.PATH_POINTS
+                 for i in range(self.PATH_POINTS + 1)]
         self._path_publisher.publish(self._drawing(times, config.trajectory.sample))
 
     def _drawing(self, times: Sequence[float], sample: Any) -> Path:
@@ -388,6 +444,11 @@ class ReferenceNode(ConfiguredNode):
             orientation.z, orientation.w = math.sin(theta / 2), math.cos(theta / 2)
             path.poses.append(pose)
         return path
+
+
+def _plain(value: Any) -> Any:
+    """Return a parameter's value comparable with ==: a sequence as a tuple."""
+    return value if isinstance(value, (str, int, float, bool)) else tuple(value)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

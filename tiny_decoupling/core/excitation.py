@@ -10,9 +10,10 @@ w_dot and wheel-rate signs are all rich. :class:`Excitation` drives its axle wit
 two multisines on the harmonics of f_0 = the band's low end, faded in from rest by a ramp
 e(t) (a quintic smoothstep over :data:`RAMP` s, so v, w and their rates start at 0 and the
 acceleration never jumps). v takes the odd harmonics of f_0, w the even ones, each
-``components`` of them spread over the band on a log scale, with amplitudes a_k, b_k
-proportional to f_k^(-1/2) (the velocity leans to the low band, the acceleration to the
-high) and phases drawn from ``seed`` for a low crest factor.
+``components`` of them spread over the band on a log scale. Each sine takes the same share
+of the limit that is the tighter at its frequency (a_k proportional to min(v_max,
+a_max / omega_k), b_k to min(w_max, alpha_max / omega_k)), and the phases are drawn from
+``seed`` for a low crest factor.
 
 Why odd and even: after the ramp, v(t + P/2) = -v(t) and w(t + P/2) = w(t) with P = 1 / f_0,
 so the heading after half a period is what it was, the cart's velocity is the opposite of
@@ -50,9 +51,7 @@ MAX_COMPONENTS = 32   # sines in each of v and w, at most
 MAX_CELLS = 50_000    # cells of the table (the ramp and a period)
 _CELL = 0.01          # s, the longest cell, and at most 1 / (50 f_high)
 _CANDIDATES = 64      # phase sets drawn from the seed, the one of the lowest peaks kept
-_SLOPES = (-2.5, 0.5)  # amplitudes go as f^slope, the slope within these
-_BISECTIONS = 24
-_RADIUS_TRIES = 4      # designs of v for a smaller speed, before it is only scaled down
+_RADIUS_TRIES = 8      # designs of v for a smaller speed, before it is only scaled down
 _SAFETY = 1.0 - 1e-6  # margin on every limit, for the rounding of the interpolants
 # 8-point Gauss-Legendre nodes on [0, 1] and their weights.
 _GAUSS = np.polynomial.legendre.leggauss(8)
@@ -85,7 +84,7 @@ class Multisine(NamedTuple):
 
     def scaled(self, factor: float) -> 'Multisine':
         """Return the signal with every amplitude times ``factor``."""
-        return self._replace(amplitudes=tuple(factor * a for a in self.amplitudes))
+        return self._replace(amplitudes=tuple(float(factor * a) for a in self.amplitudes))
 
 
 def ramp_envelope(t: np.ndarray, duration: float = RAMP) -> np.ndarray:
@@ -155,42 +154,29 @@ def _phase_sets(rng: random.Random, count: int) -> list:
 def _design(harmonics: Tuple[int, ...], f0: float, speed_limit: float, rate_limit: float,
             phase_sets: list) -> Multisine:
     """
-    Return a multisine on ``harmonics`` of f0 whose peaks fill both limits at once, unscaled.
+    Return a multisine on ``harmonics`` of f0 shaped by its two limits, not yet scaled.
 
-    For each phase set the amplitudes go as f^slope, the slope (in [_SLOPES]) found by
-    bisection so that the peaks of the signal and of its rate are in the ratio of the
-    limits: the scale the caller sets then reaches both. Of the phase sets, the one whose
-    signal and rate have the largest RMS against their limits (the lowest crest factors)
-    is kept. Peaks here are on a grid over one period, without the ramp.
+    Each sine takes the same share of the limit that is the tighter at its frequency:
+    amplitude min(speed_limit, rate_limit / omega), so the sum is as rich in the signal
+    below omega = rate_limit / speed_limit as in its rate above. Of the phase sets, the one
+    whose signal and rate have the largest RMS against their limits, once scaled into both
+    (the lowest crest factors), is kept. Peaks here are on a grid over one period, without
+    the ramp; the caller sets the scale.
     """
     frequencies = np.array([n * f0 for n in harmonics])
     omega = _TWO_PI * frequencies
-    relative = frequencies / frequencies[0]
+    amplitudes = np.minimum(speed_limit, rate_limit / omega)
     t = np.arange(0.0, 1.0 / f0, 1.0 / (20.0 * frequencies[-1]))
     phases = np.array(phase_sets)  # a row per candidate
     angle = omega[None, :, None] * t[None, None, :] + phases[:, :, None]
-    sines, rates = np.sin(angle), omega[None, :, None] * np.cos(angle)
-
-    def peaks(slopes):
-        amplitudes = relative[None, :] ** slopes[:, None]
-        signal = np.einsum('ck,ckm->cm', amplitudes, sines)
-        rate = np.einsum('ck,ckm->cm', amplitudes, rates)
-        return signal, rate, np.abs(signal).max(axis=1), np.abs(rate).max(axis=1)
-
-    low, high = (np.full(len(phases), bound) for bound in _SLOPES)
-    for _ in range(_BISECTIONS):
-        middle = 0.5 * (low + high)
-        _, _, signal_peak, rate_peak = peaks(middle)
-        # A lower slope leans to low frequencies: a larger peak of the signal against its rate.
-        lower = signal_peak * rate_limit > rate_peak * speed_limit
-        low, high = np.where(lower, middle, low), np.where(lower, high, middle)
-    slopes = 0.5 * (low + high)
-    signal, rate, signal_peak, rate_peak = peaks(slopes)
-    scale = np.minimum(speed_limit / signal_peak, rate_limit / rate_peak)
+    signal = np.einsum('k,ckm->cm', amplitudes, np.sin(angle))
+    rate = np.einsum('k,ckm->cm', amplitudes * omega, np.cos(angle))
+    scale = np.minimum(speed_limit / np.abs(signal).max(axis=1),
+                       rate_limit / np.abs(rate).max(axis=1))
     quality = scale * (np.sqrt(np.mean(signal ** 2, axis=1)) / speed_limit
                        + np.sqrt(np.mean(rate ** 2, axis=1)) / rate_limit)
     best = int(np.argmax(quality))
-    return Multisine(tuple(frequencies.tolist()), tuple((relative ** slopes[best]).tolist()),
+    return Multisine(tuple(frequencies.tolist()), tuple(amplitudes.tolist()),
                      tuple(phases[best].tolist()))
 
 
@@ -341,22 +327,40 @@ class Excitation:
         Return v's multisine, its peaks, the table and the reach, the axle within the radius.
 
         The reach is the axle's largest distance from its start at the grid points, plus
-        what it can move within half a cell. When it is too far, v is designed again for
-        the lower peak that would bring it in (the slope then moves to higher frequencies,
-        which still fill the acceleration limit); after :data:`_RADIUS_TRIES` the speed is
-        scaled down, which scales the positions with it, exactly.
+        what it can move within half a cell. When it is too far at the full speed limit, v
+        is designed for a lower one (which takes from the low frequencies, those that move
+        it far, and leaves the acceleration of the high ones), the largest that keeps the
+        axle in found by bisection within 1 %. Should no design of :data:`_RADIUS_TRIES`
+        keep it in, the last is scaled down, which scales the positions with it, exactly.
         """
         lim, radius = self.limits, _SAFETY * self.radius
-        speed_limit = lim.max_linear_velocity
-        for _ in range(_RADIUS_TRIES):
+
+        def attempt(speed_limit):
             speed, peaks = self._fit(
                 _design(harmonics, self.band[0], speed_limit, lim.max_linear_acceleration,
                         phase_sets), grid, speed_limit, lim.max_linear_acceleration)
             table = self._table(speed, turn, grid)
             reach = float(np.hypot(table['x'][0], table['y'][0]).max()) + peaks[0] * self._h / 2
-            if reach <= radius:
-                return speed, peaks, table, reach
-            speed_limit = peaks[0] * radius / reach
+            return speed, peaks, table, reach
+
+        inside, outside = 0.0, math.inf  # speed limits known to keep the axle in, and not
+        speed_limit, best = lim.max_linear_velocity, None
+        for _ in range(_RADIUS_TRIES):
+            result = attempt(speed_limit)
+            if result[3] <= radius:
+                inside, best = speed_limit, result
+                if outside == math.inf:
+                    return best
+            else:
+                outside, last = speed_limit, result
+            if outside - inside < 0.01 * outside:
+                break
+            # From outside only, as if the reach went with the speed; then by halves.
+            speed_limit = (result[1][0] * radius / result[3] if best is None
+                           else 0.5 * (inside + outside))
+        if best is not None:
+            return best
+        speed, peaks, table, reach = last
         factor = radius / reach
         for name in ('x', 'y', 'v'):
             table[name] *= factor

@@ -291,7 +291,8 @@ def test_bad_paths_are_refused_and_change_nothing():
     for bad, words in (([(0.0, 0.0)], 'two distinct'), ([(0.0, 0.0)] * 5, 'two distinct'),
                        ([(0.0, 0.0), (math.nan, 1.0)], 'non-finite'),
                        ([(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)], 'pairs'),
-                       ([], 'pairs|two distinct'), ([(0.0, 0.0), (1e-4, 0.0)], 'shorter')):
+                       ([], 'pairs|two distinct'), ([(0.0, 0.0), (1e-4, 0.0)], 'shorter'),
+                       ([(0.0, 0.0), (1e20, 0.0)], 'beyond 1e\\+06 m')):
         with pytest.raises(ValueError, match=words):
             reference.set_path(1.0, bad)
     assert reference.preview(4.0) == before
@@ -305,6 +306,8 @@ def test_path_waypoints_are_read_from_a_flat_list():
         waypoints_from_parameter([0.0, 0.0, 1.0])
     with pytest.raises(ValueError, match='path_waypoints: .*two distinct'):
         waypoints_from_parameter([1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match='path_waypoints: .*beyond'):
+        waypoints_from_parameter([0.0, 0.0, 1e20, 0.0])  # once a crash drawing the path
 
 
 def test_the_same_paths_at_the_same_times_give_the_same_samples():

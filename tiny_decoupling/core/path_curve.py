@@ -33,6 +33,10 @@ MIN_LENGTH = 1e-3  # m: a shorter path is no path
 Derivatives = Tuple[float, float, float, float, float, float, float, float]
 
 
+# m: no map is larger; beyond it a path's times and curvatures overflow.
+MAX_COORDINATE = 1e6
+
+
 def path_points(points: Sequence[Sequence[float]]) -> np.ndarray:
     """
     Return the points of a path as an (n, 2) array, repeated points left out.
@@ -40,8 +44,8 @@ def path_points(points: Sequence[Sequence[float]]) -> np.ndarray:
     Raises
     ------
     ValueError
-        If a coordinate is not finite, or fewer than two distinct points remain, or the
-        path is shorter than MIN_LENGTH.
+        If a coordinate is not finite or beyond MAX_COORDINATE, or fewer than two distinct
+        points remain, or the path is shorter than MIN_LENGTH.
 
     """
     try:
@@ -52,6 +56,8 @@ def path_points(points: Sequence[Sequence[float]]) -> np.ndarray:
         raise ValueError(f'path points must be pairs (x, y), got an array of shape {array.shape}')
     if not np.isfinite(array).all():
         raise ValueError('path has a non-finite coordinate')
+    if np.abs(array).max(initial=0.0) > MAX_COORDINATE:
+        raise ValueError(f'path has a position beyond {MAX_COORDINATE:g} m of the origin')
     if len(array) > 1:
         keep = np.concatenate(([True], np.hypot(*np.diff(array, axis=0).T) > 1e-9))
         array = array[keep]

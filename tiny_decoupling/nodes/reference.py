@@ -24,9 +24,10 @@ For both, ``reference_path`` shows the motion planned from the newest input to r
 
 ``excitation`` (:mod:`tiny_decoupling.core.excitation`) drives a multisine motion that excites
 the cart's dynamics for identification, within the four limits and ``excitation_radius`` of
-its start; ``reference_path`` shows the next ``path_duration`` s of it (one period if 0),
-drawn again every second of the reference's time. Its parameters cannot change while it
-runs (the motion would jump): they are refused at run time.
+its start, forward (or back and forth with ``excitation_reverse``); ``reference_path``
+shows the next ``path_duration`` s of it (one period if 0), drawn again every second of the
+reference's time. What it is made of cannot change while it runs (the motion would jump):
+such a change is refused at run time.
 """
 
 from collections import deque
@@ -62,8 +63,8 @@ LIMIT_NAMES = ('max_linear_velocity', 'max_angular_velocity', 'max_linear_accele
                'max_angular_acceleration')
 # What an excitation is made of: fixed while it runs.
 EXCITATION_NAMES = LIMIT_NAMES + ('excitation_radius', 'excitation_band',
-                                  'excitation_components', 'excitation_seed', 'initial_pose',
-                                  'com_offset')
+                                  'excitation_components', 'excitation_seed',
+                                  'excitation_reverse', 'initial_pose', 'com_offset')
 
 PARAMETERS = [
     Parameter('shape', 'circle', 'Reference motion; chase follows target_topic, twist drives '
@@ -107,6 +108,8 @@ PARAMETERS = [
     Parameter('excitation_components', 6, 'Excitation: sines in each of v and w',
               1, MAX_COMPONENTS),
     Parameter('excitation_seed', 0, "Excitation: seed of the sines' phases", 0, 2 ** 31 - 1),
+    Parameter('excitation_reverse', False, 'Excitation: drive back and forth (v of zero mean) '
+              'instead of forward (v >= 0, turning on average)'),
     Parameter('mode', 'lockstep', 'lockstep: answer each /clock tick; realtime: publish on '
               'wall time at publish_rate', choices=('lockstep', 'realtime'), read_only=True),
     Parameter('publish_rate', 100.0, 'Realtime: rate of the reference (Hz)', 1e-3, 1e6,
@@ -157,7 +160,7 @@ class ReferenceConfiguration:
             trajectory = _excitation(
                 limits, values['excitation_radius'], tuple(values['excitation_band']),
                 values['excitation_components'], values['excitation_seed'],
-                tuple(values['initial_pose']), values['com_offset'])
+                values['excitation_reverse'], tuple(values['initial_pose']), values['com_offset'])
             return ReferenceConfiguration(trajectory, values['path_duration'] or trajectory.period,
                                           **driven)
         values = dict(values, initial_pose=tuple(values['initial_pose']))
@@ -195,7 +198,6 @@ class PathReader:
     """Read serialized nav_msgs/Path into points; refuse a frame other than the reference's."""
 
     MAX_POSES = 100_000
-    MAX_COORDINATE = 1e6  # m: no map is larger; NaN fails the comparison too
 
     def __init__(self, frame_id: str):
         self.frame_id = frame_id
@@ -210,12 +212,7 @@ class PathReader:
                              "(no transform here: set frame_id to the path's frame)")
         if len(message.poses) > self.MAX_POSES:
             raise ValueError(f'path has {len(message.poses)} poses, more than {self.MAX_POSES}')
-        points = [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
-        if not all(abs(x) <= self.MAX_COORDINATE and abs(y) <= self.MAX_COORDINATE
-                   for x, y in points):
-            raise ValueError(f'path has a position that is not finite or beyond '
-                             f'{self.MAX_COORDINATE:g} m')
-        return points
+        return [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
 
 
 class ReferenceNode(ConfiguredNode):

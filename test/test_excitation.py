@@ -11,7 +11,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.core.commanded import MotionLimits, point_c_sample
-from tiny_decoupling.core.excitation import Excitation, RAMP, ramp_envelope
+from tiny_decoupling.core.excitation import Excitation, RAMP
+from tiny_decoupling.core.multisine import ramp_envelope
 from tiny_decoupling.nodes.messages import planar_from_odometry, time_from_ns
 from tiny_decoupling.nodes.qos import CONTROL_QOS
 from tiny_decoupling.nodes.reference import ReferenceNode
@@ -20,21 +21,24 @@ from tiny_decoupling.nodes.runtime import ConfigurationError
 TEN_MINUTES = 600.0
 SLACK = 1e-9  # relative, on a limit: the rounding of the interpolants
 
-# (limits, radius, band, components, seed): the defaults, a real cart's, a small disc, a
-# fast cart in a wide band, one sine each.
+# (limits, radius, band, components, seed, reverse): the defaults, a real cart's, a small
+# disc, a fast cart in a wide band, one sine each, a slow turner; forward and reversing.
 DESIGNS = [
-    (MotionLimits(), 2.0, (0.1, 2.0), 6, 0),
-    (MotionLimits(0.8, 1.5, 0.5, 3.0), 2.0, (0.1, 2.0), 6, 7),
-    (MotionLimits(), 0.5, (0.1, 2.0), 4, 3),
-    (MotionLimits(2.0, 2.0, 4.0, 8.0), 5.0, (0.05, 4.0), 10, 11),
-    (MotionLimits(), 2.0, (0.2, 1.0), 1, 0),
+    (MotionLimits(), 2.0, (0.1, 2.0), 6, 0, False),
+    (MotionLimits(), 2.0, (0.1, 2.0), 6, 0, True),
+    (MotionLimits(0.8, 1.5, 0.5, 3.0), 2.0, (0.1, 2.0), 6, 7, False),
+    (MotionLimits(0.8, 1.5, 0.5, 3.0), 2.0, (0.1, 2.0), 6, 7, True),
+    (MotionLimits(), 0.5, (0.1, 2.0), 4, 3, False),
+    (MotionLimits(2.0, 2.0, 4.0, 8.0), 5.0, (0.05, 4.0), 10, 11, True),
+    (MotionLimits(), 2.0, (0.2, 1.0), 1, 0, False),
+    (MotionLimits(0.5, 0.2, 0.5, 0.5), 3.0, (0.1, 1.0), 3, 2, False),
 ]
+IDS = [f'{"reverse" if d[5] else "forward"}-{k}' for k, d in enumerate(DESIGNS)]
 
 
 def excitation(design, **extra):
     """Return the Excitation of a row of DESIGNS."""
-    limits, radius, band, components, seed = design
-    return Excitation(limits, radius, band, components, seed, **extra)
+    return Excitation(*design[:5], reverse=design[5], **extra)
 
 
 def axle_run(reference, duration=TEN_MINUTES, dt=0.005):
@@ -48,7 +52,7 @@ def axle_run(reference, duration=TEN_MINUTES, dt=0.005):
     return times, np.array(rows)
 
 
-@pytest.fixture(scope='module', params=range(len(DESIGNS)), ids=lambda k: f'design{k}')
+@pytest.fixture(scope='module', params=range(len(DESIGNS)), ids=IDS)
 def design_run(request):
     """Return a design, its Excitation and its axle over ten minutes."""
     reference = excitation(DESIGNS[request.param], initial_pose=(1.0, -2.0, 0.7),
@@ -74,22 +78,33 @@ def test_the_limits_hold_over_ten_minutes(design_run):
     assert max(peaks[0] / limits.max_linear_velocity,
                peaks[2] / limits.max_linear_acceleration) > 0.99 or reference.reach > 0.99 * (
                    reference.radius * (1 - 1e-6))
+    # Forward, v never goes back: v >= 0, and w turns on average, 2 pi a period.
+    if reference.reverse:
+        assert v.min() < -0.5 * v.max()
+    else:
+        assert v.min() >= 0.0 and v.max() > 0.0
+        assert reference.turn_rate.mean == pytest.approx(2 * math.pi / reference.period)
 
 
 def test_the_axle_stays_in_its_disc_over_ten_minutes(design_run):
     (_, radius, *_), reference, (_, motion) = design_run
     distance = np.hypot(motion[:, 0] - motion[0, 0], motion[:, 1] - motion[0, 1])
     assert distance.max() <= reference.reach <= radius
-    # The motion repeats after the ramp: the disc of one period is that of all time.
+    # The motion repeats after the ramp, the heading gaining 2 pi (forward) or nothing: the
+    # disc of one period is that of all time.
     period = reference.period
     for t in (RAMP + 0.123, RAMP + 3.3, RAMP + 0.999 * period):
         now, later = reference.state(t), reference.state(t + 37 * period)
-        np.testing.assert_allclose(later, now, atol=1e-9)
+        assert later.theta == pytest.approx(now.theta + 37 * reference.turning, abs=1e-9)
+        np.testing.assert_allclose(later._replace(theta=0.0), now._replace(theta=0.0),
+                                   atol=1e-9)
 
 
-def test_a_small_disc_keeps_the_excitation_in():
+@pytest.mark.parametrize('reverse', [False, True], ids=['forward', 'reverse'])
+def test_a_small_disc_keeps_the_excitation_in(reverse):
     limits = MotionLimits(1.0, 1.0, 1.0, 2.0)
-    wide, narrow = Excitation(limits, 2.0), Excitation(limits, 0.3)
+    wide, narrow = Excitation(limits, 10.0, reverse=reverse), Excitation(limits, 0.3,
+                                                                          reverse=reverse)
     assert narrow.reach <= 0.3 < wide.reach
     _, motion = axle_run(narrow, duration=RAMP + 2 * narrow.period, dt=0.002)
     assert np.hypot(motion[:, 0] - motion[0, 0], motion[:, 1] - motion[0, 1]).max() <= 0.3
@@ -98,8 +113,9 @@ def test_a_small_disc_keeps_the_excitation_in():
     assert narrow.speed.amplitudes[0] < wide.speed.amplitudes[0]
 
 
-def test_the_reference_is_a_cart_point_c_ahead_of_its_axle():
-    reference = Excitation(initial_pose=(1.0, -2.0, 0.7), com_offset=0.2)
+@pytest.mark.parametrize('reverse', [False, True], ids=['forward', 'reverse'])
+def test_the_reference_is_a_cart_point_c_ahead_of_its_axle(reverse):
+    reference = Excitation(reverse=reverse, initial_pose=(1.0, -2.0, 0.7), com_offset=0.2)
     d, h = 0.2, 1e-5
     for t in np.linspace(0.0, 3 * reference.period, 1201)[1:].tolist():
         before, now, after = (reference.sample(t + dt) for dt in (-h, 0.0, h))
@@ -121,15 +137,16 @@ def test_the_reference_is_a_cart_point_c_ahead_of_its_axle():
         np.testing.assert_allclose((world[1] - world[0]) / (2 * h), now.acceleration, atol=1e-7)
 
 
-def test_the_motion_is_the_integral_of_its_speeds():
+@pytest.mark.parametrize('reverse', [False, True], ids=['forward', 'reverse'])
+def test_the_motion_is_the_integral_of_its_speeds(reverse):
     """The table against RK4 of x, y, theta from the analytic v(t), w(t), 1 ms steps."""
-    reference = Excitation(initial_pose=(0.5, 0.5, -1.0), com_offset=0.3)
+    reference = Excitation(reverse=reverse, initial_pose=(0.5, 0.5, -1.0), com_offset=0.3)
 
     def speeds(t):
-        envelope = ramp_envelope(np.array([t]))[0][0]
-        return tuple(envelope * sum(a * math.sin(2 * math.pi * f * t + phi) for f, a, phi in
-                                    zip(*signal)) for signal in (reference.speed,
-                                                                 reference.turn_rate))
+        envelope = ramp_envelope(np.array([t]), RAMP)[0][0]
+        return tuple(envelope * (signal.mean + sum(
+            a * math.sin(2 * math.pi * f * t + phi) for f, a, phi in zip(*signal[:3])))
+            for signal in (reference.speed, reference.turn_rate))
 
     state = reference.state(0.0)
     x, y, theta = state.x, state.y, state.theta
@@ -151,6 +168,7 @@ def test_the_motion_is_the_integral_of_its_speeds():
 
 def test_it_starts_at_rest_and_its_acceleration_never_jumps():
     reference = Excitation(initial_pose=(1.0, 2.0, 0.5), com_offset=0.2)
+    assert not reference.reverse  # the default
     rest = reference.sample(0.0)
     assert rest.pose == pytest.approx((1.0, 2.0, 0.5), abs=1e-15)
     assert rest.twist == (0.0, 0.0, 0.0) and rest.acceleration == (0.0, 0.0, 0.0)
@@ -179,38 +197,50 @@ def test_the_same_values_give_the_same_motion_however_sampled():
         first.sample(math.inf)
 
 
-@pytest.mark.parametrize('design', DESIGNS[:4], ids=lambda design: str(design[2:4]))
+@pytest.mark.parametrize('design', DESIGNS[:6], ids=IDS[:6])
 def test_the_spectrum_has_energy_at_each_design_frequency_and_nowhere_else(design):
     reference = excitation(design)
-    periods, samples = 4, 4000  # a whole number of periods after the ramp: exact lines
+    periods = 2  # a whole number of periods after the ramp: exact lines
+    samples = int(round(reference.period / 0.005))
     times = RAMP + np.arange(periods * samples) * reference.period / samples
     motion = np.array([reference.state(t)[3:5] for t in times.tolist()])
-    f0 = 1.0 / reference.period
+    resolution = 1.0 / (periods * reference.period)  # Hz between lines
     for column, signal in enumerate((reference.speed, reference.turn_rate)):
         spectrum = np.abs(np.fft.rfft(motion[:, column])) * 2 / len(times)
-        lines = np.rint(np.array(signal.frequencies) / f0).astype(int) * periods
+        spectrum[0] /= 2  # the mean
+        lines = np.rint(np.array(signal.frequencies) / resolution).astype(int)
         np.testing.assert_allclose(spectrum[lines], signal.amplitudes, rtol=1e-6)
+        assert spectrum[0] == pytest.approx(abs(signal.mean), abs=1e-9)
         assert min(signal.amplitudes) > 0.01 * max(signal.amplitudes)
-        rest = np.delete(spectrum, lines)
+        rest = np.delete(spectrum, np.concatenate(([0], lines)))
         assert rest.max() < 1e-8 * max(signal.amplitudes)
     # v on the odd harmonics of the band's low end, w on the even ones, spread over it.
     low, high = design[2]
     speed_n = np.rint(np.array(reference.speed.frequencies) / low).astype(int)
     turn_n = np.rint(np.array(reference.turn_rate.frequencies) / low).astype(int)
+    assert len(speed_n) == len(turn_n) == design[3]
     assert (speed_n % 2 == 1).all() and (turn_n % 2 == 0).all()
     assert speed_n[0] == 1 and turn_n[0] == 2 and max(speed_n.max(), turn_n.max()) * low > (
         0.9 * high)
 
 
-def test_the_wheels_change_direction_often():
-    """Coulomb friction shows where a wheel's rate changes sign: many times a period."""
-    reference = Excitation(MotionLimits(0.8, 1.5, 0.5, 3.0), com_offset=0.2)
-    times = RAMP + np.arange(0.0, reference.period, 0.002)
-    motion = np.array([reference.state(t)[3:5] for t in times.tolist()])
-    for half_track in (0.25, 0.5):
-        for wheel in (motion[:, 0] + half_track * motion[:, 1],
-                      motion[:, 0] - half_track * motion[:, 1]):
-            assert np.count_nonzero(np.diff(np.sign(wheel))) >= 6
+@pytest.mark.parametrize('reverse', [False, True], ids=['forward', 'reverse'])
+def test_the_wheels_change_direction_often(reverse):
+    """
+    Coulomb friction shows where a wheel's rate changes sign: several times in 10 s.
+
+    Both wheels when reversing (6 to 8 times); forward, the inner wheel of the mean turn (the
+    left one, 4 to 10 times; the right one 0 to 2).
+    """
+    for limits in (MotionLimits(), MotionLimits(0.8, 1.5, 0.5, 3.0)):
+        reference = Excitation(limits, reverse=reverse, com_offset=0.2)
+        times = RAMP + np.arange(0.0, reference.period, 0.002)
+        motion = np.array([reference.state(t)[3:5] for t in times.tolist()])
+        for half_track in (0.25, 0.5):
+            right, left = (motion[:, 0] + side * half_track * motion[:, 1] for side in (1, -1))
+            for wheel in (right, left) if reverse else (left,):
+                changes = np.count_nonzero(np.diff(np.sign(wheel)))
+                assert changes >= (5 if reverse else 3) * reference.period / 10.0
 
 
 @pytest.mark.parametrize('values, words', [
@@ -318,7 +348,8 @@ def test_what_the_excitation_is_made_of_cannot_change_while_it_runs(ros_context,
     node = reference_node(ros_context, executor, reference_subscribers=0)
     trajectory = node.configuration.trajectory
     for name, value in (('max_linear_velocity', 0.5), ('excitation_seed', 4),
-                        ('excitation_band', [0.1, 1.0]), ('com_offset', 0.5)):
+                        ('excitation_band', [0.1, 1.0]), ('com_offset', 0.5),
+                        ('excitation_reverse', True)):
         result = node.set_parameters([Parameter(name, value=value)])[0]
         assert not result.successful
         assert f'{name} cannot change while shape excitation runs' in result.reason

@@ -103,8 +103,8 @@ def test_the_axle_stays_in_its_disc_over_ten_minutes(design_run):
 @pytest.mark.parametrize('reverse', [False, True], ids=['forward', 'reverse'])
 def test_a_small_disc_keeps_the_excitation_in(reverse):
     limits = MotionLimits(1.0, 1.0, 1.0, 2.0)
-    wide, narrow = Excitation(limits, 10.0, reverse=reverse), Excitation(limits, 0.3,
-                                                                          reverse=reverse)
+    wide = Excitation(limits, 10.0, reverse=reverse)
+    narrow = Excitation(limits, 0.3, reverse=reverse)
     assert narrow.reach <= 0.3 < wide.reach
     _, motion = axle_run(narrow, duration=RAMP + 2 * narrow.period, dt=0.002)
     assert np.hypot(motion[:, 0] - motion[0, 0], motion[:, 1] - motion[0, 1]).max() <= 0.3

@@ -21,6 +21,8 @@ from tiny_decoupling.core.closed_loop import run_closed_loop
 from tiny_decoupling.core.control import friction_torque, IoLinearizationLaw
 from tiny_decoupling.core.model import CartParameters
 from tiny_decoupling.core.trajectory import Circle
+from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.tools import sim as sim_tool
 from tiny_decoupling.tools.analysis import load_run
 import yaml
 
@@ -146,3 +148,48 @@ def test_the_effects_are_each_alone_then_all_and_a_failed_run_says_why():
                   ('late', 'diverged at t=1 s')])
     assert '| ideal | 1.5 | 0 | — | 2 | 0.1 |' in text
     assert '| late | diverged at t=1 s |' in text
+
+
+def variant(tmp_path, change, name='variant.yaml'):
+    """Write config/real_cart.yaml changed by ``change(document)``; return its path."""
+    document = yaml.safe_load((CONFIG / 'real_cart.yaml').read_text())
+    change(document)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(document))
+    return path
+
+
+def test_an_odometry_the_controller_would_misread_is_refused_and_a_miscalibrated_one_said(
+        tmp_path):
+    def other_point(document):
+        document['odometry']['ros__parameters']['odom_point'] = 'c'
+    with pytest.raises(ConfigurationError, match='odometry reports odom of c .* controller '
+                       'reads it as axle'):
+        sim_tool.check_configuration(variant(tmp_path, other_point), 1.0, tmp_path / 'out')
+
+    def bigger_wheels(document):
+        document['odometry']['ros__parameters']['wheel_radius'] = 0.11
+    warnings = sim_tool.check_configuration(variant(tmp_path, bigger_wheels), 1.0,
+                                            tmp_path / 'out')
+    assert any("odometry's wheel_radius 0.11 is not the plant's 0.1" in line
+               for line in warnings), warnings
+
+
+def test_the_odometry_starts_at_the_plants_axle_and_drift_is_against_the_plants_point_c(
+        tmp_path):
+    """The odometry's own com_offset does not move an axle odometry (it once did)."""
+    def other_offset(document):
+        document['odometry']['ros__parameters']['com_offset'] = 0.3
+    params = variant(tmp_path, other_offset)
+    spec = sim_tool.odometry_start(sim_tool.NodeSpec('odometry'), str(params))
+    assert spec.parameters['initial_pose'] == pytest.approx([0.1 - 0.2, -0.1, 0.0])
+
+
+def test_a_run_that_cannot_step_fails_with_what_the_nodes_dropped(tmp_path, monkeypatch):
+    """Wheel joints the odometry never finds: once a run crept on forever, a step a second."""
+    def other_joints(document):
+        document['odometry']['ros__parameters']['joints'] = ['wheel_r', 'wheel_l']
+    monkeypatch.setattr(sim_tool.Experiment, 'STALL_TIMEOUT', 3.0)
+    with pytest.raises(sim_tool.RunFailed, match='no step for 3 s .*odometry.*joint_states'):
+        sim_tool.run_experiment(variant(tmp_path, other_joints), 2.0, tmp_path / 'out',
+                                in_process=True)

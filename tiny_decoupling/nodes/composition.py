@@ -100,7 +100,10 @@ def run_nodes(carts: int = 1, duration: Optional[float] = None, odometry: bool =
     if carts == 1 and odometry:
         return [NodeSpec('reference', '', dict(parameters)),
                 NodeSpec('controller', '', dict(parameters)),
-                NodeSpec('odometry', '', dict(parameters, odom_subscribers=1)),
+                # Odometry has no mode: it answers each joint state, on any clock.
+                NodeSpec('odometry', '', dict(
+                    {name: value for name, value in parameters.items() if name != 'mode'},
+                    odom_subscribers=1)),
                 NodeSpec('plant', '', dict(parameters, odom_subscribers=0,
                                            joint_state_subscribers=1),
                          (('odom', 'ground_truth'),))]

@@ -169,10 +169,20 @@ class PlantNode(ConfiguredNode):
 
     def __init__(self, **kwargs: Any):
         super().__init__('plant', PARAMETERS, PlantConfiguration.build, **kwargs)
+        self._say_the_rate()
         self._set_initial_state()
         self.on_configuration(self.configuration)
         self._create_topics()
         self._gate = self._create_start_gate()
+
+    def _say_the_rate(self) -> None:
+        """Warn when publish_rate is not a whole number of control periods: it is rounded."""
+        config, asked = self.configuration, self.get_parameter('publish_rate').value
+        rate = 1.0 / (config.publish_every * config.control_period)
+        if abs(rate - asked) > 0.01 * asked:
+            self.get_logger().warning(
+                f'publish_rate {asked:g} Hz is not a whole number of control periods '
+                f'({config.control_period:g} s): publishing at {rate:g} Hz')
 
     def _set_initial_state(self) -> None:
         """Put the cart at its start, at step 0, with no torque yet and no reference."""
@@ -197,8 +207,10 @@ class PlantNode(ConfiguredNode):
         self._reference_subscription = None
         self._read_reference = PlanarReader()
         # A reference that jumps by more than the divergence bound is not the cart diverging.
+        # Any order: with a sensor delay the reference answers ticks on two grids, and an
+        # older reference is as good a bound as the newest one.
         self._reference_guard = InputGuard(
-            'reference', max_jump=config.max_position_error,
+            'reference', ordered=False, max_jump=config.max_position_error,
             max_lead=max(0.05, 2.0 * config.control_period * config.publish_every))
         self.done = Future()
         self.exit_code = 0

@@ -33,7 +33,7 @@ from rclpy.executors import Executor
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
-from tiny_decoupling.core.frames import from_point_c
+from tiny_decoupling.core.frames import from_point_c, point_c_from_axle
 from tiny_decoupling.nodes.composition import (
     closest_name, command, create_node, node_parameters, NodeSpec, read_params_file, run_nodes,
     section_matches, STEP_TOPICS, stop_processes)
@@ -76,6 +76,7 @@ class Experiment:
     """The nodes and the recorder of one run, and the bookkeeping to end it cleanly."""
 
     PROGRESS_PERIOD = 0.5  # s
+    STALL_TIMEOUT = 15.0  # s of wall time without a torque after which a run has failed
 
     def __init__(self, params_file: str, duration: float, out_dir: Path, context: Context,
                  realtime: bool = False, in_process: bool = False):
@@ -126,6 +127,7 @@ class Experiment:
                 command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL, env=child_environment()), log)
         self.started = time.monotonic()
+        self._torques, self._stepped_at = 0, time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)
 
     def stop_on(self, signals: StopSignals) -> None:
@@ -168,7 +170,17 @@ class Experiment:
         if self.poll_signals():
             return
         counts = self.recorder.message_counts
-        self._show_progress(counts.get('/clock', 0))
+        # One torque a step in lockstep; on wall time the clock tells.
+        torques = counts.get('/wheel_torques', 0)
+        self._show_progress(time.monotonic() - self.started if self.realtime
+                            else torques * self.period)
+        if torques != self._torques:
+            self._torques, self._stepped_at = torques, time.monotonic()
+        elif time.monotonic() - self._stepped_at > self.STALL_TIMEOUT and (
+                self._plant_exit_code() is None):
+            self._fail(f'no step for {self.STALL_TIMEOUT:g} s (no wheel torque recorded): '
+                       + self._why_stalled())
+            return
         for name, (process, _) in self.processes.items():
             code = process.poll()
             if code is not None and not (name == 'plant' and code in (0, PLANT_DIVERGED)):
@@ -188,10 +200,18 @@ class Experiment:
         if recorded >= self.measurements or time.monotonic() - self._plant_done_at > 2.0:
             self._settle('finished')
 
-    def _show_progress(self, clock_messages: int) -> None:
-        sim_time = clock_messages * self.period
+    def _why_stalled(self) -> str:
+        """Say what each node refused, which is what a run that does not step has to go on."""
+        if self.in_process:
+            refused = {name: node.diagnostics.drops.counts for name, node in self.nodes.items()
+                       if node.diagnostics.drops.counts}
+            return (f'the nodes dropped {refused}' if refused else
+                    "no node dropped anything: see the nodes' output")
+        return '; '.join(f'{name}: {self._last_log_line(name)}' for name in self.processes)
+
+    def _show_progress(self, sim_time: float) -> None:
         wall = time.monotonic() - self.started
-        fraction = min(1.0, clock_messages / max(1, self.steps))
+        fraction = min(1.0, sim_time / self.duration)
         line = (f'sim {sim_time:7.2f} / {self.duration:.2f} s  [{fraction:6.1%}]  '
                 f'wall {wall:6.1f} s')
         if self._interactive:
@@ -238,10 +258,44 @@ class Experiment:
             print(file=sys.stderr)
 
 
+def declared_value(params_file: str, node: str, name: str) -> Any:
+    """Return ``node``'s parameter ``name`` in ``params_file``, or its default (ValueError)."""
+    table = {'plant': PLANT_PARAMETERS, 'controller': CONTROLLER_PARAMETERS,
+             'odometry': ODOMETRY_PARAMETERS}[node]
+    spec = next(spec for spec in table if spec.name == name)
+    return spec.coerce(node_parameters(params_file, f'/{node}').get(spec.name, spec.default))
+
+
 def plant_value(params_file: str, name: str) -> Any:
     """Return the plant's parameter ``name`` in ``params_file``, or its default (ValueError)."""
-    spec = next(spec for spec in PLANT_PARAMETERS if spec.name == name)
-    return spec.coerce(node_parameters(params_file, '/plant').get(spec.name, spec.default))
+    return declared_value(params_file, 'plant', name)
+
+
+def odometry_consistency(params_file: str) -> List[str]:
+    """
+    Refuse an odometry the controller would misread; return warnings of one that will drift.
+
+    Raises ConfigurationError when the odometry node reports one point and the controller
+    reads odom as the other. The odometry's geometry differing from the plant's is a
+    calibration error a run may mean to show: a warning.
+    """
+    if not has_odometry(params_file):
+        return []
+    reported = declared_value(params_file, 'odometry', 'odom_point')
+    read = declared_value(params_file, 'controller', 'odom_point')
+    if reported != read:
+        raise ConfigurationError(
+            f'params file {params_file}: odometry reports odom of {reported} (odom_point) but '
+            f'the controller reads it as {read}: give both the same odom_point')
+    names = ('wheel_radius', 'half_track') + (('com_offset',) if reported == 'c' else ())
+    warnings = []
+    for name in names:
+        theirs, truth = (declared_value(params_file, 'odometry', name),
+                         plant_value(params_file, name))
+        if theirs != truth:
+            warnings.append(f"params file {params_file}: odometry's {name} {theirs:g} is not "
+                            f"the plant's {truth:g}: its odometry will drift")
+    return warnings
 
 
 def control_period(params_file: str) -> float:
@@ -264,18 +318,35 @@ def odometry_start(spec: NodeSpec, params_file: str) -> NodeSpec:
     """
     Start the odometry of a simulated cart where the plant starts it, unless the file says.
 
-    The plant's ``initial_pose`` is point c's; the odometry node's is that of the point it
-    reports (``odom_point``), whose frame is the plant's.
+    The plant's ``initial_pose`` is its point c's, d = the plant's ``com_offset`` ahead of
+    its axle; the odometry node's is that of the point it reports (``odom_point``: the axle,
+    or its own idea of point c), in the plant's frame.
     """
-    values = node_parameters(params_file, '/odometry')
-    if spec.kind != 'odometry' or 'initial_pose' in values:
+    if spec.kind != 'odometry' or 'initial_pose' in node_parameters(params_file, '/odometry'):
         return spec
-    defaults = {parameter.name: parameter.default for parameter in ODOMETRY_PARAMETERS}
-    values = dict(defaults, **values)
-    pose, _ = from_point_c(values['odom_point'], plant_value(params_file, 'initial_pose'),
-                           (0.0, 0.0, 0.0), values['com_offset'])
+    axle, _ = from_point_c('axle', plant_value(params_file, 'initial_pose'), (0.0, 0.0, 0.0),
+                           plant_value(params_file, 'com_offset'))
+    values = odometry_values(params_file)
+    pose = (point_c_from_axle(axle, (0.0, 0.0, 0.0), values['com_offset'])[0]
+            if values['odom_point'] == 'c' else axle)
     return NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, initial_pose=list(pose)),
                     spec.remaps)
+
+
+def odometry_values(params_file: str) -> Dict[str, Any]:
+    """Return the odometry node's parameters in ``params_file``, its defaults for the rest."""
+    defaults = {parameter.name: parameter.default for parameter in ODOMETRY_PARAMETERS}
+    return dict(defaults, **node_parameters(params_file, '/odometry'))
+
+
+def point_c_run(run: Any, point: str, com_offset: float) -> Any:
+    """Return ``run`` with its odom arrays of point c, from odometry of ``point``."""
+    import numpy as np
+
+    if point == 'axle':
+        run.odom_x = run.odom_x + com_offset * np.cos(run.odom_theta)
+        run.odom_y = run.odom_y + com_offset * np.sin(run.odom_theta)
+    return run
 
 
 def has_odometry(params_file: str) -> bool:
@@ -317,7 +388,7 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
     except OSError as error:
         raise ConfigurationError(
             f'--out {out_dir}: cannot write there: {error.strerror}') from None
-    return configuration_warnings(params_file)
+    return configuration_warnings(params_file) + odometry_consistency(params_file)
 
 
 def configuration_warnings(params_file: str) -> List[str]:
@@ -403,7 +474,9 @@ def _summary(experiment: Experiment, outcome: str,
     """Return a run's summary and the run as read from its bag (RunFailed: steps missing)."""
     from tiny_decoupling.tools.analysis import load_run, summarize
     bag = experiment.out_dir / 'bag'
-    run = load_run(bag, odom_topic=GROUND_TRUTH if experiment.odometry else 'odom')
+    run = point_c_run(load_run(bag, odom_topic=GROUND_TRUTH if experiment.odometry else 'odom'),
+                      plant_value(experiment.params_file, 'odom_point'),
+                      plant_value(experiment.params_file, 'com_offset'))
     summary = summarize(run)
     if experiment.odometry:
         summary.update(_drift(experiment.params_file, load_run(bag), run))
@@ -423,18 +496,19 @@ def _summary(experiment: Experiment, outcome: str,
 
 
 def _drift(params_file: str, estimate: Any, truth: Any) -> Dict[str, Any]:
-    """Return the odometry node's drift from the ground truth (both of point c)."""
-    import numpy as np
+    """
+    Return the odometry node's drift from the ground truth (``truth``: of point c).
 
+    The estimate is taken to the plant's point c through the axle: the odometry node's own
+    ``com_offset`` undoes its point c (odom_point c), the plant's goes to the true one.
+    """
     from tiny_decoupling.tools.analysis import odometry_drift
 
-    defaults = {spec.name: spec.default for spec in ODOMETRY_PARAMETERS}
-    values = dict(defaults, **node_parameters(params_file, '/odometry'))
-    if values['odom_point'] == 'axle':
-        d = values['com_offset']
-        estimate.odom_x = estimate.odom_x + d * np.cos(estimate.odom_theta)
-        estimate.odom_y = estimate.odom_y + d * np.sin(estimate.odom_theta)
-    return odometry_drift(estimate, truth)
+    values = odometry_values(params_file)
+    if values['odom_point'] == 'c':
+        estimate = point_c_run(estimate, 'axle', -values['com_offset'])
+    return odometry_drift(point_c_run(estimate, 'axle', plant_value(params_file, 'com_offset')),
+                          truth)
 
 
 def controller_period(params_file: str) -> float:

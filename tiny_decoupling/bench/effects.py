@@ -54,8 +54,8 @@ def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
     Return (name, params document) of each run.
 
     They are the ideal cart, each effect alone, all of them, all of them with a controller
-    that does not compensate friction, all of them with the sensors later and later, and
-    all of them with the paper's gains.
+    that does not compensate friction, all of them with the sensors later and later, with
+    the paper's gains, and with diff_drive_controller's rolling mean of the odometry's twist.
     """
     plant = document['plant']['ros__parameters']
     controller = document['controller']['ros__parameters']
@@ -73,9 +73,14 @@ def variants(document: Dict[str, Any]) -> List[Tuple[str, Dict[str, Any]]]:
              for delay in DELAYS]
     runs.append((f"all, the paper's gains k0 = {PAPER_GAINS[0]:g}, k1 = {PAPER_GAINS[1]:g}",
                  plant, dict(controller, k0=PAPER_GAINS[0], k1=PAPER_GAINS[1])))
-    return [(name, dict(document, plant={'ros__parameters': values},
-                        controller={'ros__parameters': model}))
-            for name, values, model in runs]
+    variants = [(name, dict(document, plant={'ros__parameters': values},
+                            controller={'ros__parameters': model}))
+                for name, values, model in runs]
+    # All of them, with diff_drive_controller's default rolling mean of the twist (its lag).
+    odometry = document.get('odometry', {}).get('ros__parameters', {})
+    variants.append(('all, velocity_rolling_window_size = 10', dict(document, odometry={
+        'ros__parameters': dict(odometry, velocity_rolling_window_size=10)})))
+    return variants
 
 
 def table(rows: List[Tuple[str, Any]]) -> str:

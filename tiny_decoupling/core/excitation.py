@@ -56,7 +56,7 @@ import numpy as np
 
 from tiny_decoupling.core.commanded import axle_at_rest, AxleState, MotionLimits
 from tiny_decoupling.core.multisine import (
-    design, evaluate, fit, hermite, Multisine, peaks, phase_sets, RAMP_RATE_BOUND, ramped,
+    Designer, evaluate, fit, hermite, Multisine, peaks, phase_sets, RAMP_RATE_BOUND, ramped,
     spread)
 from tiny_decoupling.core.trajectory import ReferenceSample
 
@@ -206,8 +206,8 @@ class Excitation:
         mean = self.turning / self.period
         limits = (lim.max_angular_velocity, lim.max_angular_acceleration)
         # The sines are shaped for what the mean leaves; the scale is that of the sum.
-        shape = design(harmonics, self.band[0], limits[0] - mean,
-                       limits[1] - RAMP_RATE_BOUND / RAMP * mean, candidates)
+        shape = Designer(harmonics, self.band[0], candidates)(
+            limits[0] - mean, limits[1] - RAMP_RATE_BOUND / RAMP * mean)
         scale, _ = fit(shape, grid, RAMP, limits, offset=mean)
         turn = shape.scaled(_SAFETY * scale)._replace(mean=mean)
         return turn, peaks(turn, grid, RAMP)
@@ -225,15 +225,17 @@ class Excitation:
         keep it in, the last is scaled down, which scales the positions with it, exactly.
         """
         lim, radius = self.limits, _SAFETY * self.radius
+        designer = Designer(harmonics, self.band[0], candidates)
+        heading = self._heading(turn, grid)
 
         def attempt(speed_limit):
             # Forward, the sines take half the limit and the mean the other half: v >= 0.
-            shape = design(harmonics, self.band[0], speed_limit * (1.0 if self.reverse else 0.5),
-                           lim.max_linear_acceleration, candidates)
+            shape = designer(speed_limit * (1.0 if self.reverse else 0.5),
+                             lim.max_linear_acceleration)
             if not self.reverse:
                 shape = shape._replace(mean=peaks(shape, grid, RAMP)[0])
             speed, speed_peaks = self._fit(shape, grid, speed_limit, lim.max_linear_acceleration)
-            table = self._table(speed, turn, grid)
+            table = self._table(speed, heading, grid)
             reach = (float(np.hypot(table['x'][0], table['y'][0]).max())
                      + speed_peaks[0] * self._h / 2)
             return speed, speed_peaks, table, reach
@@ -270,23 +272,34 @@ class Excitation:
         scale *= _SAFETY
         return signal.scaled(scale), peaks(signal.scaled(scale), grid, RAMP)
 
-    def _table(self, speed: Multisine, turn: Multisine, grid: np.ndarray) -> dict:
+    def _heading(self, turn: Multisine, grid: np.ndarray) -> tuple:
+        """
+        Return w and its rates, the heading at the grid points, its cos and sin within cells.
+
+        The cosine and sine are at the 8 Gauss-Legendre nodes of every cell. The heading
+        integrates w by 8-point Gauss-Legendre on every cell, from 0; within a cell it is its
+        quintic Hermite interpolant.
+        """
+        h = self._h
+        w = ramped(turn, grid, 2, RAMP)
+        w_inner = ramped(turn, grid[:-1, None] + h * _GAUSS_U[None, :], 0, RAMP)[0]
+        theta = np.concatenate(([0.0], np.cumsum(h * w_inner @ _GAUSS_W)))
+        theta_inner = evaluate(hermite(theta, w[0], w[1], h), _GAUSS_U[None, :])
+        return w, theta, np.cos(theta_inner), np.sin(theta_inner)
+
+    def _table(self, speed: Multisine, heading: tuple, grid: np.ndarray) -> dict:
         """
         Return the axle's motion at the grid points, in the local frame (start at 0, heading 0).
 
-        Each entry is (value, rate, second rate) at the points. The heading integrates w by
-        8-point Gauss-Legendre on every cell; the position integrates v (cos, sin)(theta)
-        the same way, theta within a cell from its quintic Hermite interpolant.
+        Each entry is (value, rate, second rate) at the points. The position integrates
+        v (cos, sin)(theta) by 8-point Gauss-Legendre on every cell (see :meth:`_heading`).
         """
         h = self._h
-        v, w = ramped(speed, grid, 2, RAMP), ramped(turn, grid, 2, RAMP)
-        inner = (grid[:-1, None] + h * _GAUSS_U[None, :])
-        w_inner = ramped(turn, inner, 0, RAMP)[0]
-        theta = np.concatenate(([0.0], np.cumsum(h * w_inner @ _GAUSS_W)))
-        theta_inner = evaluate(hermite(theta, w[0], w[1], h), _GAUSS_U[None, :])
-        v_inner = ramped(speed, inner, 0, RAMP)[0]
-        x = np.concatenate(([0.0], np.cumsum(h * (v_inner * np.cos(theta_inner)) @ _GAUSS_W)))
-        y = np.concatenate(([0.0], np.cumsum(h * (v_inner * np.sin(theta_inner)) @ _GAUSS_W)))
+        w, theta, cos_inner, sin_inner = heading
+        v = ramped(speed, grid, 2, RAMP)
+        v_inner = ramped(speed, grid[:-1, None] + h * _GAUSS_U[None, :], 0, RAMP)[0]
+        x = np.concatenate(([0.0], np.cumsum(h * (v_inner * cos_inner) @ _GAUSS_W)))
+        y = np.concatenate(([0.0], np.cumsum(h * (v_inner * sin_inner) @ _GAUSS_W)))
         c, s = np.cos(theta), np.sin(theta)
         return {'x': np.array([x, v[0] * c, v[1] * c - v[0] * w[0] * s]),
                 'y': np.array([y, v[0] * s, v[1] * s + v[0] * w[0] * c]),

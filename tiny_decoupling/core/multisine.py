@@ -8,8 +8,8 @@ The building blocks of :mod:`tiny_decoupling.core.excitation`:
 - :func:`ramp_envelope`, the fade-in e(t) from rest (a quintic smoothstep), :func:`peaks`,
   rigorous bounds on |e s| and |d(e s)/dt| from a grid, and :func:`fit`, the largest scale
   of a signal that keeps both within limits;
-- :func:`design`, the amplitudes and phases of a multisine within a signal limit and a rate
-  limit;
+- :class:`Designer`, the amplitudes and phases of a multisine within a signal limit and a
+  rate limit;
 - :func:`hermite` and :func:`evaluate`, quintic Hermite interpolants of a tabulated motion.
 
 No ROS here.
@@ -21,7 +21,7 @@ from typing import NamedTuple, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ['CANDIDATES', 'design', 'evaluate', 'fit', 'hermite', 'Multisine', 'peaks',
+__all__ = ['CANDIDATES', 'Designer', 'evaluate', 'fit', 'hermite', 'Multisine', 'peaks',
            'phase_sets', 'ramp_envelope', 'ramped', 'RAMP_RATE_BOUND', 'spread']
 
 _TWO_PI = 2.0 * math.pi
@@ -147,33 +147,43 @@ def phase_sets(rng: random.Random, count: int) -> list:
             for _ in range(CANDIDATES)]
 
 
-def design(harmonics: Tuple[int, ...], f0: float, signal_limit: float, rate_limit: float,
-           candidates: list) -> Multisine:
+class Designer:
     """
-    Return a zero-mean multisine on ``harmonics`` of f0 shaped by two limits, not yet scaled.
+    Multisines on ``harmonics`` of f0, of the ``candidates`` phase sets, shaped by limits.
 
-    Each sine takes the same share of the limit that is the tighter at its frequency:
-    amplitude min(signal_limit, rate_limit / omega), so the sum is as rich in the signal
-    below omega = rate_limit / signal_limit as in its rate above. Of the ``candidates``
-    phase sets, the one whose signal and rate have the largest RMS against their limits,
-    once scaled into both (the lowest crest factors), is kept. Peaks here are on a grid
-    over one period, without the ramp; the caller sets the scale.
+    The sines of every candidate over one period are computed once; each call shapes them
+    for a pair of limits.
     """
-    frequencies = np.array([n * f0 for n in harmonics])
-    omega = _TWO_PI * frequencies
-    amplitudes = np.minimum(signal_limit, rate_limit / omega)
-    t = np.arange(0.0, 1.0 / f0, 1.0 / (20.0 * frequencies[-1]))
-    phases = np.array(candidates)  # a row per candidate
-    angle = omega[None, :, None] * t[None, None, :] + phases[:, :, None]
-    signal = np.einsum('k,ckm->cm', amplitudes, np.sin(angle))
-    rate = np.einsum('k,ckm->cm', amplitudes * omega, np.cos(angle))
-    scale = np.minimum(signal_limit / np.abs(signal).max(axis=1),
-                       rate_limit / np.abs(rate).max(axis=1))
-    quality = scale * (np.sqrt(np.mean(signal ** 2, axis=1)) / signal_limit
-                       + np.sqrt(np.mean(rate ** 2, axis=1)) / rate_limit)
-    best = int(np.argmax(quality))
-    return Multisine(tuple(frequencies.tolist()), tuple(amplitudes.tolist()),
-                     tuple(phases[best].tolist()))
+
+    def __init__(self, harmonics: Tuple[int, ...], f0: float, candidates: list) -> None:
+        self.frequencies = np.array([n * f0 for n in harmonics])
+        self.omega = _TWO_PI * self.frequencies
+        t = np.arange(0.0, 1.0 / f0, 1.0 / (20.0 * self.frequencies[-1]))
+        self.phases = np.array(candidates)  # a row per candidate
+        angle = self.omega[None, :, None] * t[None, None, :] + self.phases[:, :, None]
+        self._sines, self._cosines = np.sin(angle), np.cos(angle)
+
+    def __call__(self, signal_limit: float, rate_limit: float) -> Multisine:
+        """
+        Return a zero-mean multisine shaped by two limits, not yet scaled.
+
+        Each sine takes the same share of the limit that is the tighter at its frequency:
+        amplitude min(signal_limit, rate_limit / omega), so the sum is as rich in the signal
+        below omega = rate_limit / signal_limit as in its rate above. Of the candidates, the
+        one whose signal and rate have the largest RMS against their limits, once scaled
+        into both (the lowest crest factors), is kept. Peaks here are on a grid over one
+        period, without the ramp; the caller sets the scale.
+        """
+        amplitudes = np.minimum(signal_limit, rate_limit / self.omega)
+        signal = np.einsum('k,ckm->cm', amplitudes, self._sines)
+        rate = np.einsum('k,ckm->cm', amplitudes * self.omega, self._cosines)
+        scale = np.minimum(signal_limit / np.abs(signal).max(axis=1),
+                           rate_limit / np.abs(rate).max(axis=1))
+        quality = scale * (np.sqrt(np.mean(signal ** 2, axis=1)) / signal_limit
+                           + np.sqrt(np.mean(rate ** 2, axis=1)) / rate_limit)
+        best = int(np.argmax(quality))
+        return Multisine(tuple(self.frequencies.tolist()), tuple(amplitudes.tolist()),
+                         tuple(self.phases[best].tolist()))
 
 
 def hermite(values: np.ndarray, rates: np.ndarray, second: np.ndarray, h: float) -> np.ndarray:

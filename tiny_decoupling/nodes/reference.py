@@ -221,6 +221,7 @@ class ReferenceNode(ConfiguredNode):
     PATH_POINTS = 400
     DRAW_PERIOD = 0.2    # s of the reference's time between drawings of a twist plan
     ROLLING_PERIOD = 1.0  # s of the reference's time between drawings of an excitation
+    ROLLING_POINTS = 200  # poses of each: a drawing costs ~25 us a pose, in the loop
     SEEN_PATHS = 8       # paths remembered to drop the second copy of (two subscriptions)
 
     def __init__(self, **kwargs: Any):
@@ -422,8 +423,8 @@ class ReferenceNode(ConfiguredNode):
             return
         start = self._newest if self._rolling else 0.0
         self._drawn_at = start
-        times = [start + config.path_duration * i / self.PATH_POINTS
-                 for i in range(self.PATH_POINTS + 1)]
+        count = self.ROLLING_POINTS if self._rolling else self.PATH_POINTS
+        times = [start + config.path_duration * i / count for i in range(count + 1)]
         self._path_publisher.publish(self._drawing(times, config.trajectory.sample))
 
     def _drawing(self, times: Sequence[float], sample: Any) -> Path:

@@ -181,8 +181,11 @@ class Excitation:
         self.turning = 0.0 if self.reverse else _TWO_PI
         cells = int(math.ceil((RAMP + self.period) / min(_CELL, 0.02 / high)))
         if cells > MAX_CELLS:
-            raise ValueError(f'excitation_band {[low, high]} is too wide: its table would have '
-                             f'{cells} cells, more than {MAX_CELLS}')
+            raise ValueError(
+                f'excitation_band {[low, high]} is too wide for a table of the ramp and a '
+                f'period ({self.period:g} s) in cells of at most 10 ms: {cells} cells, more '
+                f'than {MAX_CELLS} (forward, a max_angular_velocity too low for the mean turn '
+                'lengthens the period too)')
         rng = random.Random(seed)
         turn_phases, speed_phases = (phase_sets(rng, components) for _ in range(2))
         self._h = (RAMP + self.period) / cells

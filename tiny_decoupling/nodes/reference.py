@@ -174,8 +174,8 @@ class ReferenceConfiguration:
         return ReferenceConfiguration(trajectory, span, **driven)
 
 
-# The same values, the same excitation: built once (its design takes ~0.1 s), not at every
-# parameter change the node validates and applies.
+# The same values, the same excitation: built once (its design takes 0.05 to 0.3 s), not at
+# every parameter change the node validates and applies.
 _excitation = lru_cache(maxsize=4)(Excitation)
 
 

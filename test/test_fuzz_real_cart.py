@@ -2,9 +2,12 @@
 The inputs a real cart's graph adds, fed what a stranger can send: joint_states, cmd_vel, path.
 
 As in test_fuzz: each case goes straight into the subscription's callback, then a valid
-input must be answered as it would have been, and nothing published may be non-finite.
+input must be answered as it would have been, and nothing published may be non-finite. The
+odometry is also fed strays two in a row (another clock, a glitching encoder), which must
+leave no trace.
 """
 
+import itertools
 import math
 
 from fuzz_cases import cases, MS, READ_PLANAR
@@ -71,6 +74,59 @@ def test_odometry_survives_any_joint_state(ros_context, request):
         fuzzing.fuzz(driver.node, driver.capture, '/joint_states', joint_state_cases,
                      joint_state(0, (0.0, 0.0)), driver.valid_round, request)
         assert driver.node.diagnostics.drops.counts['joint_states']
+    finally:
+        driver.node.destroy_node()
+
+
+def stray_pairs(stamp, right, left):
+    """
+    Yield (name, two joint states 10 ms apart) that do not follow the newest one taken.
+
+    What a second publisher with another clock, a corrupt stamp or a glitching encoder sends:
+    stamps more than 1 s ahead or behind the newest (``stamp``), or wheels (``right``,
+    ``left`` newest) that moved as no cart moves.
+    """
+    offsets = {'1.5 s ahead': 1500 * MS, '1000 s ahead': 1000 * 10**9,
+               'at the end of time': (2**31 - 1) * 10**9 - stamp - 20 * MS,
+               '0.3 s behind': -300 * MS, '5 s behind': -5000 * MS, 'at 0': -stamp,
+               '10 ms ahead': 10 * MS}
+    wheels = {'as the newest': (right, left), 'at 0': (0.0, 0.0), 'one wheel 100 rad on':
+              (right + 100.0, left), 'at 1e300': (1e300, -1e300), 'at 1e6': (1e6, 1e6)}
+    for (when, offset), (what, (first, second)) in itertools.product(offsets.items(),
+                                                                     wheels.items()):
+        start = max(0, stamp + offset)
+        if 0 < offset <= 10**9 and what == 'as the newest':
+            continue  # it follows: taken, no stray
+        yield (f'two {when}, wheels {what}',
+               [joint_state(start, (first, second)),
+                joint_state(start + 10 * MS, (first + 0.1, second + 0.1))])
+
+
+def test_odometry_outvotes_any_two_strays_in_a_row(ros_context):
+    """Two strays that follow each other once confirmed each other, locking the stream out."""
+    driver = OdometryDriver(ros_context)
+    odometry, callback = driver.node.odometry, driver.on['/joint_states']
+    try:
+        driver.valid_round()
+        driver.valid_round()
+        pairs = 0
+        for name, strays in stray_pairs(odometry.stamp_ns, *odometry._angles):
+            before = (odometry.stamp_ns, odometry.reported())
+            start, dropped = len(driver.capture.messages), driver.node.diagnostics.drops.counts
+            dropped = sum(dropped.values())
+            for data in strays:
+                callback(data)
+            fuzzing.check_published(driver.capture.since(start))
+            assert not [topic for topic, _ in driver.capture.since(start)
+                        if topic == '/odom'], name  # nothing answered
+            assert sum(driver.node.diagnostics.drops.counts.values()) - dropped == 2, name
+            assert (odometry.stamp_ns, odometry.reported()) == before, name
+            try:
+                driver.valid_round()
+            except AssertionError as error:
+                raise AssertionError(f'after {name}: {error}') from None
+            pairs += 1
+        assert pairs == 34 and odometry.restarts == 0
     finally:
         driver.node.destroy_node()
 

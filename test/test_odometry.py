@@ -170,7 +170,7 @@ def test_a_tiny_turn_is_the_straight_line_at_the_mid_heading():
     odometry = WheelOdometry(RHO, R, pose=(0.0, 0.0, 0.5))
     odometry.update(0, 0.0, 0.0)
     d_theta = 4e-7  # below the threshold
-    odometry.update(1_000_000, (1.0 + R * d_theta) / RHO, (1.0 - R * d_theta) / RHO)
+    odometry.update(500_000_000, (1.0 + R * d_theta) / RHO, (1.0 - R * d_theta) / RHO)
     x, y, theta = odometry.pose
     assert (x, y) == pytest.approx((math.cos(0.5 + 2e-7), math.sin(0.5 + 2e-7)), abs=1e-15)
     assert theta == pytest.approx(0.5 + d_theta, abs=1e-15)
@@ -223,10 +223,13 @@ def test_bad_samples_are_refused_and_change_nothing(stamp, right, what):
 def test_wheels_no_cart_can_turn_are_refused_and_the_odometry_goes_on_from_them():
     odometry = WheelOdometry(RHO, R)
     odometry.update(0, 0.0, 0.0)
-    with pytest.raises(ValueError, match='no cart'):
+    with pytest.raises(ValueError, match='beyond max_speed'):
         odometry.update(1_000_000, 1e300, -1e300)  # an encoder reset, or a corrupted count
     assert odometry.reported() == ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    assert odometry.update(2_000_000, 1e300 + 0.0, -1e300)
+    with pytest.raises(ValueError, match='if 1 more follows it'):
+        odometry.update(2_000_000, 1e300 + 0.0, -1e300)
+    # Three in a row that follow each other: the stream goes on from them.
+    assert odometry.update(3_000_000, 1e300 + 0.0, -1e300)
     assert all(map(math.isfinite, odometry.pose + odometry.twist))
 
 
@@ -235,22 +238,28 @@ def test_a_lone_sample_far_ahead_is_refused_and_a_true_gap_is_taken_when_confirm
     odometry = WheelOdometry(RHO, R)
     odometry.update(0, 0.0, 0.0)
     odometry.update(10_000_000, 0.2, 0.2)
-    with pytest.raises(ValueError, match='taken once the next one follows it'):
+    with pytest.raises(ValueError, match='100 s after the newest one.*if 2 more follow it'):
         odometry.update(100_000_000_000, 5.0, 5.0)
     assert odometry.update(20_000_000, 0.4, 0.4)  # the true stream goes on
     assert odometry.axle_pose[0] == pytest.approx(RHO * 0.4)
-    # A true pause of 5 s: its first sample is held, the next one confirms it.
-    with pytest.raises(ValueError):
-        odometry.update(5_020_000_000, 0.5, 0.5)
-    assert odometry.update(5_030_000_000, 0.6, 0.6)
-    assert odometry.axle_pose[0] == pytest.approx(RHO * (0.4 + 0.1))  # the pause not integrated
+    # A true pause of 5 s: its first samples are candidates, the third in a row confirms it.
+    for stamp, angle in ((5_020_000_000, 0.5), (5_030_000_000, 0.6)):
+        with pytest.raises(ValueError):
+            odometry.update(stamp, angle, angle)
+    assert odometry.update(5_040_000_000, 0.7, 0.7)
+    # The pause is not integrated; the intervals after it are.
+    assert odometry.axle_pose[0] == pytest.approx(RHO * (0.4 + 0.2))
     assert odometry.axle_twist[0] == pytest.approx(RHO * 0.1 / 0.01)
 
 
 @pytest.mark.parametrize('arguments, what', [
     ((0.0, R), 'wheel_radius'), ((RHO, math.nan), 'half_track'),
     ((RHO, R, -1.0), 'com_offset'), ((RHO, R, 0.0, 'front'), 'point'),
-    ((RHO, R, 0.0, 'axle', (0.0, 0.0)), 'pose'), ((RHO, R, 0.0, 'axle', (0, 0, 0), 0), 'window')])
+    ((RHO, R, 0.0, 'axle', (0.0, 0.0)), 'pose'), ((RHO, R, 0.0, 'axle', (0, 0, 0), 0), 'window'),
+    ((RHO, R, 0.0, 'axle', (0, 0, 0), 1, 0.0), 'max_speed'),
+    ((RHO, R, 0.0, 'axle', (0, 0, 0), 1, math.nan), 'max_speed'),
+    ((RHO, R, 0.0, 'axle', (0, 0, 0), 1, 5.0, -1.0), 'max_turn_rate'),
+    ((RHO, R, 0.0, 'axle', (0, 0, 0), 1, 5.0, 1e4), 'max_turn_rate')])
 def test_bad_settings_are_refused_by_name(arguments, what):
     with pytest.raises(ValueError, match=what):
         WheelOdometry(*arguments)
@@ -270,8 +279,7 @@ def joint_state(stamp_ns, positions, velocities=None):
     return msg
 
 
-@pytest.fixture
-def odometry_node(ros_context, executor, topic_probe, spin_until):
+def node_factory(ros_context, executor, topic_probe, spin_until):
     """Return a factory: (node, odom probe, send(msg) that waits until the node took it)."""
     def make(**parameters):
         node = OdometryNode(context=ros_context, parameter_overrides=[
@@ -293,6 +301,12 @@ def odometry_node(ros_context, executor, topic_probe, spin_until):
             spin_until(taken, what='the joint state taken')
         return node, odom, send
     return make
+
+
+@pytest.fixture
+def odometry_node(ros_context, executor, topic_probe, spin_until):
+    """Return :func:`node_factory`'s factory of odometry nodes on the plugin's fixtures."""
+    return node_factory(ros_context, executor, topic_probe, spin_until)
 
 
 def test_wheels_are_found_by_name_among_other_joints(odometry_node):
@@ -391,7 +405,7 @@ def test_reset_service_puts_the_odometry_back_at_initial_pose(odometry_node, top
                                                               spin_until):
     node, odom, send = odometry_node(initial_pose=[0.5, -0.5, 1.0])
     send(joint_state(0, dict(zip(WHEELS, (0.0, 0.0)))))
-    send(joint_state(10_000_000, dict(zip(WHEELS, (4.0, 2.0)))))
+    send(joint_state(100_000_000, dict(zip(WHEELS, (4.0, 2.0)))))
     assert planar_from_odometry(odom.last)[1] != pytest.approx((0.5, -0.5, 1.0))
     client = topic_probe.node.create_client(Trigger, 'odometry/reset')
     spin_until(client.service_is_ready, what='~/reset')
@@ -399,7 +413,7 @@ def test_reset_service_puts_the_odometry_back_at_initial_pose(odometry_node, top
     spin_until(answer.done, what='the answer of ~/reset')
     assert answer.result().success
     assert 'initial_pose [0.5, -0.5, 1]' in answer.result().message
-    send(joint_state(20_000_000, dict(zip(WHEELS, (4.0, 2.0)))))  # at rest since
+    send(joint_state(200_000_000, dict(zip(WHEELS, (4.0, 2.0)))))  # at rest since
     _, pose, twist = planar_from_odometry(odom.last)
     assert pose == pytest.approx((0.5, -0.5, 1.0)) and twist == (0.0, 0.0, 0.0)
 
@@ -411,7 +425,9 @@ def test_reset_service_puts_the_odometry_back_at_initial_pose(odometry_node, top
     ('pose_covariance_diagonal', [0.0] * 5, 'pose_covariance_diagonal'),
     ('twist_covariance_diagonal', [0.0] * 5 + [-1.0], 'twist_covariance_diagonal'),
     ('odom_point', 'front', 'odom_point'),
-    ('wheel_radius', 0.0, 'wheel_radius')])
+    ('wheel_radius', 0.0, 'wheel_radius'),
+    ('max_speed', 0.0, 'max_speed'),
+    ('max_turn_rate', -1.0, 'max_turn_rate')])
 def test_a_configuration_it_cannot_run_with_is_refused_by_name(ros_context, name, value, what):
     with pytest.raises(ConfigurationError, match=what):
         OdometryNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])

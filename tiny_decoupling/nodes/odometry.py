@@ -12,7 +12,12 @@ comes) and on wall time (a real cart's joint_state_broadcaster), with no start g
 The pose is that of the axle centre (REP-105 ``base_link``, ``odom_point: axle``) or of the
 paper's point c (``odom_point: c``); the twist is in the child frame, (v, 0, w) for the axle,
 (v, d w, w) for point c. ``~/reset`` (std_srvs/Trigger) puts the reported point back at
-``initial_pose``.
+``initial_pose``, and takes the next joint state whatever its stamp.
+
+A joint state that does not follow the newest one taken (stamped before it or more than 1 s
+after it, or with wheels that moved beyond ``max_speed`` or ``max_turn_rate``) is refused;
+three in a row that follow each other are taken as the stream moving on (a driver restarted,
+an encoder reset, a bag looped), said once in the log (:mod:`tiny_decoupling.core.odometry`).
 """
 
 from dataclasses import dataclass
@@ -28,7 +33,9 @@ from std_srvs.srv import Trigger
 
 from tiny_decoupling.bags.cdr import OdometryWriter
 from tiny_decoupling.core.frames import POINTS
-from tiny_decoupling.core.odometry import WheelOdometry
+from tiny_decoupling.core.guards import MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE
+from tiny_decoupling.core.odometry import (
+    DEFAULT_MAX_SPEED, DEFAULT_MAX_TURN_RATE, WheelOdometry)
 from tiny_decoupling.nodes.messages import deserialized
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
@@ -58,6 +65,11 @@ PARAMETERS = [spec for spec in CART_PARAMETERS
               'Joint states the twist is averaged over (1: the newest interval only; a mean '
               'of N lags by (N - 1)/2 intervals, worth it for coarse encoders read fast)',
               1, 100000, read_only=True),
+    Parameter('max_speed', DEFAULT_MAX_SPEED, 'Fastest the axle centre moves (m/s), judged '
+              'over each interval between joint states: wheels that moved faster (an encoder '
+              "reset, a glitch) are refused. Twice the package cart's fastest; in (0, 1000]"),
+    Parameter('max_turn_rate', DEFAULT_MAX_TURN_RATE, 'Fastest the cart turns (rad/s), judged '
+              'over each interval like max_speed; in (0, 1000]'),
     Parameter('odom_subscribers', 0, 'Subscribers of odom to wait for before taking joint '
               'states (the controller of a lockstep run)', 0, 1000, read_only=True),
 ] + LOOP_PARAMETERS
@@ -91,6 +103,8 @@ class OdometryConfiguration:
     pose_covariance: Tuple[float, ...]
     twist_covariance: Tuple[float, ...]
     window: int
+    max_speed: float
+    max_turn_rate: float
 
     @staticmethod
     def build(values: Dict[str, Any]) -> 'OdometryConfiguration':
@@ -109,13 +123,19 @@ class OdometryConfiguration:
         if not 1 <= window <= 100000:
             raise ValueError(f'velocity_rolling_window_size must be in [1, 100000], got '
                              f'{window}')
+        for name, limit, unit in (('max_speed', MAX_PLAUSIBLE_SPEED, 'm/s'),
+                                  ('max_turn_rate', MAX_PLAUSIBLE_TURN_RATE, 'rad/s')):
+            if not 0.0 < values[name] <= limit:
+                raise ValueError(f'{name} must be in (0, {limit:g}] {unit}, got '
+                                 f'{values[name]!r}')
         return OdometryConfiguration(
             wheel_radius=values['wheel_radius'], half_track=values['half_track'],
             com_offset=values['com_offset'], joints=joints, point=values['odom_point'],
             initial_pose=_finite_list(values['initial_pose'], 3, 'initial_pose',
                                       '[x, y, theta]'),
             position_feedback=values['position_feedback'], pose_covariance=covariances[0],
-            twist_covariance=covariances[1], window=window)
+            twist_covariance=covariances[1], window=window, max_speed=values['max_speed'],
+            max_turn_rate=values['max_turn_rate'])
 
 
 def covariance_bytes(diagonal: Sequence[float]) -> bytes:
@@ -142,8 +162,10 @@ class OdometryNode(ConfiguredNode):
     joint state again (a lockstep plant sending a step again) gets the same answer again.
     Refused, counted on /diagnostics and warned about (throttled): a joint state without
     both wheel joints, with fewer positions than names, with a non-finite wheel position,
-    with a stamp not after the newest one, or with wheels that moved as no cart moves
-    (:meth:`WheelOdometry.update`).
+    or one that does not follow the newest taken (:meth:`WheelOdometry.update`: stamped
+    before it or more than 1 s after it, or with wheels that moved beyond the cart's
+    limits), unless it completes a chain that shows the stream moved on, which is said in
+    the log and counted as ``restarts``.
     """
 
     REFUSING_FOR = 1.0  # s of wall time the status says 'refusing' after the last refusal
@@ -152,7 +174,8 @@ class OdometryNode(ConfiguredNode):
         super().__init__('odometry', PARAMETERS, OdometryConfiguration.build, **kwargs)
         config = self.configuration
         self.odometry = WheelOdometry(config.wheel_radius, config.half_track, config.com_offset,
-                                      config.point, config.initial_pose, config.window)
+                                      config.point, config.initial_pose, config.window,
+                                      config.max_speed, config.max_turn_rate)
         self.published = 0  # odometry messages sent
         self._names: Optional[List[str]] = None  # the joint names the indices are of
         self._indices = (0, 1)  # of the right and left wheel in those names
@@ -175,9 +198,10 @@ class OdometryNode(ConfiguredNode):
             JointState, 'joint_states', self._on_joint_state)
 
     def on_configuration(self, configuration: OdometryConfiguration) -> None:
-        """Take changed dimensions, initial pose (for the next reset) and covariances."""
+        """Take changed dimensions, limits, initial pose (for the next reset), covariances."""
         self.odometry.configure(configuration.wheel_radius, configuration.half_track,
-                                configuration.com_offset)
+                                configuration.com_offset, configuration.max_speed,
+                                configuration.max_turn_rate)
         self.odometry.initial_pose = configuration.initial_pose
         diagonals = (configuration.pose_covariance, configuration.twist_covariance)
         # Zero covariances are what the writer packs already.
@@ -216,6 +240,7 @@ class OdometryNode(ConfiguredNode):
                 *rates)
 
     def _on_joint_state(self, data: bytes) -> None:
+        restarts = self.odometry.restarts
         try:
             sample = self._wheel_sample(deserialized(data, JointState))
             if sample == self._answered[0]:
@@ -229,8 +254,11 @@ class OdometryNode(ConfiguredNode):
         except ValueError as error:
             self.diagnostics.drop('joint_states', str(error))
             self._refused_at = time.monotonic()
-            self.diagnostics.report(Diagnostics.WARN, 'refusing joint states')
+            self.diagnostics.report(Diagnostics.WARN, 'refusing joint states',
+                                    restarts=restarts)
             return
+        if self.odometry.restarts != restarts:
+            self.get_logger().info(self.odometry.restart_note)
         pose, twist = self.odometry.reported()
         data = self._writer.pack(sample[0], pose, twist)
         if self._covariances is not None:
@@ -239,7 +267,7 @@ class OdometryNode(ConfiguredNode):
         self._answered = (sample, data)
         self.published += 1
         if time.monotonic() - self._refused_at >= self.REFUSING_FOR:
-            self.diagnostics.report(Diagnostics.OK, 'running')
+            self.diagnostics.report(Diagnostics.OK, 'running', restarts=self.odometry.restarts)
 
     def _on_reset(self, request: Trigger.Request,
                   response: Trigger.Response) -> Trigger.Response:

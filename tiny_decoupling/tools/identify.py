@@ -192,10 +192,13 @@ def format_report(identification: Identification, source: str, record: WheelReco
              f'fitted {first - record.time[0]:.4g} to {last - record.time[0]:.4g} s: '
              f'{fit.windows} windows of {fit.window:.3g} s, blocks of {fit.block:.3g} s; '
              f'condition number {fit.condition:.3g}, residual autocorrelation '
-             f'{fit.autocorrelation:+.2f}',
-             '',
-             '| parameter | estimate | standard error | unit |',
-             '|---|---:|---:|---|']
+             f'{fit.autocorrelation:+.2f}']
+    if fit.outliers:
+        lines.append(f'left out as outliers: {len(fit.outliers)} window(s), starting at '
+                     + ', '.join(f'{start:.4g}' for start in fit.outliers) + ' s')
+    lines += ['',
+              '| parameter | estimate | standard error | unit |',
+              '|---|---:|---:|---|']
     for name, unit, value, error in identification.table():
         lines.append(f'| {name} | {value:.6g} | {error:.3g} | {unit} |')
     lines += ['',

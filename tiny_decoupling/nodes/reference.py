@@ -25,9 +25,9 @@ For both, ``reference_path`` shows the motion planned from the newest input to r
 ``excitation`` (:mod:`tiny_decoupling.core.excitation`) drives a multisine motion that excites
 the cart's dynamics for identification, within the four limits and ``excitation_radius`` of
 its start, forward (or back and forth with ``excitation_reverse``); ``reference_path``
-shows the next ``path_duration`` s of it (one period if 0), drawn again every second of the
-reference's time. What it is made of cannot change while it runs (the motion would jump):
-such a change is refused at run time.
+shows the next ``path_duration`` s of it (if 0, 10 s or one period if shorter), drawn again
+every second of the reference's time. What it is made of cannot change while it runs (the
+motion would jump): such a change is refused at run time.
 """
 
 from collections import deque
@@ -61,6 +61,8 @@ from tiny_decoupling.nodes.session import run
 DRIVEN_SHAPES = ('twist', 'path')
 LIMIT_NAMES = ('max_linear_velocity', 'max_angular_velocity', 'max_linear_acceleration',
                'max_angular_acceleration')
+# s of an excitation drawn ahead when path_duration is 0 (or one period, if shorter).
+EXCITATION_AHEAD = 10.0
 # What an excitation is made of: fixed while it runs.
 EXCITATION_NAMES = LIMIT_NAMES + ('excitation_radius', 'excitation_band',
                                   'excitation_components', 'excitation_seed',
@@ -85,7 +87,8 @@ PARAMETERS = [
     Parameter('target_topic', 'target/odom', 'Odometry of the cart to chase (shape chase)',
               read_only=True),
     Parameter('path_duration', 0.0,
-              'Time span drawn on reference_path (s); 0 draws one period (10 s if none)',
+              'Time span drawn on reference_path (s); 0 draws one period (10 s if none; '
+              'an excitation: the next 10 s, or one period if shorter)',
               0.0, 1e5),
     Parameter('max_linear_velocity', 1.0,
               'Twist, path and excitation: largest |v| of the axle (m/s)', 0.0, 1e3),
@@ -161,8 +164,8 @@ class ReferenceConfiguration:
                 limits, values['excitation_radius'], tuple(values['excitation_band']),
                 values['excitation_components'], values['excitation_seed'],
                 values['excitation_reverse'], tuple(values['initial_pose']), values['com_offset'])
-            return ReferenceConfiguration(trajectory, values['path_duration'] or trajectory.period,
-                                          **driven)
+            span = values['path_duration'] or min(trajectory.period, EXCITATION_AHEAD)
+            return ReferenceConfiguration(trajectory, span, **driven)
         values = dict(values, initial_pose=tuple(values['initial_pose']))
         trajectory = make_reference(shape, **values)
         span = values['path_duration']
@@ -221,7 +224,7 @@ class ReferenceNode(ConfiguredNode):
     PATH_POINTS = 400
     DRAW_PERIOD = 0.2    # s of the reference's time between drawings of a twist plan
     ROLLING_PERIOD = 1.0  # s of the reference's time between drawings of an excitation
-    ROLLING_POINTS = 200  # poses of each: a drawing costs ~25 us a pose, in the loop
+    ROLLING_POINTS = 100  # poses of each: a drawing costs ~40 us a pose, in the loop
     SEEN_PATHS = 8       # paths remembered to drop the second copy of (two subscriptions)
 
     def __init__(self, **kwargs: Any):

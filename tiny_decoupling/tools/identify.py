@@ -27,7 +27,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tiny_decoupling.bags.reader import read_messages
+from tiny_decoupling.bags.indexed import read_topic_messages
 from tiny_decoupling.core.identification import (
     Geometry, Identification, identify, NotIdentifiable, parameters_document, WheelRecord)
 from tiny_decoupling.nodes.runtime import CART_PARAMETERS
@@ -153,22 +153,15 @@ def load_record(bag: str, geometry: Geometry, joints: Sequence[str],
 
     Joint states with efforts first; else the odometry with the torque commands.
     """
-    topics = {resolve_topic(namespace, name): name
-              for name in (JOINT_STATES, 'odom', 'wheel_torques')}
-    joint_states: List[bytes] = []
-    others = []
-    for message in read_messages(bag, topics=list(topics)):
-        topic, type_name, _, data = message
-        if topics[topic] == JOINT_STATES:
-            if type_name == JOINT_STATE_TYPE:
-                joint_states.append(data)
-        else:
-            others.append(message)
+    joint_states = [data for _, type_name, _, data in read_topic_messages(
+        bag, [resolve_topic(namespace, JOINT_STATES)]) if type_name == JOINT_STATE_TYPE]
     record, why = joint_state_record(joint_states, joints)
     if record is not None and np.any(record.torques != 0.0):
         return record, why
     if record is not None:
         why = f'joint_states of {" and ".join(joints)} whose efforts are all zero'
+    others = read_topic_messages(bag, [resolve_topic(namespace, name)
+                                       for name in ('odom', 'wheel_torques')])
     run = run_from_messages(others, namespace, source=bag)
     if run.has_odom and run.has_torque:
         record = WheelRecord.from_twist(run.odom_time, run.odom_v, run.odom_w, run.torque_time,

@@ -395,7 +395,7 @@ def test_a_sim_run_of_the_real_cart_is_identified(tmp_path):
     values = yaml.safe_load(identified.read_text())['plant']['ros__parameters']
     assert values['mass'] == pytest.approx(30.0, rel=0.05)
     assert values['inertia'] == pytest.approx(2.2, rel=0.05)
-    assert values['linear_friction'] == pytest.approx(3.0, rel=0.5)
+    assert values['linear_friction'] == pytest.approx(3.0, rel=0.2)
 
 
 def test_the_indexed_reader_reads_what_the_reader_reads(bag, tmp_path):

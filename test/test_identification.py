@@ -31,7 +31,7 @@ from tiny_decoupling.nodes.composition import node_parameters
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
 from tiny_decoupling.nodes.runtime import CART_PARAMETERS
-from tiny_decoupling.tools.identify import main, read_joint_state
+from tiny_decoupling.tools.identify import JointStateReader, main, read_joint_state
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -370,6 +370,13 @@ def test_joint_states_are_read_from_their_bytes():
     assert read_joint_state(big) == (9, ('r',), (1.5,), (), (-2.0,))
     with pytest.raises(ValueError):
         read_joint_state(b'\x00\x01\x00\x00\x01')
+    # One reader for a stream of them: alike ones read through the layout of the first.
+    other = JointStateWriter('', ['left_wheel_joint', 'right_wheel_joint']).pack(
+        8, (1.0, 2.0), (3.0, 4.0), (5.0, 6.0))
+    again = JointStateWriter('', list(WHEELS)).pack(9, (0.5,) * 2, (1.5,) * 2, (2.5,) * 2)
+    stream = [packed, again, other, serialize_message(message), big, packed]
+    reader = JointStateReader()
+    assert [reader.read(data) for data in stream] == [read_joint_state(data) for data in stream]
 
 
 def test_a_sim_run_of_the_real_cart_is_identified(tmp_path):

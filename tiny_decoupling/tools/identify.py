@@ -55,21 +55,69 @@ def read_joint_state(data: bytes) -> JointStateFields:
 
     Plain CDR of either byte order is read in place; anything else through rclpy.
     """
-    if len(data) >= 8 and data[0] == 0 and data[1] in (0, 1):
-        try:
-            return _read_cdr_joint_state(data, '<' if data[1] else '>')
-        except (struct.error, UnicodeDecodeError, ValueError):
-            pass
-    from sensor_msgs.msg import JointState
-
-    from tiny_decoupling.nodes.messages import deserialized
-    message = deserialized(data, JointState)
-    stamp = message.header.stamp
-    return (stamp.sec * 1_000_000_000 + stamp.nanosec, tuple(message.name),
-            tuple(message.position), tuple(message.velocity), tuple(message.effort))
+    return JointStateReader().read(data)
 
 
-def _read_cdr_joint_state(data: bytes, order: str) -> JointStateFields:
+class JointStateReader:
+    """
+    Read serialized sensor_msgs/JointState messages, fast when they are laid out alike.
+
+    A joint_state_broadcaster sends the same frame id and joint names in every message, so
+    after the first, a message of the same length and the same bytes up to its arrays is
+    read with one struct laid out once.
+    """
+
+    def __init__(self) -> None:
+        # (length, where the arrays start, the bytes before them, their struct, counts).
+        self._layout: Optional[Tuple[int, int, bytes, struct.Struct, Tuple[int, ...]]] = None
+        self._names: Tuple[str, ...] = ()
+
+    def read(self, data: bytes) -> JointStateFields:
+        """Return (stamp ns, names, positions, velocities, efforts), or raise ValueError."""
+        layout = self._layout
+        if layout is not None and len(data) == layout[0] and data[:2] == layout[2][:2] \
+                and data[12:layout[1]] == layout[2][12:]:
+            sec, nanosec = _STAMPS[data[1]].unpack_from(data, 4)
+            if sec < 0 or nanosec >= 1_000_000_000:
+                raise ValueError('joint state stamp is not a time')
+            values = layout[3].unpack_from(data, layout[1])
+            first, second = 1 + layout[4][0], 2 + layout[4][0] + layout[4][1]
+            return (sec * 1_000_000_000 + nanosec, self._names, values[1:first],
+                    values[first + 1:second], values[second + 1:])
+        if len(data) >= 8 and data[0] == 0 and data[1] in (0, 1):
+            try:
+                fields, start, arrays = _read_cdr_joint_state(data, '<' if data[1] else '>')
+            except (struct.error, UnicodeDecodeError, ValueError):
+                pass
+            else:
+                self._names = fields[1]
+                self._layout = (len(data), start, bytes(data[:start]),
+                                _arrays_struct('<' if data[1] else '>', start, arrays),
+                                tuple(count for _, count, _ in arrays))
+                return fields
+        from sensor_msgs.msg import JointState
+
+        from tiny_decoupling.nodes.messages import deserialized
+        message = deserialized(data, JointState)
+        stamp = message.header.stamp
+        return (stamp.sec * 1_000_000_000 + stamp.nanosec, tuple(message.name),
+                tuple(message.position), tuple(message.velocity), tuple(message.effort))
+
+
+_STAMPS = {0: struct.Struct('>iI'), 1: struct.Struct('<iI')}
+
+
+def _arrays_struct(order: str, start: int, arrays) -> struct.Struct:
+    """Return the struct of a JointState's three arrays from ``start``: counts and doubles."""
+    layout, cursor = order, start
+    for count_at, count, values_at in arrays:
+        layout += f'{count_at - cursor}xI{values_at - count_at - 4}x{count}d'
+        cursor = values_at + 8 * count
+    return struct.Struct(layout)
+
+
+def _read_cdr_joint_state(data: bytes, order: str):
+    """Return the fields, where the arrays start and (count at, count, values at) of each."""
     sec, nanosec = struct.unpack_from(order + 'iI', data, 4)
     if sec < 0 or nanosec >= 1_000_000_000:
         raise ValueError('joint state stamp is not a time')
@@ -92,14 +140,17 @@ def _read_cdr_joint_state(data: bytes, order: str) -> JointStateFields:
         length, offset = count_at(offset)
         names.append(data[offset:offset + length - 1].decode())
         offset += length
-    arrays = []
+    start = offset
+    values, arrays = [], []
     for _ in range(3):
         count, offset = count_at(offset)
+        counted = offset - 4
         if count:
             offset = align(offset, 8)
-        arrays.append(struct.unpack_from(f'{order}{count}d', data, offset))
+        values.append(struct.unpack_from(f'{order}{count}d', data, offset))
+        arrays.append((counted, count, offset))
         offset += 8 * count
-    return (sec * 1_000_000_000 + nanosec, tuple(names), *arrays)
+    return (sec * 1_000_000_000 + nanosec, tuple(names), *values), start, arrays
 
 
 def joint_state_record(messages, joints: Sequence[str]) -> Tuple[Optional[WheelRecord], str]:
@@ -112,10 +163,11 @@ def joint_state_record(messages, joints: Sequence[str]) -> Tuple[Optional[WheelR
     stamps, efforts, positions, velocities = [], [], [], []
     seen = skipped = 0
     names, indices = None, None
+    reader = JointStateReader()
     for data in messages:
         seen += 1
         try:
-            stamp, message_names, position, velocity, effort = read_joint_state(data)
+            stamp, message_names, position, velocity, effort = reader.read(data)
         except ValueError:
             skipped += 1
             continue

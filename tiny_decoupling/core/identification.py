@@ -69,9 +69,10 @@ class Fit:
     Attributes
     ----------
     estimate, standard_error : numpy.ndarray
-        Of (m, J, b_v, b_w, tau_c), in the units of :data:`PARAMETERS`.
+        Of (m, J, b_v, b_w, tau_c, delta), in the units of :data:`PARAMETERS`.
     covariance : numpy.ndarray
-        5 x 5, of the estimate.
+        6 x 6, of the estimate: the classical one, its variances raised to Newey-West's and
+        the jackknife's where those are larger.
     windows : int
         Windows fitted (each gives one row of each equation).
     window, block : float
@@ -339,7 +340,7 @@ class Identification:
     Attributes
     ----------
     fit : Fit
-        The estimate of (m, J, b_v, b_w, tau_c) and its standard errors.
+        The estimate of (m, J, b_v, b_w, tau_c, delta) and its standard errors.
     geometry : Geometry
         The dimensions taken as known.
     inertia : tuple of float
@@ -390,7 +391,9 @@ def identify(record: WheelRecord, geometry: Geometry, fit_fraction: float = FIT_
     inertia = float(result.estimate[1] + d2 * result.estimate[0])
     try:
         validation = validate(record, result.estimate, geometry, stop)
-    except ValueError as error:
+    except NotIdentifiable:
+        raise
+    except ValueError as error:  # CartParameters refuses it
         raise NotIdentifiable(f'the estimate is no cart: {error}') from None
     return Identification(result, geometry, (inertia, inertia_error), validation,
                           (float(record.time[0]), float(record.time[stop])))

@@ -278,8 +278,8 @@ class WheelOdometry:
         self.restarts += 1
         self.restart_note = (
             f'the stream restarted at stamp {chain[0].stamp_ns} ns: {CONFIRM} samples in a '
-            f'row followed each other and not the ones before ({self._chain_reason}); the '
-            'odometry goes on from them, the pose kept')
+            f'row followed each other but not the newest one taken ({self._chain_reason}); '
+            'the odometry goes on from them, the pose kept')
         chain.clear()
         return True
 

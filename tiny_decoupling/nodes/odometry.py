@@ -65,11 +65,13 @@ PARAMETERS = [spec for spec in CART_PARAMETERS
               'Joint states the twist is averaged over (1: the newest interval only; a mean '
               'of N lags by (N - 1)/2 intervals, worth it for coarse encoders read fast)',
               1, 100000, read_only=True),
-    Parameter('max_speed', DEFAULT_MAX_SPEED, 'Fastest the axle centre moves (m/s), judged '
-              'over each interval between joint states: wheels that moved faster (an encoder '
-              "reset, a glitch) are refused. Twice the package cart's fastest; in (0, 1000]"),
-    Parameter('max_turn_rate', DEFAULT_MAX_TURN_RATE, 'Fastest the cart turns (rad/s), judged '
-              'over each interval like max_speed; in (0, 1000]'),
+    Parameter('max_speed', DEFAULT_MAX_SPEED, 'Fastest the axle centre moves (m/s), in '
+              '(0, 1000], judged over each interval between joint states: wheels that moved '
+              'faster (an encoder reset, a glitch) are refused. The default is above a ground '
+              "robot's top speed and twice the paper cart's fastest (5.1 m/s)"),
+    Parameter('max_turn_rate', DEFAULT_MAX_TURN_RATE, 'Fastest the cart turns (rad/s), in '
+              "(0, 1000], judged like max_speed. The default is twice the paper cart's "
+              'fastest (14.5 rad/s)'),
     Parameter('odom_subscribers', 0, 'Subscribers of odom to wait for before taking joint '
               'states (the controller of a lockstep run)', 0, 1000, read_only=True),
 ] + LOOP_PARAMETERS

@@ -22,6 +22,7 @@ EXECUTABLES = {
     'sim': 'tiny_decoupling.tools.sim',
     'plot': 'tiny_decoupling.tools.plot',
     'compare': 'tiny_decoupling.tools.compare',
+    'identify': 'tiny_decoupling.tools.identify',
     'replay': 'tiny_decoupling.tools.replay',
     'recorder_bench': 'tiny_decoupling.bench.recorder',
     'bench': 'tiny_decoupling.bench.lockstep',

@@ -34,6 +34,7 @@ from rclpy.task import Future
 from std_msgs.msg import Empty
 
 from tiny_decoupling.core.frames import from_point_c, point_c_from_axle
+from tiny_decoupling.core.guards import MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE
 from tiny_decoupling.nodes.composition import (
     closest_name, command, create_node, node_parameters, NodeSpec, read_params_file, run_nodes,
     section_matches, STEP_TOPICS, stop_processes)
@@ -316,20 +317,30 @@ def step_period(params_file: str) -> float:
 
 def odometry_start(spec: NodeSpec, params_file: str) -> NodeSpec:
     """
-    Start the odometry of a simulated cart where the plant starts it, unless the file says.
+    Give a simulated cart's odometry the plant's start and limits, unless the file says.
 
     The plant's ``initial_pose`` is its point c's, d = the plant's ``com_offset`` ahead of
     its axle; the odometry node's is that of the point it reports (``odom_point``: the axle,
-    or its own idea of point c), in the plant's frame.
+    or its own idea of point c), in the plant's frame. Its ``max_speed`` and
+    ``max_turn_rate`` are the plant's divergence limits: the plant's joint states are true
+    to the last, and its own divergence check is what ends a run that runs away, where a
+    real cart's limits in the odometry would stall the lockstep loop at the first step
+    beyond them.
     """
-    if spec.kind != 'odometry' or 'initial_pose' in node_parameters(params_file, '/odometry'):
+    if spec.kind != 'odometry':
         return spec
-    axle, _ = from_point_c('axle', plant_value(params_file, 'initial_pose'), (0.0, 0.0, 0.0),
-                           plant_value(params_file, 'com_offset'))
-    values = odometry_values(params_file)
-    pose = (point_c_from_axle(axle, (0.0, 0.0, 0.0), values['com_offset'])[0]
-            if values['odom_point'] == 'c' else axle)
-    return NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, initial_pose=list(pose)),
+    declared = node_parameters(params_file, '/odometry')
+    parameters = {name: limit for name, limit in (('max_speed', MAX_PLAUSIBLE_SPEED),
+                                                  ('max_turn_rate', MAX_PLAUSIBLE_TURN_RATE))
+                  if name not in declared}
+    if 'initial_pose' not in declared:
+        axle, _ = from_point_c('axle', plant_value(params_file, 'initial_pose'),
+                               (0.0, 0.0, 0.0), plant_value(params_file, 'com_offset'))
+        values = odometry_values(params_file)
+        pose = (point_c_from_axle(axle, (0.0, 0.0, 0.0), values['com_offset'])[0]
+                if values['odom_point'] == 'c' else axle)
+        parameters['initial_pose'] = list(pose)
+    return NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, **parameters),
                     spec.remaps)
 
 

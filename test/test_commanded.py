@@ -1,13 +1,17 @@
 """The references driven from outside (velocity commands, paths), without ROS."""
 
 import math
+import time
+import warnings
 
 import numpy as np
 import pytest
 
+from tiny_decoupling.core import path_curve
 from tiny_decoupling.core.commanded import MotionLimits, TwistReference
 from tiny_decoupling.core.control import wrap_angle
-from tiny_decoupling.core.path_curve import Blend, path_points, path_spline, Spline
+from tiny_decoupling.core.path_curve import (
+    Blend, MAX_LENGTH, MAX_PARTS, MAX_POINTS, path_points, path_spline, path_splines, Spline)
 from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 
 D = 1.0
@@ -367,3 +371,197 @@ def test_a_blend_starts_with_the_derivatives_asked_for_and_becomes_the_base():
     u = np.linspace(0.0, 3.0, 17)
     np.testing.assert_allclose(blend.evaluate_many(u).T, [blend.evaluate(x) for x in u],
                                atol=1e-12)
+
+
+def test_the_spline_is_the_natural_cubic_spline_of_any_number_of_points():
+    rng = np.random.default_rng(3)
+    for count in (3, 4, 5, 8, 33, 64, 65):
+        points = np.cumsum(rng.normal(0.0, 1.0, (count, 2)), axis=0)
+        spline = Spline(points)
+        knots = spline.knots
+        # The second derivatives at the knots solve the natural spline's tridiagonal system.
+        h = np.diff(knots)
+        matrix = np.zeros((count, count))
+        rhs = np.zeros((count, 2))
+        matrix[0, 0] = matrix[-1, -1] = 1.0
+        for i in range(1, count - 1):
+            matrix[i, i - 1:i + 2] = h[i - 1], 2.0 * (h[i - 1] + h[i]), h[i]
+            rhs[i] = 6.0 * ((points[i + 1] - points[i]) / h[i]
+                            - (points[i] - points[i - 1]) / h[i - 1])
+        second = np.linalg.solve(matrix, rhs)
+        np.testing.assert_allclose(spline.evaluate_many(knots)[4:6].T, second, atol=1e-9)
+        np.testing.assert_allclose(spline.evaluate_many(knots)[:2].T, points, atol=1e-12)
+
+
+def test_a_wide_smoothing_is_the_same_by_the_fft(monkeypatch):
+    rng = np.random.default_rng(5)
+    noisy = np.column_stack((np.arange(0.0, 3.0, 0.05), rng.normal(0.0, 0.02, 60))) + 100.0
+    for smoothing in (0.3, 2.0, 50.0):  # kernels narrower and far wider than the path
+        direct = path_spline(noisy, smoothing)
+        monkeypatch.setattr(path_curve, '_DIRECT_TAPS', 1)
+        by_fft = path_spline(noisy, smoothing)
+        monkeypatch.undo()
+        np.testing.assert_allclose(by_fft.points, direct.points, atol=1e-11)
+    line = np.column_stack((np.linspace(0.0, 3.0, 61), np.linspace(1.0, 2.0, 61)))
+    values = path_spline(line, 100.0).evaluate_many(np.linspace(0.0, math.hypot(3, 1), 50))
+    np.testing.assert_allclose(values[1], 1.0 + values[0] / 3.0, atol=1e-9)
+
+
+# Paths that turn back on themselves.
+
+def drive(points, smoothing=0.1, limits=None):
+    """Return the reference along ``points`` from rest and its axle at every ms, to rest."""
+    limits = limits or MotionLimits()
+    reference = PathReference(limits, smoothing, com_offset=D, waypoints=points)
+    motion = states(reference, np.arange(0.0, reference.rest_time + 0.2, DT))
+    assert_within_limits(motion, limits)
+    assert_continuous(motion, limits)
+    return reference, motion
+
+
+@pytest.mark.parametrize('points, end', [
+    ([(0.0, 0.0), (2.0, 0.0), (0.0, 0.0)], (0.0, 0.0)),
+    ([(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (1.9, 0.0), (1.8, 0.0)], (1.8, 0.0)),
+    ([(0.05 * k, 0.0) for k in range(41)] + [(2.0 - 0.05 * k, 0.0) for k in range(1, 41)],
+     (0.0, 0.0))])
+def test_a_path_that_turns_back_is_driven_to_rest_turned_on_the_spot_and_driven_on(points, end):
+    assert len(path_splines(points, 0.1)) == 2
+    reference, motion = drive(points)
+    # Once heading +x, once -x, and never a flip: the turn is at rest, at the cusp.
+    turning = (motion[:, 3] == 0.0) & (np.abs(motion[:, 4]) > 0.0)
+    np.testing.assert_allclose(motion[turning, :2], [(2.0, 0.0)] * turning.sum(), atol=1e-9)
+    assert turning.any() and abs(motion[0, 2]) < 1e-9
+    assert abs(wrap_angle(motion[-1, 2] - math.pi)) < 1e-6
+    np.testing.assert_allclose(motion[-1, :2], end, atol=1e-9)
+    assert np.abs(motion[:, 1]).max() < 1e-9  # on the line all along
+
+
+@pytest.mark.parametrize('offset', [1e-3, 0.01, 0.03, 0.1])
+def test_a_hairpin_of_any_width_never_jumps(offset):
+    _, motion = drive([(0.0, 0.0), (1.5, 0.0), (1.5, offset), (0.0, offset)])
+    np.testing.assert_allclose(motion[-1, :2], (0.0, offset), atol=1e-9)
+    assert abs(wrap_angle(motion[-1, 2] - math.pi)) < 1e-6
+
+
+def test_a_tight_hairpin_is_cut_and_a_round_turn_is_not():
+    def hairpin(offset):
+        return [(0.0, 0.0), (1.5, 0.0), (1.5, offset), (0.0, offset)]
+    assert len(path_splines(hairpin(1e-3), 0.1)) == 2  # a 1 mm hairpin: a turn back
+    assert len(path_splines(hairpin(0.3), 0.1)) == 1   # a U-turn the cart drives round
+    assert len(path_splines(test_path(), 0.1)) == 1
+    # A 135 degree corner unsmoothed turns back; smoothed, it is a curve.
+    corner = [(0.0, 0.0), (1.0, 0.0), (0.3, 0.7)]
+    assert len(path_splines(corner, 0.0)) == 2 and len(path_splines(corner, 0.1)) == 1
+
+
+def test_a_moving_cart_sent_a_path_that_turns_back_comes_to_rest_there_without_a_jump():
+    reference = PathReference(MotionLimits(), 0.1, com_offset=D, waypoints=test_path())
+    before = states(reference, np.arange(0.0, 1.5, DT))
+    now = reference.state(1.5)
+    assert now.v > 0.5
+    ahead = [(now.x + 0.05 * k, 0.02) for k in range(40)]
+    reference.set_path(1.5, ahead + ahead[-2::-1])
+    after = states(reference, np.arange(1.5, reference.rest_time + 0.2, DT))
+    motion = np.concatenate((before, after))
+    assert_within_limits(motion, MotionLimits())
+    assert_continuous(motion, MotionLimits())
+    np.testing.assert_allclose(after[-1, :2], ahead[0], atol=1e-9)
+
+
+def test_a_path_that_turns_back_too_often_is_refused_and_changes_nothing():
+    reference = PathReference(waypoints=test_path())
+    before = reference.preview(4.0)
+    zigzag = [(0.5 * (k % 2), 0.0) for k in range(MAX_PARTS + 2)]
+    with pytest.raises(ValueError, match=f'turns back on itself more than {MAX_PARTS - 1} '
+                                         r'times \(first at \(0\.500, 0\.000\)\)'):
+        reference.set_path(1.0, zigzag)
+    assert reference.preview(4.0) == before
+    reference.set_path(1.0, zigzag[:-1])  # MAX_PARTS parts: driven
+    motion = states(reference, np.arange(1.0, reference.rest_time + 0.2, DT))
+    assert_continuous(motion, MotionLimits())
+    np.testing.assert_allclose(motion[-1, :2], zigzag[-2], atol=1e-9)
+
+
+def zigzag_of_sharp_corners():
+    """Return a zigzag of 0.5 m legs turning by 150 degrees: round, once smoothed."""
+    points = [(0.0, 0.0)]
+    for k in range(MAX_PARTS + 2):
+        heading = 0.0 if k % 2 == 0 else math.radians(150.0)
+        x, y = points[-1]
+        points.append((x + 0.5 * math.cos(heading), y + 0.5 * math.sin(heading)))
+    return points
+
+
+def test_a_smoothing_that_would_cut_the_path_too_often_leaves_it_as_it_was():
+    points = zigzag_of_sharp_corners()
+    assert len(path_splines(points, 0.1)) == 1
+    with pytest.raises(ValueError, match='turns back'):
+        path_splines(points, 0.0)
+    reference = PathReference(MotionLimits(), 0.1, waypoints=points)
+    before = states(reference, np.arange(0.0, 1.0, DT))
+    reference.reconfigure(MotionLimits(0.5), 0.0)  # not raised: the path stays as smoothed
+    assert reference.smoothing == 0.0 and reference.limits == MotionLimits(0.5)
+    after = states(reference, np.arange(1.0, reference.rest_time + 0.2, DT))
+    assert_continuous(np.concatenate((before, after)), MotionLimits())
+    assert after[600:, 3].max() <= 0.5 * (1 + TOLERANCE)
+    np.testing.assert_allclose(after[-1, :2], points[-1], atol=1e-9)
+
+
+# Degenerate and large paths: refused, or planned quickly and quietly.
+
+def test_a_degenerate_path_plans_without_a_numpy_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        for points in ([(0.0, 0.0), (1.0, 1e-300)], [(0.0, 0.0), (1e-3, 1e-300), (2e-3, 0.0)],
+                       [(0.0, 0.0), (1.0, 5e-324), (2.0, 0.0)]):
+            for smoothing in (0.0, 0.1):
+                reference = PathReference(MotionLimits(), smoothing, waypoints=points)
+                motion = states(reference, np.arange(0.0, reference.rest_time + 0.1, 0.01))
+                assert np.isfinite(motion).all()
+        assert waypoints_from_parameter([0, 0, 1, 1e-300]).shape == (2, 2)
+
+
+def plan_seconds(points, moving):
+    """Return the least CPU time of three to plan ``points`` (from rest, or at 1 m/s)."""
+    best = math.inf
+    for _ in range(3):
+        reference = PathReference(MotionLimits(), 0.1, com_offset=D,
+                                  waypoints=[(-3.0, 0.0), (10.0, 0.0)] if moving else None)
+        reference.sample(3.0)
+        start = time.process_time()
+        reference.set_path(3.0, points)
+        best = min(best, time.process_time() - start)
+    return best
+
+
+@pytest.mark.parametrize('moving', [False, True])
+def test_the_longest_path_plans_well_within_a_controllers_input_timeout(moving):
+    # MAX_LENGTH of a planner's poses 5 cm apart, bending all along (measured: about 20 ms).
+    x = np.arange(0.0, MAX_LENGTH - 1.0, 0.05)
+    points = [tuple(row) for row in np.column_stack((x, 0.3 * np.sin(x / 3.0))).tolist()]
+    assert plan_seconds(points, moving) < 0.1
+
+
+def test_a_path_too_long_or_too_dense_is_refused_before_it_is_planned():
+    reference = PathReference(waypoints=test_path())
+    before = reference.preview(4.0)
+    start = time.process_time()
+    for bad, words in (([(0.0, 0.0), (1e5, 0.0)], f'longer than {MAX_LENGTH:g} m'),
+                       ([(0.0, 0.0), (MAX_LENGTH + 0.01, 0.0)], 'longer than'),
+                       ([(1e-6 * k, 0.0) for k in range(MAX_POINTS + 1)],
+                        f'{MAX_POINTS + 1} points, more than {MAX_POINTS}'),
+                       ([(0.0, 0.0)] * 100_000, 'more than')):
+        with pytest.raises(ValueError, match=words):
+            reference.set_path(1.0, bad)
+    assert time.process_time() - start < 0.1
+    assert reference.preview(4.0) == before
+    with pytest.raises(ValueError, match='path_waypoints: .*longer than'):
+        waypoints_from_parameter([0.0, 0.0, MAX_LENGTH + 1.0, 0.0])
+
+
+def test_samples_do_not_depend_on_the_order_they_are_asked_in():
+    reference = PathReference(PATH_LIMITS, 0.1, waypoints=test_path())
+    times = np.random.default_rng(2).uniform(-1.0, reference.rest_time + 1.0, 400)
+    in_order = {t: reference.preview(t) for t in sorted(times)}
+    fresh = PathReference(PATH_LIMITS, 0.1, waypoints=test_path())
+    assert all(fresh.preview(t) == in_order[t] for t in times)

@@ -10,7 +10,8 @@ from the reference's state when it arrives:
   its point nearest the axle; a cart in motion keeps going;
 - a :class:`~tiny_decoupling.core.path_curve.Blend` joins the axle's position, heading and
   curvature to the new curve, so the pose, v and w continue without a jump;
-- the motion along the joined curve is time-parameterized (:func:`speed_profile`): as fast
+- the motion along the joined curve is time-parameterized
+  (:func:`~tiny_decoupling.core.speed_profile.speed_profile`): as fast
   as |v| <= max_linear_velocity and |w| = |v kappa| <= max_angular_velocity allow, with
   |v_dot| <= max_linear_acceleration and |w_dot| = |v_dot kappa + v^2 kappa'| <=
   max_angular_acceleration, from the current speed on, to rest at the path's end. A path
@@ -23,14 +24,16 @@ No ROS here.
 from bisect import bisect_right
 from dataclasses import replace
 import math
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence
 
 import numpy as np
 
 from tiny_decoupling.core.commanded import (
     axle_at_rest, AxleState, MotionLimits, PlannedMotion, Rest, stopped, twist_phases)
 from tiny_decoupling.core.control import wrap_angle
-from tiny_decoupling.core.path_curve import Blend, path_points, path_spline, SPACING
+from tiny_decoupling.core.path_curve import (
+    Blend, cell_of, path_points, path_splines, SPACING, Spline)
+from tiny_decoupling.core.speed_profile import keeps_limits, planned_profile, speed_profile
 
 __all__ = ['PathReference', 'speed_profile', 'waypoints_from_parameter']
 
@@ -40,9 +43,8 @@ TURN_THRESHOLD = 0.01    # rad: a smaller misalignment at rest is left to the bl
 GOAL_TOLERANCE = 0.01    # m: a path that ends nearer than this has nothing left to drive
 BLEND_MIN = 0.5          # m: the shortest join of the current motion to a new path
 JOIN_TRIES = 5           # lengthenings of a join before the start speed is given up
-# Share of the acceleration limits the speed profile leaves for its speed-dependent terms,
-# and its margin on the curvature terms.
-_SHARE, _MARGIN = 0.5, 1.0 + 1e-3
+# Cells of a join's grid and of the overrun's, at most (the work of a plan is bounded).
+_MAX_JOIN_CELLS, _MAX_OVERRUN_CELLS = 10_000, 1_000
 
 
 def waypoints_from_parameter(values: Sequence[float]) -> Optional[np.ndarray]:
@@ -90,118 +92,43 @@ def _rotation(start: float, state: AxleState, turn: float, limits: MotionLimits)
     return phases
 
 
-def _geometry(curve, u: np.ndarray) -> tuple:
-    """Return |C'|, the heading rate g = dtheta/du, its derivative g' and |C'.C''| / |C'|."""
-    x, y, xp, yp, xpp, ypp, xppp, yppp = curve.evaluate_many(u)
-    square = xp * xp + yp * yp
-    speed = np.sqrt(square)
-    cross, dot = xp * ypp - yp * xpp, xp * xpp + yp * ypp
-    rate = cross / square
-    rate_slope = ((xp * yppp - yp * xppp) * square - cross * 2.0 * dot) / square ** 2
-    return speed, np.abs(rate), np.abs(rate_slope), np.abs(dot) / speed
-
-
-def speed_profile(curve, grid: np.ndarray, goal: int, start_rate: float,
-                  limits: MotionLimits) -> Tuple[np.ndarray, bool]:
-    """
-    Return the rate du/dt at each grid point: time-optimal along ``curve`` within the limits.
-
-    The constraints, with speed v = u_dot |C'| and w = u_dot g (g = dtheta/du), are
-    |v| <= v_max, |w| <= w_max, |v_dot| = |u_ddot |C'| + u_dot^2 (C'.C'')/|C'|| <= a_max and
-    |w_dot| = |u_ddot g + u_dot^2 g'| <= alpha_max, each taken at its largest over a cell
-    (see below); u_ddot is constant in a cell. Half of each acceleration limit
-    is kept for the u_dot^2 terms. The rate starts at ``start_rate`` and is zero from grid
-    index ``goal`` on; the usual forward and backward passes give the profile, and where the
-    start is faster than they allow, braking at the linear limit from ``start_rate`` takes
-    precedence (the profile is their maximum), so the rate never jumps. Returns the profile
-    and whether it keeps every limit (False: the braking took over somewhere).
-    """
-    middles = 0.5 * (grid[:-1] + grid[1:])
-    ends, centre = _geometry(curve, grid), _geometry(curve, middles)
-    # Each quantity's largest value in a cell: of its ends and middle, plus twice their
-    # second difference (the parabola through them rises by less between them), and for
-    # the curvature terms a margin for what a parabola does not see.
-    speed, rate, rate_slope, along = (
-        (np.maximum(np.maximum(end[:-1], end[1:]), middle)
-         + 2.0 * np.abs(end[:-1] - 2.0 * middle + end[1:])) * margin
-        for end, middle, margin in zip(ends, centre, (1.0, _MARGIN, _MARGIN, _MARGIN)))
-    v_max, w_max = limits.max_linear_velocity, limits.max_angular_velocity
-    a_max, alpha_max = limits.max_linear_acceleration, limits.max_angular_acceleration
-    with np.errstate(divide='ignore'):
-        cell_limit = np.minimum.reduce([
-            v_max / speed, w_max / rate, np.sqrt(_SHARE * alpha_max / rate_slope),
-            np.sqrt(_SHARE * a_max / along)])
-    point_limit = np.minimum(np.concatenate((cell_limit[:1], cell_limit)),
-                             np.concatenate((cell_limit, cell_limit[-1:]))).tolist()
-    steps = np.diff(grid).tolist()
-    speed, rate, rate_slope, along = (array.tolist() for array in (speed, rate, rate_slope, along))
-
-    def reach(cell: int, known: float) -> float:
-        """
-        Return the largest u_dot^2 at the far end of ``cell`` from u_dot^2 = ``known``.
-
-        The acceleration (s - known) / (2 step) must keep both limits at the faster end,
-        where they are tightest: s = known + 2 step (c - k s) for the linear limit (c =
-        a_max / |C'|, k = (C'.C'') / |C'|^2) and the angular one (c = alpha_max / g, k =
-        g' / g); the reachable s is the smaller of the two solutions.
-        """
-        twice = 2.0 * steps[cell]
-        best = (known + twice * a_max / speed[cell]) / (1.0 + twice * along[cell] / speed[cell])
-        if rate[cell] > 0.0:
-            best = min(best, (known + twice * alpha_max / rate[cell])
-                       / (1.0 + twice * rate_slope[cell] / rate[cell]))
-        return max(best, 0.0)
-
-    count = len(grid)
-    forward = [start_rate * start_rate] + [0.0] * (count - 1)
-    for i in range(count - 1):
-        forward[i + 1] = min(point_limit[i + 1] ** 2, reach(i, forward[i]))
-    backward = [0.0] * count
-    for i in range(min(goal, count - 1) - 1, -1, -1):
-        backward[i] = min(point_limit[i] ** 2, reach(i, backward[i + 1]))
-    braking = [start_rate * start_rate] + [0.0] * (count - 1)
-    for i in range(count - 1):
-        braking[i + 1] = max(braking[i] - 2.0 * a_max / speed[i] * steps[i], 0.0)
-    within = np.minimum(forward, backward)
-    profile = np.sqrt(np.maximum(within, braking))
-    profile[0] = start_rate
-    feasible = bool((np.asarray(braking[1:]) <= within[1:] * (1.0 + 1e-9)).all())
-    return profile, feasible
-
-
 class _Drive:
     """The drive along a curve from time ``start``: u(t) from a speed profile, then rest."""
 
     def __init__(self, start: float, curve, grid: np.ndarray, profile: np.ndarray,
-                 heading: float) -> None:
+                 heading: float, values: Optional[np.ndarray] = None) -> None:
         self.curve, self.start = curve, start
         stop = int(np.argmax(profile[1:] == 0.0)) + 1 if (profile[1:] == 0.0).any() else None
         if stop is None:
             raise ValueError('the speed profile does not come to rest')
         grid, profile = grid[:stop + 1], profile[:stop + 1]
         steps = np.diff(grid)
-        self._grid, self._rate = grid.tolist(), profile.tolist()
-        self._acceleration = ((profile[1:] ** 2 - profile[:-1] ** 2) / (2.0 * steps)).tolist()
         durations = 2.0 * steps / (profile[:-1] + profile[1:])
-        self._times = np.concatenate(([0.0], np.cumsum(durations))).tolist()
-        geometry = curve.evaluate_many(grid)
-        angles = np.unwrap(np.arctan2(geometry[3], geometry[2]))
+        self._times = np.concatenate(([0.0], np.cumsum(durations)))
+        # The curve's values at the grid, if given (as the speed profile evaluated them).
+        values = curve.evaluate_many(grid) if values is None else values[:, :stop + 1]
+        angles = np.unwrap(np.arctan2(values[3], values[2]))
         # The heading continues the cart's own (not wrapped to (-pi, pi]).
-        self._headings = (angles + _TWO_PI * round((heading - angles[0]) / _TWO_PI)).tolist()
-        self.rest_time = start + self._times[-1]
-        self._rest = stopped(self._at(len(self._grid) - 1, grid[-1], 0.0, 0.0))
+        headings = angles + _TWO_PI * round((heading - angles[0]) / _TWO_PI)
+        acceleration = (profile[1:] ** 2 - profile[:-1] ** 2) / (2.0 * steps)
+        # Each cell's u, rate, acceleration and heading where it starts: a row for one t.
+        self._rows = np.column_stack((grid, profile, np.append(acceleration, 0.0), headings))
+        self._cell = 0  # of the latest time sampled, where the next is looked for first
+        self._duration = self._times.item(-1)
+        self.rest_time = start + self._duration
+        self._rest = stopped(self._at(len(grid) - 1, grid[-1].item(), 0.0, 0.0))
 
     def state(self, t: float) -> AxleState:
         """Return the axle's state at time t (at rest at the end after it)."""
         tau = t - self.start
-        if tau >= self._times[-1]:
+        if tau >= self._duration:
             return self._rest
-        cell = max(min(bisect_right(self._times, tau) - 1, len(self._times) - 2), 0)
-        tau -= self._times[cell]
-        acceleration = self._acceleration[cell]
-        rate = self._rate[cell] + acceleration * tau
-        u = self._grid[cell] + tau * (self._rate[cell] + 0.5 * acceleration * tau)
-        return self._at(cell, u, rate, acceleration)
+        times = self._times
+        cell = self._cell = cell_of(times, tau, self._cell)
+        tau -= times.item(cell)
+        u, rate, acceleration, _ = self._rows[cell].tolist()
+        u += tau * (rate + 0.5 * acceleration * tau)
+        return self._at(cell, u, rate + acceleration * tau, acceleration)
 
     def _at(self, cell: int, u: float, rate: float, acceleration: float) -> AxleState:
         x, y, xp, yp, xpp, ypp, xppp, yppp = self.curve.evaluate(u)
@@ -210,7 +137,7 @@ class _Drive:
         g = cross / square
         g_slope = ((xp * yppp - yp * xppp) * square - 2.0 * cross * dot) / square ** 2
         theta = math.atan2(yp, xp)
-        theta += _TWO_PI * round((self._headings[cell] - theta) / _TWO_PI)
+        theta += _TWO_PI * round((self._rows.item(cell, 3) - theta) / _TWO_PI)
         return AxleState(x, y, theta, rate * math.sqrt(square), rate * g,
                          xpp * rate * rate + xp * acceleration,
                          ypp * rate * rate + yp * acceleration,
@@ -331,16 +258,26 @@ def _plan(start: float, state: AxleState, base, limits: MotionLimits):
         blend = _regular_blend(base, sigma, join, length)
         grid = _grid(base, sigma, blend, goal, speed, limits)
         goal_index = int(np.searchsorted(grid, goal))
-        profile, feasible = speed_profile(blend, grid, goal_index, speed, limits)
+        feasible = keeps_limits(blend, grid, goal_index, speed, limits)
         if not feasible and relaxed != limits:
-            feasible = speed_profile(blend, grid, goal_index, speed, relaxed)[1]
+            feasible = keeps_limits(blend, grid, goal_index, speed, relaxed)
         if feasible:
             break
         length = blend.length * 1.6
+    profile, _, values = planned_profile(blend, grid, goal_index, speed, limits)
     position = state._replace(theta=theta)
     if profile[0] == 0.0 and profile[1] == 0.0:  # no way to go: stays where it turned to
         return _PathPlan(position, turn, None)
-    return _PathPlan(position, turn, _Drive(turn[-1][0], blend, grid, profile, theta))
+    return _PathPlan(position, turn, _Drive(turn[-1][0], blend, grid, profile, theta, values))
+
+
+def _plan_parts(start: float, state: AxleState, bases: Sequence[Spline], limits: MotionLimits):
+    """Plan the motion along the parts ``bases`` of a path: each to rest, then the next."""
+    plan = _plan(start, state, bases[0], limits)
+    for base in bases[1:]:
+        switch = plan.rest_time
+        plan = _Then(plan, switch, _plan(switch, stopped(plan.state(switch)), base, limits))
+    return plan
 
 
 def _regular_blend(base, sigma: float, join: list, length: float) -> Blend:
@@ -358,13 +295,15 @@ def _grid(base, sigma: float, blend: Blend, goal: float, speed: float,
           limits: MotionLimits) -> np.ndarray:
     """Return the grid of u of a plan: the join finely, the base's knots, then the overrun."""
     length = blend.length
-    fine = np.linspace(0.0, length, max(int(math.ceil(length / SPACING)), 8) + 1)
+    cells = min(max(int(math.ceil(length / SPACING)), 8), _MAX_JOIN_CELLS)
+    fine = np.linspace(0.0, length, cells + 1)
     knots = base.knots[base.knots > sigma + length] - sigma
     end = max(goal, length)
     # Far enough that braking at the linear limit from the start speed comes to rest on it.
     stretch = np.hypot(*blend.evaluate_many(fine)[2:4]).max()
     overrun = speed * speed * max(stretch, 1.0) / limits.max_linear_acceleration + 0.1
-    beyond = end + np.linspace(0.0, overrun, max(int(math.ceil(overrun / 0.05)), 2) + 1)[1:]
+    cells = min(max(int(math.ceil(overrun / 0.05)), 2), _MAX_OVERRUN_CELLS)  # a straight line
+    beyond = end + np.linspace(0.0, overrun, cells + 1)[1:]
     return np.unique(np.concatenate((fine, knots, [goal, end], beyond)))
 
 
@@ -395,39 +334,55 @@ class PathReference(PlannedMotion):
                  waypoints: Optional[Sequence[Sequence[float]]] = None) -> None:
         self.limits = limits or MotionLimits()
         self.smoothing = float(smoothing)
-        self._points = None
+        self._points, self._bases = None, None
         start = axle_at_rest(initial_pose, float(com_offset))
-        base = None
+        bases = None
         if waypoints is not None:
-            base = path_spline(waypoints, self.smoothing)
-            x, y, xp, yp = base.evaluate(0.0)[:4]
+            points = path_points(waypoints)
+            bases = path_splines(points, self.smoothing)
+            x, y, xp, yp = bases[0].evaluate(0.0)[:4]
             start = AxleState(x, y, math.atan2(yp, xp), 0.0, 0.0, 0.0, 0.0, 0.0)
         super().__init__(com_offset, Rest(start))
-        if base is not None:
-            self._follow(0.0, path_points(waypoints), base)
+        if bases is not None:
+            self._follow(0.0, points, bases)
 
     def set_path(self, t: float, points: Sequence[Sequence[float]]) -> None:
         """
         Drive along ``points`` from time t on (or from the current time, if t is earlier).
 
+        A path that turns back on itself is driven part by part (see
+        :func:`tiny_decoupling.core.path_curve.path_splines`): to rest where it turns back,
+        a turn on the spot, and on.
+
         Raises
         ------
         ValueError
-            For a bad path (see :func:`tiny_decoupling.core.path_curve.path_points`); the
-            motion is left as it was.
+            For a bad path (see :func:`tiny_decoupling.core.path_curve.path_points`), or one
+            of more than MAX_PARTS parts; the motion is left as it was.
 
         """
         points = path_points(points)
-        base = path_spline(points, self.smoothing)
-        self._follow(self._input_time(t), points, base)
+        bases = path_splines(points, self.smoothing)
+        self._follow(self._input_time(t), points, bases)
 
     def reconfigure(self, limits: MotionLimits, smoothing: float) -> None:
-        """Take new limits and smoothing from the current time on, for the newest path."""
-        base = None if self._points is None else path_spline(self._points, float(smoothing))
-        self.limits, self.smoothing = limits, float(smoothing)
-        if base is not None:
-            self._follow(self._input_time(self._time), self._points, base)
+        """
+        Take new limits and smoothing from the current time on, for the newest path.
 
-    def _follow(self, t: float, points: np.ndarray, base) -> None:
-        self._install(t, _plan(t, self.state(t), base, self.limits))
-        self._points = points
+        Should the newest path smoothed anew have more than MAX_PARTS parts, it is driven
+        as smoothed before (the new smoothing applies from the next path on).
+        """
+        smoothing = float(smoothing)
+        bases = self._bases
+        if self._points is not None and smoothing != self.smoothing:
+            try:
+                bases = path_splines(self._points, smoothing)
+            except ValueError:
+                pass
+        self.limits, self.smoothing = limits, smoothing
+        if bases is not None:
+            self._follow(self._input_time(self._time), self._points, bases)
+
+    def _follow(self, t: float, points: np.ndarray, bases: Sequence[Spline]) -> None:
+        self._install(t, _plan_parts(t, self.state(t), bases, self.limits))
+        self._points, self._bases = points, list(bases)

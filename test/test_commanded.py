@@ -498,12 +498,13 @@ def test_a_smoothing_that_would_cut_the_path_too_often_leaves_it_as_it_was():
     with pytest.raises(ValueError, match='turns back'):
         path_splines(points, 0.0)
     reference = PathReference(MotionLimits(), 0.1, waypoints=points)
-    before = states(reference, np.arange(0.0, 1.0, DT))
+    dt = 0.005
+    before = states(reference, np.arange(0.0, 1.0, dt))
     reference.reconfigure(MotionLimits(0.5), 0.0)  # not raised: the path stays as smoothed
     assert reference.smoothing == 0.0 and reference.limits == MotionLimits(0.5)
-    after = states(reference, np.arange(1.0, reference.rest_time + 0.2, DT))
-    assert_continuous(np.concatenate((before, after)), MotionLimits())
-    assert after[600:, 3].max() <= 0.5 * (1 + TOLERANCE)
+    after = states(reference, np.arange(1.0, reference.rest_time + 0.2, dt))
+    assert_continuous(np.concatenate((before, after)), MotionLimits(), dt)
+    assert after[120:, 3].max() <= 0.5 * (1 + TOLERANCE)  # slowed within 0.6 s
     np.testing.assert_allclose(after[-1, :2], points[-1], atol=1e-9)
 
 

@@ -16,7 +16,7 @@ A path that turns back on itself (its smoothed direction turns by more than CUSP
 within CUSP_LENGTH of its length, as at a cusp or a hairpin too tight to drive) is cut
 there into parts, each smoothed on its own (:func:`path_splines`): a cart drives each part
 to rest, turns on the spot and drives the next. The work is bounded: a path longer than
-MAX_LENGTH, or with more than MAX_PARTS parts, is refused.
+MAX_LENGTH, of more than MAX_POINTS points or with more than MAX_PARTS parts is refused.
 
 When a new path replaces the old one mid-way, :class:`Blend` joins the reference's current
 pose, heading and curvature to the new curve over a distance, so that neither the pose nor
@@ -35,16 +35,17 @@ SPACING = 0.02  # m between the spline's knots
 MAX_KNOTS = 200_000
 MIN_LENGTH = 1e-3  # m: a shorter path is no path
 # A longer path (m), or one of more points, is refused: the reference publishes nothing while
-# it plans, and planning costs about 0.2 ms a metre (the speed profile's passes run in plain
-# Python), so that the longest plan takes some 20 ms, well within a controller's input
-# timeout of 0.1 s. (A planner can be given nearer goals; 20,000 points are 5 mm apart.)
+# it plans, and planning costs some 0.15 to 0.3 ms a metre on a shared 2-core machine (the
+# speed profile's passes run in plain Python), so that the longest plan takes 15 to 30 ms,
+# well within a controller's input timeout of 0.1 s. (A planner can be given nearer goals;
+# 10,000 points are 1 cm apart.) Each part of a path that turns back adds some 3 ms.
 MAX_LENGTH = 100.0
-MAX_POINTS = 20_000
+MAX_POINTS = 10_000
 # A turn by more than CUSP_ANGLE within CUSP_LENGTH (m) of the smoothed path is a turn back:
 # a hairpin of radius below about 2.4 cm, or a cusp (radius 0), where the heading would flip.
 CUSP_ANGLE = math.radians(120.0)
 CUSP_LENGTH = 0.05
-MAX_PARTS = 8  # the parts a path is cut into at its turns back, at most
+MAX_PARTS = 4  # the parts a path is cut into at its turns back, at most
 # Gaussian kernels longer than this many taps are applied through the FFT.
 _DIRECT_TAPS = 257
 

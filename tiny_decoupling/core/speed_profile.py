@@ -177,6 +177,8 @@ def keeps_limits(curve, grid: np.ndarray, goal: int, start_rate: float,
     does not reach the goal, at the speed limit there): a bounded cost for each join tried,
     and the answer of the whole profile's unless braking takes longer than that.
     """
+    if start_rate == 0.0:  # from rest: no braking to judge
+        return True
     window = min(len(grid) - 1, CHECK_CELLS + LOOK_AHEAD)
     passes = _Passes(cell_geometry(curve, grid[:window + 1])[0], np.diff(grid[:window + 1]),
                      limits)

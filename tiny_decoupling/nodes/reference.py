@@ -39,6 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
+import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
@@ -46,9 +47,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from tiny_decoupling.bags.cdr import MAX_STAMP_NS, OdometryWriter, read_stamp
+from tiny_decoupling.bags.path_cdr import read_path
 from tiny_decoupling.core.commanded import axle_at_rest, MotionLimits, TwistReference
 from tiny_decoupling.core.excitation import Excitation, MAX_COMPONENTS
 from tiny_decoupling.core.guards import InputGuard
+from tiny_decoupling.core.path_curve import MAX_POINTS
 from tiny_decoupling.core.path_following import PathReference, waypoints_from_parameter
 from tiny_decoupling.core.trajectory import make_reference, SHAPES
 from tiny_decoupling.nodes.messages import (
@@ -200,22 +203,19 @@ def stamped_twist(message: TwistStamped) -> Twist:
 class PathReader:
     """Read serialized nav_msgs/Path into points; refuse a frame other than the reference's."""
 
-    MAX_POSES = 100_000
+    MAX_POSES = MAX_POINTS
 
     def __init__(self, frame_id: str):
         self.frame_id = frame_id
 
-    def __call__(self, data: bytes) -> List[Tuple[float, float]]:
-        """Return the (x, y) of the path's poses, or raise ValueError saying why not."""
-        message = deserialized(data, Path)
-        check_stamp(message.header.stamp, 'path')
-        frame = message.header.frame_id
-        if frame not in ('', self.frame_id):
-            raise ValueError(f"path is in frame '{frame}', the reference in '{self.frame_id}' "
-                             "(no transform here: set frame_id to the path's frame)")
-        if len(message.poses) > self.MAX_POSES:
-            raise ValueError(f'path has {len(message.poses)} poses, more than {self.MAX_POSES}')
-        return [(pose.pose.position.x, pose.pose.position.y) for pose in message.poses]
+    def __call__(self, data: bytes) -> np.ndarray:
+        """Return the (x, y) of the path's poses, (n, 2), or raise ValueError saying why not."""
+        fields = read_path(data, self.MAX_POSES)  # from the bytes: rclpy takes 40 us a pose
+        if fields.frame_id not in ('', self.frame_id):
+            raise ValueError(f"path is in frame '{fields.frame_id}', the reference in "
+                             f"'{self.frame_id}' (no transform here: set frame_id to the "
+                             "path's frame)")
+        return fields.points
 
 
 class ReferenceNode(ConfiguredNode):
@@ -366,7 +366,8 @@ class ReferenceNode(ConfiguredNode):
         points = self.diagnostics.take('path', data, self._read_path)
         if points is None:
             return
-        if points == self._path_points:  # a planner's same plan again: the motion goes on
+        if self._path_points is not None and np.array_equal(points, self._path_points):
+            # A planner's same plan again: the motion goes on.
             self.duplicate_paths += 1
             return
         try:

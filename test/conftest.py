@@ -16,6 +16,18 @@ from tiny_decoupling.testing import open_context
 
 
 @pytest.fixture
+def plain_executor(ros_context):
+    """Yield a SingleThreadedExecutor on the test's context, shut down after the test."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield executor
+    finally:
+        executor.shutdown()
+
+
+@pytest.fixture
 def second_context():
     """Another context: a participant of its own on the graph."""
     context = open_context()

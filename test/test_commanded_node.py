@@ -9,6 +9,7 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from test_commanded import test_path
 
 from tiny_decoupling.core.commanded import MotionLimits, TwistReference
 from tiny_decoupling.core.path_following import PathReference
@@ -66,19 +67,6 @@ def path_message(points, frame='odom'):
         pose.pose.orientation.w = 1.0
         path.poses.append(pose)
     return path
-
-
-def test_path(spacing=0.05):
-    """Return 2 m straight, a quarter circle of radius 1 m and 2 m straight, as poses."""
-    straight = np.arange(0.0, 2.0, spacing)
-    arc = np.arange(0.0, 0.5 * math.pi, spacing)
-    up = np.arange(0.0, 2.0 + 1e-9, spacing)
-    return np.concatenate((np.column_stack((straight, 0 * straight)),
-                           np.column_stack((2.0 + np.sin(arc), 1.0 - np.cos(arc))),
-                           np.column_stack((3.0 + 0 * up, 1.0 + up))))
-
-
-test_path.__test__ = False  # a helper, not a test
 
 
 def axle(pose):

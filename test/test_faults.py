@@ -17,7 +17,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -103,16 +102,9 @@ class Observer:
         return math.inf if self.odometry is None else abs(self.odometry[2][0])
 
 
-@pytest.fixture
-def plain_executor(ros_context):
-    """Yield a SingleThreadedExecutor on the test's context, shut down after the test."""
-    # The plain executor: with one EventsExecutor taking some 2,500 messages a second here,
-    # a subscription now and then never saw a message; at these rates the plain one keeps up.
-    executor = SingleThreadedExecutor(context=ros_context)
-    try:
-        yield executor
-    finally:
-        executor.shutdown()
+# The loop below spins conftest's plain_executor: with one EventsExecutor taking some 2,500
+# messages a second here, a subscription now and then never saw a message; at these rates
+# the plain one keeps up.
 
 
 @pytest.fixture

@@ -19,7 +19,6 @@ from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from nav_msgs.msg import Odometry
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader
@@ -478,16 +477,6 @@ def remount(mount_point, options):
 
 def failure_lines(stderr):
     return [line for line in stderr.splitlines() if 'cannot write' in line]
-
-
-@pytest.fixture
-def plain_executor(ros_context):
-    """Yield a SingleThreadedExecutor on the test's context, shut down after the test."""
-    executor = SingleThreadedExecutor(context=ros_context)
-    try:
-        yield executor
-    finally:
-        executor.shutdown()
 
 
 def test_recorder_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(

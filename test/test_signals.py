@@ -390,6 +390,52 @@ def test_compare_signalled_with_its_workers_ends_cleanly(tmp_path):
     assert not out.exists()
 
 
+# A worker that gets a stop signal before its initializer has run: the signal is sent by the
+# worker itself, first thing, so that the moment is the same every time.
+_SIGNAL_BEFORE_THE_INITIALIZER = """
+import os, signal, sys
+from tiny_decoupling.nodes.lifetime import StopSignals
+from tiny_decoupling.tools import comparison
+
+start_worker = comparison._start_worker
+
+
+def signalled_first(parent):
+    os.kill(os.getpid(), signal.SIGTERM)
+    start_worker(parent)
+
+
+comparison._start_worker = signalled_first
+StopSignals(interrupt=True)
+configurations = comparison.default_configurations()[:2]
+outcomes = comparison.run_comparison(configurations, comparison.Settings(duration=0.05), jobs=2)
+print('outcomes', len(outcomes))
+"""
+
+
+def test_compare_worker_signalled_before_it_is_set_up_keeps_running():
+    """A stop signal that reaches a worker as it starts cannot end it (it used to hang compare)."""
+    done = subprocess.run([sys.executable, '-c', _SIGNAL_BEFORE_THE_INITIALIZER],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == ['outcomes', '2']
+
+
+def test_compare_with_a_worker_killed_says_so_and_ends(tmp_path):
+    """A worker killed outright (the OOM killer) ends compare with exit 1 and one line."""
+    out = tmp_path / 'compare'
+    compare = start(tmp_path, 'compare', '--quick', '--jobs', '2', '--out', str(out))
+    wait_until(lambda: len(children(compare.pid)) == 2, compare)
+    os.kill(children(compare.pid)[0], signal.SIGKILL)
+    compare.wait(timeout=60)
+    output = compare.log.read_text()
+    assert compare.returncode == 1, output[-3000:]
+    assert 'Traceback' not in output, output[-3000:]
+    assert 'compare: a worker process ended abruptly' in output
+    assert not out.exists()
+    assert group_members(compare.pid) == [], 'a worker outlived compare'
+
+
 @pytest.mark.parametrize('executable, arguments, started', [
     ('bench', ['--steps', '500', '--repeat', '1', '--carts', '1', '--no-paper'], 3),
     ('recorder_bench', ['--duration', '2', '--repeat', '1', '--scenarios', 'paced', '--modes',

@@ -10,6 +10,7 @@ way are done (the others are dropped): nothing is written, exit code 0.
 
 import argparse
 from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 import json
 import math
@@ -301,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     Run ``compare [--out DIR] [--duration S] [--quick] [--jobs N]``; return the exit code.
 
     ``argv`` holds the arguments without the program name (None: ``sys.argv[1:]``). The exit
-    code is 0 (also when stopped by a signal), 2 for a bad value.
+    code is 0 (also when stopped by a signal), 1 when a worker process dies, 2 for a bad
+    value.
     """
     parser = argparse.ArgumentParser(
         prog='compare', description='Compare the tracking laws on several carts and '
@@ -335,6 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f'compare: stopped by {signals.requested}; nothing written', file=sys.stderr)
         return 0
+    except BrokenProcessPool:
+        print('compare: a worker process ended abruptly (killed, or out of memory); '
+              'nothing written', file=sys.stderr)
+        return 1
     wall_time = time.perf_counter() - started
     paths, text = write_comparison(outcomes, settings, options.out, wall_time, jobs)
     print(text, end='')

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 import math
+import multiprocessing
 import os
 import signal
 import time
@@ -301,10 +302,12 @@ def _start_worker(parent):
     Set up a worker process: it leaves the stop signals to the parent, and dies with it.
 
     Ctrl-C reaches the whole process group, but the parent alone answers it; the worker has
-    nothing to close.
+    nothing to close. The worker starts with the stop signals blocked (see `run_comparison`),
+    so one sent before this point is dropped here, not handled by the parent's handler.
     """
     for number in STOP_SIGNALS:
         signal.signal(number, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     end_with_parent(parent, signal.SIGKILL)
 
 
@@ -330,8 +333,23 @@ def run_comparison(configurations: Sequence[Configuration], settings: Settings =
         return [_run(task) for task in tasks]
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), initializer=_start_worker,
                                initargs=(os.getpid(),))
+    others = set(multiprocessing.active_children())
     try:
-        return list(pool.map(_run, tasks))
+        # The workers are started by the submissions. A worker inherits this process's signal
+        # handler until its initializer runs: with the signals blocked meanwhile, a stop
+        # signal cannot end a worker, only this process once they are unblocked.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            futures = [pool.submit(_run, task) for task in tasks]
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        return [future.result() for future in futures]
+    except BaseException:
+        # Stopped, or a worker died: the runs under way are of no use. They are killed, as
+        # they ignore the pool's SIGTERM, and one blocked on sending its result to a pool
+        # that no longer reads would never end.
+        for worker in set(multiprocessing.active_children()) - others:
+            worker.kill()
+        raise
     finally:
-        # Interrupted, the runs not started are dropped; those under way end first.
         pool.shutdown(cancel_futures=True)

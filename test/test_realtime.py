@@ -204,3 +204,58 @@ def test_plant_applies_zero_torque_when_the_torques_stop(ros_context, bench):
     # Held for about torque_timeout (0.2 s at 200 Hz: about 40 samples), then zero.
     assert 10 <= len(applied) <= 80
     assert all(effort == (0.0, 0.0) for effort in efforts[applied[-1] + 1:])
+
+
+def status_values(status):
+    return {pair.key: pair.value for pair in status.values}
+
+
+def test_controller_reports_its_timer_latencies_every_second(controller_bench):
+    bench = controller_bench
+    publish_inputs(bench)
+    bench.spin(lambda: any('timer_periods' in status_values(status)
+                           and int(status_values(status)['timer_periods']) > 0
+                           for status in controller_statuses(bench)))
+    values = [status_values(status) for status in controller_statuses(bench)
+              if int(status_values(status).get('timer_periods', 0)) > 0][-1]
+    # A second of 1 ms periods: some are missed on a busy machine, never more than all.
+    assert 1 <= int(values['timer_periods']) + int(values['timer_missed_periods']) <= 1100
+    p50, p99, most = (float(values[f'timer_wake_latency_{key}_us'])
+                      for key in ('p50', 'p99', 'max'))
+    assert 0.0 <= p50 <= p99 <= most
+    assert int(values['timer_missed_periods_total']) >= int(values['timer_missed_periods'])
+
+
+def test_controller_warns_when_a_period_runs_later_than_the_gains_allow(controller_bench):
+    """A 40 ms stall of the executor, past the 14.6 ms of k0 = 1000, k1 = 100: a WARN."""
+    bench = controller_bench
+    stalled = []
+
+    def stall_once():
+        if not stalled:
+            stalled.append(time.monotonic())
+            time.sleep(0.04)  # the fault: the executor's thread held 40 ms
+
+    published = [0.0]
+
+    def fed(condition):
+        """Publish fresh inputs every 5 ms; return ``condition()``."""
+        if time.monotonic() - published[0] > 0.005:
+            published[0] = time.monotonic()
+            publish_inputs(bench)
+        return condition()
+
+    def stalled_status():
+        """Return the first status that tells of a period 35 ms late or more, or None."""
+        return next((status for status in controller_statuses(bench)
+                     if float(status_values(status).get('late_period_ms', 0.0)) >= 35.0), None)
+    bench.spin(lambda: fed(lambda: any(status.message == 'tracking'
+                                       for status in controller_statuses(bench))))
+    bench.harness.create_timer(0.05, stall_once)
+    bench.spin(lambda: fed(stalled_status))
+    status = stalled_status()
+    assert status.level == DiagnosticStatus.WARN
+    assert status.message == 'tracking, a period ran later than the gains allow'
+    # The periods the stall took are counted as missed once its window closes.
+    bench.spin(lambda: any(int(status_values(status).get('timer_missed_periods_total', 0)) >= 30
+                           for status in controller_statuses(bench)))

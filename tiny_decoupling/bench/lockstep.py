@@ -19,6 +19,9 @@ the paper's 20 s run through ``sim``, recorded, in processes and composed.
 Medians of ``--repeat`` runs, interleaved; on a shared 2-core machine quote the ratios.
 Asserts nothing. SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped, nothing is
 written, exit code 0; they end by themselves if bench is killed outright.
+
+``bench --realtime`` measures the real-time loop's wake-up jitter instead (see
+:mod:`.realtime`).
 """
 
 import argparse
@@ -255,7 +258,14 @@ def print_report(rows: List[Dict[str, Any]], runs: Dict[str, Any],
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``bench`` on ``argv`` (no program name; None: ``sys.argv[1:]``); return 0."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if '--realtime' in argv:
+        from tiny_decoupling.bench import realtime
+        return realtime.main([argument for argument in argv if argument != '--realtime'])
     parser = argparse.ArgumentParser(prog='bench', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--realtime', action='store_true',
+                        help='measure the real-time wake-up jitter instead, against '
+                        'cyclictest and a bare rclpy timer (bench --realtime --help)')
     parser.add_argument('--steps', type=int, default=5000, help='lockstep steps of one cart')
     parser.add_argument('--repeat', type=int, default=3, help='runs of each measurement')
     parser.add_argument('--carts', type=int, nargs='+', default=[1, 2, 4, 8, 16],

@@ -190,7 +190,8 @@ class ControllerNode(ConfiguredNode):
         self.create_control_subscription(Odometry, 'odom', self._on_odometry)
         self.create_control_subscription(Odometry, 'reference', self._on_reference)
         if self._realtime:
-            self.create_wall_timer(self._period, self._on_timer)
+            self._loop = self.create_loop_timer(self._period, self._on_timer)
+            self.diagnostics.watch('timer', self._loop)
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
     def _parse(self, data: bytes, guard: InputGuard) -> Optional[Tuple[int, Any, Any]]:
@@ -290,15 +291,26 @@ class ControllerNode(ConfiguredNode):
         (k0, k1), name = self.configuration.gains, getattr(law, 'name', type(law).__name__)
         values = {'law': name, 'loop_delay_ms': f'{smoothed * 1e3:.1f}',
                   'delay_margin_ms': f'{margin * 1e3:.1f}'}
-        if smoothed <= margin:
+        # The latest period of this window (the last second) that ran late.
+        late = self._loop.statistics.window_max_ns * 1e-9
+        if smoothed <= margin and late <= margin:
             self.diagnostics.report(Diagnostics.OK, 'tracking', **values)
             return
+        if smoothed > margin:
+            self.get_logger().warning(
+                f'loop delay {smoothed * 1e3:.1f} ms is more than the {margin * 1e3:.1f} ms that '
+                f'k0 = {k0:g} and k1 = {k1:g} tolerate: the loop is unstable. Lower the gains, '
+                'or publish odometry more often', throttle_duration_sec=5.0)
+            self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains '
+                                    'allow', **values)
+            return
         self.get_logger().warning(
-            f'loop delay {smoothed * 1e3:.1f} ms is more than the {margin * 1e3:.1f} ms that '
-            f'k0 = {k0:g} and k1 = {k1:g} tolerate: the loop is unstable. Lower the gains, or '
-            'publish odometry more often', throttle_duration_sec=5.0)
-        self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains allow',
-                                **values)
+            f'a control period ran {late * 1e3:.1f} ms late, more than the {margin * 1e3:.1f} ms '
+            f'that k0 = {k0:g} and k1 = {k1:g} tolerate: the cart felt a kick. Give the loop a '
+            'real-time priority (realtime_priority), or lower the gains',
+            throttle_duration_sec=5.0)
+        self.diagnostics.report(Diagnostics.WARN, 'tracking, a period ran later than the gains '
+                                'allow', late_period_ms=f'{late * 1e3:.1f}', **values)
 
     def _send_law_torque(self, reference: ReferenceSample, dt: float) -> bool:
         """

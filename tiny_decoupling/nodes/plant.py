@@ -486,7 +486,8 @@ class PlantNode(ConfiguredNode):
     def _start_realtime(self) -> None:
         self._started_at = time.monotonic()
         self._timed_out = False
-        self.create_wall_timer(self.configuration.control_period, self._realtime_tick)
+        loop = self.create_loop_timer(self.configuration.control_period, self._realtime_tick)
+        self.diagnostics.watch('timer', loop)
         self._last_tick = time.monotonic()
         self._publish_measurement()
 

@@ -340,7 +340,9 @@ class ReferenceNode(ConfiguredNode):
             self.create_subscription(Path, 'path', self._on_path, _VOLATILE_PATH_QOS, raw=True)
         if self.get_parameter('mode').value == 'realtime':
             self._started_ns = self.get_clock().now().nanoseconds
-            self.create_wall_timer(1.0 / self.get_parameter('publish_rate').value, self._on_timer)
+            loop = self.create_loop_timer(1.0 / self.get_parameter('publish_rate').value,
+                                          self._on_timer)
+            self.diagnostics.watch('timer', loop)
         else:
             self.create_control_subscription(Clock, '/clock', self._on_clock)
 

@@ -8,6 +8,7 @@ time changes, so a refused ``ros2 param set`` leaves the old configuration in pl
 """
 
 from dataclasses import dataclass
+import time
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -25,7 +26,9 @@ from rclpy.timer import Timer
 
 from tiny_decoupling.core.guards import DropCounter
 from tiny_decoupling.core.model import CartParameters
+from tiny_decoupling.core.wake_statistics import WakeStatistics
 from tiny_decoupling.nodes.qos import control_qos
+from tiny_decoupling.nodes.scheduling import apply_scheduling, COLLECTOR, MAX_PRIORITY
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,7 @@ class Parameter:
     high: Optional[float] = None
     choices: Optional[Tuple[str, ...]] = None
     read_only: bool = False
+    array_of: type = str  # the item type of an array parameter whose default is empty
 
     def descriptor(self) -> ParameterDescriptor:
         """Return the ParameterDescriptor that ROS tools show and rclpy enforces."""
@@ -72,8 +76,20 @@ class Parameter:
         return value
 
 
+# How the node's process is scheduled (see nodes/scheduling.py); the process's, not the node's.
+SCHEDULING_PARAMETERS = [
+    Parameter('realtime_priority', 0, "Run the node's process at this SCHED_FIFO priority, as "
+              "ros2_control's controller_manager (50); 0: the OS's default scheduling",
+              0, MAX_PRIORITY, read_only=True),
+    Parameter('cpu_affinity', [], "Run the node's process on these CPUs only; empty: any",
+              read_only=True, array_of=int),
+    Parameter('lock_memory', False, "Lock the node's process's memory into RAM (mlockall), so "
+              'that no page fault stalls the loop', read_only=True),
+]
+
 # Parameters every node of the loop has: the QoS of its control topics (odom, reference,
-# wheel_torques, and /clock and joint_states too), and whether it waits for a recorder.
+# wheel_torques, and /clock and joint_states too), whether it waits for a recorder, and the
+# scheduling of its process.
 LOOP_PARAMETERS = [
     Parameter('qos_reliability', 'reliable', 'Reliability of odom, reference and wheel_torques',
               choices=('reliable', 'best_effort'), read_only=True),
@@ -82,7 +98,7 @@ LOOP_PARAMETERS = [
     Parameter('wait_for_recorder', False,
               "Start only once a recorder also subscribes to each of this node's topics",
               read_only=True),
-]
+] + SCHEDULING_PARAMETERS
 
 # The cart's model, as the plant simulates it and as the controller assumes it.
 CART_PARAMETERS = [
@@ -126,17 +142,46 @@ class ConfiguredNode(Node):
             (parameter.name, parameter)
             for parameter in self._as_declared_types(self._parameter_overrides.values()))
         self.add_pre_set_parameters_callback(self._as_declared_types)
+        self._loop_timers: List['LoopTimer'] = []
         try:
             for spec in parameters:
-                # An empty list says nothing of its type: declare those as string arrays.
-                default = spec.default if spec.default != [] else RclpyParameter.Type.STRING_ARRAY
+                # An empty list says nothing of its type: declare it of its items' type.
+                default = spec.default if spec.default != [] else _ARRAY_TYPES[spec.array_of]
                 self.declare_parameter(spec.name, default, spec.descriptor())
             self.configuration = self._build_from(self._current_values())
+            self._apply_scheduling()
         except (ParameterException, ValueError) as error:
             raise ConfigurationError(str(error)) from None
         self.add_on_set_parameters_callback(self._validate_change)
         self.add_post_set_parameters_callback(self._apply_change)
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+
+    def _apply_scheduling(self) -> None:
+        """Schedule the process as the scheduling parameters ask, if the node has them."""
+        if 'realtime_priority' not in self._parameter_table:
+            return
+        done = apply_scheduling(self.parameter_value('realtime_priority'),
+                                self.parameter_value('cpu_affinity'),
+                                self.parameter_value('lock_memory'))
+        if done:
+            self.get_logger().info(f'process scheduling: {done}')
+
+    def create_loop_timer(self, period: float, callback: Callable[[], None]) -> 'LoopTimer':
+        """Create the wall timer of a real-time loop, measured and collected after (LoopTimer)."""
+        timer = LoopTimer(self, period, callback)
+        self._loop_timers.append(timer)
+        return timer
+
+    @property
+    def loop_timers(self) -> List['LoopTimer']:
+        """Return the node's real-time loop timers (none in lockstep)."""
+        return list(self._loop_timers)
+
+    def destroy_node(self) -> None:
+        """Destroy the node; its loops let go of the garbage collector."""
+        while self._loop_timers:
+            self._loop_timers.pop().release()
+        super().destroy_node()
 
     def _as_declared_types(self, parameters: Iterable[RclpyParameter]) -> List[RclpyParameter]:
         """Return ``parameters``, each integer given to a float parameter made a double."""
@@ -226,6 +271,65 @@ class ConfiguredNode(Node):
         return StartGate(self, requirements, start, self.parameter_value('wait_for_recorder'))
 
 
+_ARRAY_TYPES = {str: RclpyParameter.Type.STRING_ARRAY, int: RclpyParameter.Type.INTEGER_ARRAY,
+                float: RclpyParameter.Type.DOUBLE_ARRAY}
+
+
+def first_due_ns(timer: Timer) -> int:
+    """
+    Return when a steady-clock timer just created is first due, on ``time.monotonic_ns``.
+
+    That is one period after rcl read its clock in create_timer; the timer says how far
+    that is, asked between two readings of the same clock (CLOCK_MONOTONIC).
+    """
+    before = time.monotonic_ns()
+    until = timer.time_until_next_call()
+    after = time.monotonic_ns()
+    return (before + after) // 2 + (until or 0)
+
+
+class LoopTimer:
+    """
+    The wall timer of a node's real-time loop, with its wake-up latencies and safe points.
+
+    Each period, first the latency is measured (:class:`WakeStatistics`, on the steady clock
+    the timer runs on), then the callback runs, then Python may collect garbage: while a loop
+    timer exists, automatic collection is off in the process (see
+    :class:`~tiny_decoupling.nodes.scheduling.SafePointCollector`). ``window_values`` gives
+    the latencies since its last call, for /diagnostics.
+    """
+
+    def __init__(self, node: 'ConfiguredNode', period: float, callback: Callable[[], None]):
+        self.statistics = WakeStatistics(period)
+        self._callback = callback
+        self._released = False
+        COLLECTOR.hold()
+        self.timer = node.create_wall_timer(period, self._fire)
+        self.statistics.start(first_due_ns(self.timer))
+
+    def _fire(self) -> None:
+        self.statistics.tick(time.monotonic_ns())
+        self._callback()
+        COLLECTOR.at_safe_point()
+
+    def window_values(self) -> Dict[str, str]:
+        """Return the window's latencies as diagnostic values, and start a new window."""
+        window = self.statistics.close_window()
+        if window.periods == 0:
+            return {'periods': '0'}
+        return {'periods': str(window.periods), 'wake_latency_p50_us': f'{window.p50_us:.0f}',
+                'wake_latency_p99_us': f'{window.p99_us:.0f}',
+                'wake_latency_max_us': f'{window.max_us:.0f}',
+                'missed_periods': str(window.missed),
+                'missed_periods_total': str(self.statistics.run_summary().missed)}
+
+    def release(self) -> None:
+        """Let go of the garbage collector (once)."""
+        if not self._released:
+            self._released = True
+            COLLECTOR.release()
+
+
 class Diagnostics:
     """Publish the node's state on /diagnostics: at once when it changes, and every second."""
 
@@ -238,7 +342,13 @@ class Diagnostics:
         self._level, self._message, self._values = self.OK, 'starting', {}
         # What the node refused, per input stream; the counts go out with every status.
         self.drops = DropCounter(node.get_logger().warning)
-        node.create_wall_timer(1.0, self._publish)
+        self._loops: List[Tuple[str, LoopTimer]] = []
+        self._loop_values: Dict[str, str] = {}
+        node.create_wall_timer(1.0, self._publish_every_second)
+
+    def watch(self, name: str, loop: LoopTimer) -> None:
+        """Report ``loop``'s wake-up latencies each second, its values prefixed ``name``."""
+        self._loops.append((name, loop))
 
     def drop(self, stream: str, reason: str) -> None:
         """Drop one message of ``stream``: counted here, warned about (throttled) in the log."""
@@ -274,12 +384,18 @@ class Diagnostics:
         if changed:
             self._publish()
 
+    def _publish_every_second(self) -> None:
+        # The loops' windows close here, once a second; a change's status repeats them.
+        self._loop_values = {f'{name}_{key}': value for name, loop in self._loops
+                             for key, value in loop.window_values().items()}
+        self._publish()
+
     def _publish(self) -> None:
         status = DiagnosticStatus(
             name=self._name, hardware_id=self._hardware_id, level=self._level,
             message=self._message,
             values=[KeyValue(key=key, value=str(value)) for key, value in
-                    {**self._values, **self.drops.values()}.items()])
+                    {**self._values, **self._loop_values, **self.drops.values()}.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self._node.get_clock().now().to_msg()
         self._publisher.publish(array)

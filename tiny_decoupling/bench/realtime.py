@@ -1,0 +1,389 @@
+"""
+Measure real-time wake-up jitter against the kernel's floor, in the same run on the same machine.
+
+    bench --realtime [--period 0.001] [--duration 10] [--repeat 3] [--priority 0]
+                     [--lock-memory] [--cpus 0 ...] [--out realtime.json]
+                     [--figure realtime.png]
+
+Three timers at the same period, each for the same time, one after the other:
+
+- ``cyclictest``: rt-tests' measure of the kernel's timer floor, one thread on
+  clock_nanosleep (``make rt-tests`` installs it; bench says when it is absent);
+- ``rclpy_timer``: a bare rclpy node whose wall timer does nothing, on the executor the
+  package's nodes spin (EventsExecutor), in a process of its own;
+- ``package``: the package's real-time loop, plant, reference and controller in processes of
+  their own with config/physical.yaml in ``mode: realtime``; the controller's timer is the
+  one measured, by the statistics it reports on /diagnostics.
+
+Each is measured idle and then under a fixed synthetic load: a process that streams through
+32 MB of memory without pause on the last CPU. The wake-up latency of a period is the time
+its callback started minus the time it was due (cyclictest's measure of its own thread); the
+rclpy timer and the package skip a warm-up (the package's start-up) before they count. The
+priority settings are the same for all three: ``--priority`` SCHED_FIFO (cyclictest ``-p``,
+the nodes' ``realtime_priority``), ``--lock-memory`` (``-m``, ``lock_memory``), ``--cpus``
+(``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs, interleaved. Asserts nothing.
+SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped, nothing is written, exit 0.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from tiny_decoupling.core.wake_statistics import bin_of, BINS, LatencySummary
+from tiny_decoupling.nodes.composition import (
+    config_path, create_node, NodeSpec, run_nodes, stop_processes)
+from tiny_decoupling.nodes.lifetime import isolated_environment, StopSignals
+
+WHICH = ('cyclictest', 'rclpy_timer', 'package')
+LOADS = ('realtime', 'realtime_loaded')  # the JSON's sections: idle, then under load
+STATISTICS = ('p50_us', 'p99_us', 'p999_us', 'max_us')
+CONFIG = 'physical.yaml'
+# The load: a process streaming through 32 MB (more than the caches hold) on one CPU.
+LOAD = ('import os, sys\n'
+        'import numpy as np\n'
+        'os.sched_setaffinity(0, {int(sys.argv[1])})\n'
+        'block = np.ones(4_000_000)\n'
+        'while True:\n'
+        '    np.multiply(block, 1.0000001, out=block)\n')
+CYCLICTEST_HISTOGRAM_US = 100_000  # its histogram's range; beyond it only the maximum is known
+START_TIMEOUT = 120.0  # s a measuring process may take beyond its warm-up and duration
+
+
+def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
+    """Return the nodes' scheduling parameters of the bench's priority settings."""
+    return {'realtime_priority': options.priority, 'lock_memory': options.lock_memory,
+            **({'cpu_affinity': options.cpus} if options.cpus else {})}
+
+
+def cyclictest(options: argparse.Namespace) -> Optional[Dict[str, Any]]:
+    """Run cyclictest for ``options.duration``; return its latencies, None when absent."""
+    binary = shutil.which('cyclictest')
+    if binary is None:
+        return None
+    interval_us = max(1, round(options.period * 1e6))
+    command = [binary, '-t', '1', '-q', '-i', str(interval_us),
+               '-l', str(max(1, round(options.duration / options.period))),
+               '-h', str(CYCLICTEST_HISTOGRAM_US)]
+    if options.priority:
+        command += ['-p', str(options.priority)]
+    if options.lock_memory:
+        command.append('-m')
+    if options.cpus:
+        command += ['-a', ','.join(map(str, options.cpus))]
+    done = subprocess.run(command, capture_output=True, text=True,
+                          timeout=options.duration + START_TIMEOUT)
+    if done.returncode != 0:
+        raise RuntimeError(f'cyclictest failed: {done.stderr.strip()[-500:]}')
+    return parse_cyclictest(done.stdout)
+
+
+def parse_cyclictest(output: str) -> Dict[str, Any]:
+    """
+    Return cyclictest's histogram output (``-q -h N``) as the package's latency summary.
+
+    Its bins are 1 µs wide; each is counted in the package's bin of its middle, and the
+    periods beyond its range at its maximum, which it reports exactly.
+    """
+    counts = np.zeros(BINS, dtype=np.int64)
+    max_us, overflows = None, 0
+    for line in output.splitlines():
+        if line.startswith('# Max Latencies:'):
+            max_us = int(line.split(':')[1].split()[0])
+        elif line.startswith('# Histogram Overflows:'):
+            overflows = int(line.split(':')[1].split()[0])
+        elif line and line[0].isdigit():
+            latency_us, periods = (int(field) for field in line.split()[:2])
+            if periods:
+                counts[bin_of(latency_us * 1000 + 500)] += periods
+    if max_us is None:
+        raise RuntimeError(f'cyclictest printed no maximum: {output[-300:]!r}')
+    if overflows:
+        counts[bin_of(max_us * 1000)] += overflows
+    return measured(LatencySummary.of(counts, 0, max_us * 1000), counts)
+
+
+def measured(summary: LatencySummary, counts: np.ndarray) -> Dict[str, Any]:
+    """Return a run's summary with its histogram's non-empty bins (bin index: periods)."""
+    filled = np.flatnonzero(counts)
+    histogram = {int(index): int(counts[index]) for index in filled}
+    return dict(summary.as_dict(), histogram=histogram)
+
+
+def run_process(arguments: List[str], environment: Dict[str, str],
+                options: argparse.Namespace) -> Dict[str, Any]:
+    """Run this module as a measuring process; return the JSON line it prints last."""
+    timeout = options.warmup + options.duration + START_TIMEOUT
+    log = tempfile.TemporaryFile('w+')
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'tiny_decoupling.bench.realtime', *arguments,
+         *common_arguments(options)], env=environment, stdout=subprocess.PIPE,
+        stderr=log, text=True)
+    try:
+        output, _ = process.communicate(timeout=timeout)
+        if process.returncode != 0 or not output.strip():
+            log.seek(0)
+            raise RuntimeError(f'{arguments[0]} failed (exit code {process.returncode}): '
+                               f'{log.read()[-800:]}')
+    finally:
+        stop_processes([(process, log)], signal.SIGTERM, timeout=20)
+    return json.loads(output.strip().splitlines()[-1])
+
+
+def common_arguments(options: argparse.Namespace) -> List[str]:
+    """Return the arguments that pass the bench's settings on to a measuring process."""
+    arguments = ['--period', repr(options.period), '--duration', repr(options.duration),
+                 '--warmup', repr(options.warmup), '--priority', str(options.priority)]
+    if options.lock_memory:
+        arguments.append('--lock-memory')
+    if options.cpus:
+        arguments += ['--cpus', *map(str, options.cpus)]
+    return arguments
+
+
+def package_loop(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[str, Any]:
+    """Run plant, reference and controller in real time; return the controller's latencies."""
+    specs = run_nodes(1, mode='realtime', control_period=options.period,
+                      **scheduling_parameters(options))
+    processes = []
+    try:
+        for spec in specs:
+            if spec.kind == 'controller':
+                continue
+            log = tempfile.TemporaryFile('w+')
+            processes.append((subprocess.Popen(
+                [sys.executable, '-m', 'tiny_decoupling.bench.realtime', '--node',
+                 spec.to_json(), *common_arguments(options)], env=environment,
+                stdout=log, stderr=subprocess.STDOUT), log))
+        controller = next(spec for spec in specs if spec.kind == 'controller')
+        return run_process(['--node', controller.to_json()], environment, options)
+    finally:
+        stop_processes(processes, signal.SIGTERM, timeout=20)
+
+
+def node_process(options: argparse.Namespace) -> int:
+    """
+    Run one measuring process: a node of the package's loop, or the bare rclpy timer.
+
+    The controller and the bare timer count their periods after the warm-up, for the
+    duration, then print their latencies as one JSON line and end; the plant and the
+    reference run until SIGTERM.
+    """
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+    from rclpy.task import Future
+
+    from tiny_decoupling.core.wake_statistics import WakeStatistics
+    from tiny_decoupling.nodes.runtime import first_due_ns
+    from tiny_decoupling.nodes.scheduling import apply_scheduling
+    from tiny_decoupling.nodes.session import ros_session
+    with ros_session(['bench', '--ros-args', '--log-level', 'warn']) as session:
+        if options.node:
+            spec = NodeSpec.from_json(options.node)
+            node = session.add(create_node(spec, config_path(CONFIG), session.context))
+            if spec.kind != 'controller':
+                session.spin_until_done(Future(), timeout=3600.0, slice_sec=0.5)
+                return 0
+            # The controller's timer starts once the plant has subscribed to its torques.
+            deadline = time.monotonic() + START_TIMEOUT
+            while not node.loop_timers and time.monotonic() < deadline:
+                session.spin_until_done(Future(), timeout=0.05, slice_sec=0.05)
+            if not node.loop_timers:
+                raise RuntimeError('the controller did not start its loop')
+            wake = node.loop_timers[0].statistics
+        else:
+            node = session.add(Node('rclpy_timer', context=session.context))
+            apply_scheduling(options.priority, options.cpus or [], options.lock_memory)
+            wake = WakeStatistics(options.period)
+            timer = node.create_timer(options.period, lambda: wake.tick(time.monotonic_ns()),
+                                      clock=Clock(clock_type=ClockType.STEADY_TIME))
+            wake.start(first_due_ns(timer))
+        session.spin_until_done(Future(), timeout=options.warmup, slice_sec=0.5)
+        wake.reset()
+        session.spin_until_done(Future(), timeout=options.duration, slice_sec=0.5)
+        print(json.dumps(measured(wake.run_summary(), wake.run_counts())), flush=True)
+    return 0
+
+
+def load_process(environment: Dict[str, str]) -> subprocess.Popen:
+    """Start the synthetic load on the last CPU this process may use."""
+    cpu = max(os.sched_getaffinity(0))
+    return subprocess.Popen([sys.executable, '-c', LOAD, str(cpu)], env=environment,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def measure(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[str, Any]:
+    """Take every measurement, ``options.repeat`` times interleaved; return the raw runs."""
+    runs: Dict[str, Dict[str, list]] = {load: {which: [] for which in WHICH} for load in LOADS}
+    for repeat in range(options.repeat):
+        for load in LOADS:
+            loader = load_process(environment) if load == 'realtime_loaded' else None
+            try:
+                for which in WHICH:
+                    if which == 'cyclictest':
+                        result = cyclictest(options)
+                    elif which == 'rclpy_timer':
+                        result = run_process(['--bare-timer'], environment, options)
+                    else:
+                        result = package_loop(options, environment)
+                    runs[load][which].append(result)
+                    said = ('not installed (make rt-tests)' if result is None else
+                            ', '.join(f'{key} {result[key]:.0f}' for key in STATISTICS))
+                    print(f'  run {repeat + 1} {load:15} {which:11} {said}', file=sys.stderr,
+                          flush=True)
+            finally:
+                if loader is not None:
+                    loader.kill()
+                    loader.wait()
+    return runs
+
+
+def medians(runs: Dict[str, Dict[str, list]]) -> Dict[str, Any]:
+    """Return the medians of each statistic, and the package's ratios to the floors' p99."""
+    table: Dict[str, Any] = {}
+    for load, by_which in runs.items():
+        section = table[load] = {}
+        for which, results in by_which.items():
+            results = [result for result in results if result is not None]
+            if results:
+                section[which] = {key: statistics.median(result[key] for result in results)
+                                  for key in STATISTICS + ('missed_periods',)}
+        package = section.get('package')
+        for floor in ('rclpy_timer', 'cyclictest'):
+            if package and floor in section:
+                for key in ('p99_us', 'max_us'):
+                    section.setdefault('ratios', {})[f'package_vs_{floor}_{key[:-3]}'] = (
+                        package[key] / section[floor][key])
+    return table
+
+
+def print_report(table: Dict[str, Any], options: argparse.Namespace, margin_ms: float) -> None:
+    """Print the medians as a table, then the ratios and the gains' delay margin."""
+    print(f'wake-up latency at {options.period * 1e3:g} ms, {options.duration:g} s each, '
+          f'priority {options.priority or "none (SCHED_OTHER)"}'
+          f'{", memory locked" if options.lock_memory else ""}'
+          f'{f", CPUs {options.cpus}" if options.cpus else ""}; medians of {options.repeat}')
+    print(f'{"load":8} {"which":12} {"p50 us":>9} {"p99 us":>9} {"p99.9 us":>9} '
+          f'{"max us":>9} {"missed":>7}')
+    for load, section in table.items():
+        for which in WHICH:
+            if which not in section:
+                print(f'{_load_name(load):8} {which:12} not installed (make rt-tests)')
+                continue
+            row = section[which]
+            print(f'{_load_name(load):8} {which:12} {row["p50_us"]:9.0f} {row["p99_us"]:9.0f} '
+                  f'{row["p999_us"]:9.0f} {row["max_us"]:9.0f} {row["missed_periods"]:7.0f}')
+        for name, ratio in section.get('ratios', {}).items():
+            print(f'  {_load_name(load)}: {name.replace("_", " ")} {ratio:.2f}x')
+    print(f"the gains' delay margin (config/{CONFIG}): {margin_ms:.1f} ms")
+
+
+def _load_name(load: str) -> str:
+    return 'loaded' if load == 'realtime_loaded' else 'idle'
+
+
+def draw(runs: Dict[str, Dict[str, list]], options: argparse.Namespace, path: str) -> None:
+    """Draw the latencies' histograms, idle and loaded, every repeat pooled, as a PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from tiny_decoupling.core.wake_statistics import bin_value_ns
+    figure = Figure(figsize=(11.0, 4.2), dpi=100, layout='constrained')
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, 2, sharey=True)
+    for panel, load in zip(axes, LOADS):
+        for which in WHICH:
+            counts = np.zeros(BINS)
+            for result in runs[load][which]:
+                for index, periods in (result or {}).get('histogram', {}).items():
+                    counts[int(index)] += periods
+            if counts.sum() == 0:
+                continue
+            filled = np.flatnonzero(counts)
+            edges = np.arange(filled[0], filled[-1] + 2)
+            panel.stairs(counts[filled[0]:filled[-1] + 1] / counts.sum(),
+                         [bin_value_ns(edge - 0.5) * 1e-3 for edge in edges], label=which)
+        panel.set_xscale('log')
+        panel.set_yscale('log')
+        panel.set_xlabel('wake-up latency [µs]')
+        panel.set_title(f'{_load_name(load)}: {options.period * 1e3:g} ms period')
+        panel.grid(True, alpha=0.4)
+        panel.legend()
+    axes[0].set_ylabel('fraction of periods (bins of 2.3 %)')
+    figure.savefig(path)
+
+
+def delay_margin_ms() -> float:
+    """Return the delay margin (ms) of the gains of config/physical.yaml's controller."""
+    from tiny_decoupling.core.control import delay_margin
+    from tiny_decoupling.nodes.composition import node_parameters
+    values = node_parameters(config_path(CONFIG), '/controller')
+    return delay_margin(values['k0'], values['k1']) * 1e3
+
+
+def parser() -> argparse.ArgumentParser:
+    """Return the parser of ``bench --realtime``'s arguments."""
+    parser = argparse.ArgumentParser(prog='bench --realtime',
+                                     description=__doc__.split('\n\n')[0])
+    parser.add_argument('--period', type=float, default=0.001, help='timer period (s)')
+    parser.add_argument('--duration', type=float, default=10.0,
+                        help='time each timer is measured (s)')
+    parser.add_argument('--warmup', type=float, default=2.0,
+                        help='time the rclpy timer and the package run before they count (s)')
+    parser.add_argument('--repeat', type=int, default=3, help='runs of each measurement')
+    parser.add_argument('--priority', type=int, default=0,
+                        help='SCHED_FIFO priority of all three (0: none)')
+    parser.add_argument('--lock-memory', action='store_true', help='mlockall in all three')
+    parser.add_argument('--cpus', type=int, nargs='+', help='CPUs all three run on')
+    parser.add_argument('--out', help='write the results as JSON here')
+    parser.add_argument('--figure', help='draw the histograms into this PNG')
+    parser.add_argument('--node', help=argparse.SUPPRESS)  # a node of the package's loop
+    parser.add_argument('--bare-timer', action='store_true', help=argparse.SUPPRESS)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``bench --realtime`` on ``argv`` (no program name, no --realtime); return 0 or 2."""
+    options = parser().parse_args(argv)
+    # A stop signal raises KeyboardInterrupt; the finally blocks stop the processes.
+    signals = StopSignals(interrupt=True)
+    if options.node or options.bare_timer:
+        return node_process(options)
+    if not (options.period > 0 and options.duration > 0 and options.warmup >= 0
+            and options.repeat >= 1 and 0 <= options.priority <= 99):
+        print('bench --realtime: --period, --duration and --repeat must be positive, '
+              '--warmup not negative, --priority from 0 to 99', file=sys.stderr)
+        return 2
+    environment = isolated_environment(210 + os.getpid() % 10)  # DDS domains end at 232
+    margin = delay_margin_ms()
+    try:
+        runs = measure(options, environment)
+    except KeyboardInterrupt:
+        print(f'bench: stopped by {signals.requested}; nothing written', file=sys.stderr)
+        return 0
+    table = medians(runs)
+    print_report(table, options, margin)
+    if options.figure:
+        draw(runs, options, options.figure)
+        print(f'wrote {options.figure}')
+    if options.out:
+        with open(options.out, 'w') as stream:
+            json.dump({'period_s': options.period, 'duration_s': options.duration,
+                       'warmup_s': options.warmup, 'repeat': options.repeat,
+                       'priority': options.priority, 'lock_memory': options.lock_memory,
+                       'cpus': options.cpus, 'delay_margin_ms': margin, **table,
+                       'runs': runs}, stream, indent=2)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -6,7 +6,7 @@ DEPS_STAMP := $(VENV)/.deps
 PKG_STAMP := $(VENV)/.package
 SOURCES := setup.py setup.cfg package.xml $(wildcard tiny_decoupling/*.py tiny_decoupling/*/*.py) $(wildcard config/*.yaml)
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test venv rt-tests clean
 
 venv: $(PKG_STAMP)
 
@@ -27,6 +27,16 @@ demo: $(PKG_STAMP)
 # in a ROS domain of its own.
 test: $(PKG_STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile test
+
+# cyclictest (Debian's rt-tests): the kernel's timer floor that `bench --realtime` measures
+# the loop against. Installed with apt where there is apt (as root, or through sudo).
+SUDO := $(if $(filter 0,$(shell id -u)),,sudo)
+rt-tests:
+	@command -v cyclictest >/dev/null || { command -v apt-get >/dev/null \
+	  && { $(SUDO) apt-get install -y rt-tests || { $(SUDO) apt-get update \
+	  && $(SUDO) apt-get install -y rt-tests; }; }; } \
+	  || { echo 'rt-tests: no apt-get here; install rt-tests (cyclictest) by hand'; exit 1; }
+	@cyclictest --help 2>&1 | head -1
 
 clean:
 	rm -rf $(VENV) build runs *.egg-info

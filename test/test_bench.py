@@ -1,8 +1,11 @@
 """`bench` runs end to end: every loop of a small fleet against its two floors, and the JSON."""
 
 import json
+import shutil
 import subprocess
 import sys
+
+import pytest
 
 
 def test_bench_measures_each_loop_against_its_floor(tmp_path):
@@ -36,3 +39,71 @@ def test_bench_measures_each_loop_against_its_floor(tmp_path):
         assert 'lean_us_per_step' not in rows[(2, composition)]
     assert 'lean loop, 1 cart, composed:' in result.stdout
     assert len(report['runs']['math core']) == 1
+
+
+REALTIME_KEYS = ('p50_us', 'p99_us', 'p999_us', 'max_us')
+
+
+def test_bench_realtime_measures_the_loop_against_both_floors_idle_and_loaded(tmp_path):
+    out, figure = tmp_path / 'realtime.json', tmp_path / 'realtime.png'
+    result = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.bench.lockstep', '--realtime', '--duration',
+         '0.5', '--warmup', '0.3', '--repeat', '1', '--out', str(out), '--figure', str(figure)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(out.read_text())
+    measured = ['rclpy_timer', 'package'] + ['cyclictest'] * bool(shutil.which('cyclictest'))
+    for load in ('realtime', 'realtime_loaded'):
+        for which in measured:
+            row = report[load][which]
+            assert 0 < row['p50_us'] <= row['p99_us'] <= row['p999_us'] <= row['max_us']
+            assert len(report['runs'][load][which]) == 1
+        ratios = report[load]['ratios']
+        assert ratios['package_vs_rclpy_timer_p99'] == pytest.approx(
+            report[load]['package']['p99_us'] / report[load]['rclpy_timer']['p99_us'])
+    # Half a second of 1 ms periods, each counted once: on time, or missed.
+    run = report['runs']['realtime']['package'][0]
+    assert 400 <= run['periods'] + run['missed_periods'] <= 600
+    assert sum(run['histogram'].values()) == run['periods']
+    assert report['delay_margin_ms'] == pytest.approx(14.6, abs=0.05)
+    assert figure.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    if 'cyclictest' not in measured:
+        assert 'cyclictest   not installed (make rt-tests)' in result.stdout
+
+
+# cyclictest -q -h 4: latencies of 0-3 µs in the histogram, the rest only counted.
+CYCLICTEST_OUTPUT = '''# /dev/cpu_dma_latency set to 0us
+000000 000000
+000001 000002
+000002 000005
+000003 000001
+# Total: 000000008
+# Min Latencies: 00001
+# Avg Latencies: 00002
+# Max Latencies: 00950
+# Histogram Overflows: 00002
+# Histogram Overflow at cycle number:
+# Thread 0: 00003 00007
+'''
+
+
+def test_cyclictest_histograms_are_read_with_the_periods_beyond_their_range():
+    from tiny_decoupling.bench.realtime import parse_cyclictest
+    run = parse_cyclictest(CYCLICTEST_OUTPUT)
+    assert run['periods'] == 10 and run['max_us'] == 950.0
+    # 2 µs is the 5th of 10, and the two beyond the histogram are at its maximum.
+    assert run['p50_us'] == pytest.approx(2.5, rel=0.03)
+    assert run['p99_us'] == pytest.approx(950.0, rel=0.03)
+    with pytest.raises(RuntimeError, match='no maximum'):
+        parse_cyclictest('000001 000002\n')
+
+
+def test_bench_realtime_says_when_cyclictest_is_absent(monkeypatch, capsys):
+    from tiny_decoupling.bench import realtime
+    monkeypatch.setattr(realtime.shutil, 'which', lambda name: None)
+    options = realtime.parser().parse_args([])
+    assert realtime.cyclictest(options) is None
+    table = realtime.medians({'realtime': {'cyclictest': [None], 'rclpy_timer': [],
+                                           'package': []}})
+    realtime.print_report(table, options, 14.6)
+    assert 'cyclictest   not installed (make rt-tests)' in capsys.readouterr().out

@@ -438,6 +438,8 @@ def test_compare_with_a_worker_killed_says_so_and_ends(tmp_path):
 
 @pytest.mark.parametrize('executable, arguments, started', [
     ('bench', ['--steps', '500', '--repeat', '1', '--carts', '1', '--no-paper'], 3),
+    # In the package's real-time loop: plant, reference and controller.
+    ('bench', ['--realtime', '--duration', '5', '--repeat', '1'], 3),
     ('recorder_bench', ['--duration', '2', '--repeat', '1', '--scenarios', 'paced', '--modes',
                         'cli', '--lockstep-duration', '0'], 2),
 ])

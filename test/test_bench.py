@@ -72,7 +72,7 @@ def test_bench_realtime_measures_the_loop_against_both_floors_idle_and_loaded(tm
 
 
 # cyclictest -q -h 4: latencies of 0-3 µs in the histogram, the rest only counted.
-CYCLICTEST_OUTPUT = '''# /dev/cpu_dma_latency set to 0us
+CYCLICTEST_OUTPUT = """# /dev/cpu_dma_latency set to 0us
 000000 000000
 000001 000002
 000002 000005
@@ -84,7 +84,7 @@ CYCLICTEST_OUTPUT = '''# /dev/cpu_dma_latency set to 0us
 # Histogram Overflows: 00002
 # Histogram Overflow at cycle number:
 # Thread 0: 00003 00007
-'''
+"""
 
 
 def test_cyclictest_histograms_are_read_with_the_periods_beyond_their_range():

@@ -86,3 +86,15 @@ def test_shaper_saturates_limits_the_rate_and_stops_at_once():
     assert shaper.shape((50.0, -50.0), 1.0) == pytest.approx((5.0, -5.0))
     assert shaper.stop() == (0.0, 0.0)
     assert shaper.shape((50.0, 0.5), 0.001) == pytest.approx((0.1, 0.1))
+
+
+def test_a_throttle_lets_one_call_through_a_period(monkeypatch):
+    from tiny_decoupling.core import guards
+    now = [100.0]
+    monkeypatch.setattr(guards.time, 'monotonic', lambda: now[0])
+    throttle = guards.Throttle(5.0)
+    assert throttle() and not throttle()
+    now[0] += 4.9
+    assert not throttle()
+    now[0] += 0.2
+    assert throttle() and not throttle()

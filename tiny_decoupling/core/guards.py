@@ -96,6 +96,28 @@ class InputGuard:
         return math.inf if self.latest is None else (now_ns - self.latest[0]) * 1e-9
 
 
+class Throttle:
+    """
+    Let a call through at most once a ``period`` (s) of monotonic time.
+
+    For a warning a loop may repeat every period: rclpy's throttled logging finds its
+    caller's frame and source file on every call, the suppressed ones too (tens of µs), and
+    the message is formatted before it is suppressed.
+    """
+
+    def __init__(self, period: float) -> None:
+        self._period = period
+        self._next = -math.inf
+
+    def __call__(self) -> bool:
+        """Return whether the call may go through now (and if so, start a new period)."""
+        now = time.monotonic()
+        if now < self._next:
+            return False
+        self._next = now + self._period
+        return True
+
+
 class DropCounter:
     """
     Count what a node refused, per input stream, and warn about it at most once a period.

@@ -32,7 +32,7 @@ from tiny_decoupling.bags.cdr import Float64PairWriter
 from tiny_decoupling.core.control import (
     delay_margin, friction_torque, LAWS, reference_acceleration, world_velocity)
 from tiny_decoupling.core.frames import POINTS, to_point_c
-from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
+from tiny_decoupling.core.guards import extrapolate, InputGuard, Throttle, TorqueShaper
 from tiny_decoupling.core.trajectory import ReferenceSample
 from tiny_decoupling.nodes.messages import PlanarReader
 from tiny_decoupling.nodes.runtime import (
@@ -168,6 +168,9 @@ class ControllerNode(ConfiguredNode):
         self._answered_ns = None
         self._holding = False
         self._loop_delay = None  # realtime: s from an odometry's stamp to its use, smoothed
+        # The warnings of a slow loop [False: a late period, True: a slow loop], 5 s apart.
+        self._slow_warning = (Throttle(5.0), Throttle(5.0))
+        self._law_warning = Throttle(1.0)
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
@@ -255,10 +258,10 @@ class ControllerNode(ConfiguredNode):
         """Realtime: run one control period with the newest inputs, or hold if stale."""
         now = self.get_clock().now().nanoseconds
         timeout = self.configuration.input_timeout
-        ages = {'odom': self._odometry_guard.age(now),
-                'reference': self._reference_guard.age(now)}
-        stale = [f'{name} {age:.3f} s old' for name, age in ages.items() if age > timeout]
-        if stale:
+        if self._odometry_guard.age(now) > timeout or self._reference_guard.age(now) > timeout:
+            ages = {'odom': self._odometry_guard.age(now),
+                    'reference': self._reference_guard.age(now)}
+            stale = [f'{name} {age:.3f} s old' for name, age in ages.items() if age > timeout]
             if not self._holding and self._odometry is not None:
                 self._holding = True
                 self._publish(self._shaper.stop())
@@ -283,34 +286,40 @@ class ControllerNode(ConfiguredNode):
         Report a realtime period, with a warning when the loop is slower than the gains allow.
 
         ``delay`` is the odometry's age at use plus half a period of holding the command, a
-        lower bound of the loop's delay; it is smoothed over some 20 periods.
+        lower bound of the loop's delay; it is smoothed over some 20 periods. Also warned
+        about: a period of the last second (the timer's window) that ran later than the
+        gains tolerate.
         """
         smoothed = self._loop_delay = (delay if self._loop_delay is None
                                        else self._loop_delay + 0.05 * (delay - self._loop_delay))
-        law, margin = self.configuration.law, self._delay_margin
-        (k0, k1), name = self.configuration.gains, getattr(law, 'name', type(law).__name__)
-        values = {'law': name, 'loop_delay_ms': f'{smoothed * 1e3:.1f}',
-                  'delay_margin_ms': f'{margin * 1e3:.1f}'}
-        # The latest period of this window (the last second) that ran late.
+        margin = self._delay_margin
         late = self._loop.statistics.window_max_ns * 1e-9
         if smoothed <= margin and late <= margin:
-            self.diagnostics.report(Diagnostics.OK, 'tracking', **values)
+            self.diagnostics.report(Diagnostics.OK, 'tracking', self._tracking_values)
             return
-        if smoothed > margin:
+        (k0, k1), slow = self.configuration.gains, smoothed > margin
+        if self._slow_warning[slow]():
             self.get_logger().warning(
                 f'loop delay {smoothed * 1e3:.1f} ms is more than the {margin * 1e3:.1f} ms that '
                 f'k0 = {k0:g} and k1 = {k1:g} tolerate: the loop is unstable. Lower the gains, '
-                'or publish odometry more often', throttle_duration_sec=5.0)
-            self.diagnostics.report(Diagnostics.WARN, 'tracking, loop slower than the gains '
-                                    'allow', **values)
-            return
-        self.get_logger().warning(
-            f'a control period ran {late * 1e3:.1f} ms late, more than the {margin * 1e3:.1f} ms '
-            f'that k0 = {k0:g} and k1 = {k1:g} tolerate: the cart felt a kick. Give the loop a '
-            'real-time priority (realtime_priority), or lower the gains',
-            throttle_duration_sec=5.0)
-        self.diagnostics.report(Diagnostics.WARN, 'tracking, a period ran later than the gains '
-                                'allow', late_period_ms=f'{late * 1e3:.1f}', **values)
+                'or publish odometry more often' if slow else
+                f'a control period ran {late * 1e3:.1f} ms late, more than the '
+                f'{margin * 1e3:.1f} ms that k0 = {k0:g} and k1 = {k1:g} tolerate: the cart '
+                'felt a kick. Give the loop a real-time priority (realtime_priority), or lower '
+                'the gains')
+        self.diagnostics.report(
+            Diagnostics.WARN, 'tracking, loop slower than the gains allow' if slow else
+            'tracking, a period ran later than the gains allow', self._tracking_values)
+
+    def _tracking_values(self) -> Dict[str, str]:
+        """Return the diagnostic values of a realtime period, formatted when published."""
+        law, late = self.configuration.law, self._loop.statistics.window_max_ns * 1e-9
+        values = {'law': getattr(law, 'name', type(law).__name__),
+                  'loop_delay_ms': f'{self._loop_delay * 1e3:.1f}',
+                  'delay_margin_ms': f'{self._delay_margin * 1e3:.1f}'}
+        if late > self._delay_margin:
+            values['late_period_ms'] = f'{late * 1e3:.1f}'
+        return values
 
     def _send_law_torque(self, reference: ReferenceSample, dt: float) -> bool:
         """
@@ -331,8 +340,8 @@ class ControllerNode(ConfiguredNode):
         except Exception as error:  # a law of the user's: the cart gets zero, the node lives
             finite, fault = False, f'an error: {type(error).__name__}: {error}'
         if not finite:
-            self.get_logger().error(f'the law gave {fault}; sending zero',
-                                    throttle_duration_sec=1.0)
+            if self._law_warning():
+                self.get_logger().error(f'the law gave {fault}; sending zero')
             self.diagnostics.report(Diagnostics.ERROR, f'the law gave {fault}: sending zero')
         self._publish(self._shaper.shape(torque if finite else (0.0, 0.0), dt))
         return finite

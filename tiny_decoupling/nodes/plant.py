@@ -269,6 +269,7 @@ class PlantNode(ConfiguredNode):
     def on_configuration(self, configuration: PlantConfiguration) -> None:
         """Model parameters changed at run time: integrate and measure the new cart from now on."""
         self.warn_once_if_not_physical(configuration.cart)
+        self._torque_timeout = self.parameter_value('torque_timeout')
         self.cart.drive_with(configuration.integrator(), self._torque)
         self.cart.sensors.configure(configuration.cart, configuration.encoder_resolution,
                                     configuration.joint_velocity_noise)
@@ -485,6 +486,7 @@ class PlantNode(ConfiguredNode):
 
     def _start_realtime(self) -> None:
         self._started_at = time.monotonic()
+        self._torque_timeout = self.parameter_value('torque_timeout')
         self._timed_out = False
         loop = self.create_loop_timer(self.configuration.control_period, self._realtime_tick)
         self.diagnostics.watch('timer', loop)
@@ -514,7 +516,7 @@ class PlantNode(ConfiguredNode):
 
     def _watch_torques(self) -> None:
         """Real time: apply zero torque once the torques stop coming, and say so."""
-        timeout = self.get_parameter('torque_timeout').value
+        timeout = self._torque_timeout
         waited = (math.inf if self._torque_received_at is None
                   else time.monotonic() - self._torque_received_at)
         if waited > timeout:

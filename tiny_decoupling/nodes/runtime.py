@@ -296,32 +296,43 @@ class LoopTimer:
     the timer runs on), then the callback runs, then Python may collect garbage: while a loop
     timer exists, automatic collection is off in the process (see
     :class:`~tiny_decoupling.nodes.scheduling.SafePointCollector`). ``window_values`` gives
-    the latencies since its last call, for /diagnostics.
+    the latencies and the time the periods took since its last call, for /diagnostics, as
+    controller_manager reports its loop's periodicity and execution time.
     """
 
     def __init__(self, node: 'ConfiguredNode', period: float, callback: Callable[[], None]):
         self.statistics = WakeStatistics(period)
         self._callback = callback
         self._released = False
+        self._busy_ns = self._busy_max_ns = 0  # the window's time in callbacks, its longest
         COLLECTOR.hold()
         self.timer = node.create_wall_timer(period, self._fire)
         self.statistics.start(first_due_ns(self.timer))
 
     def _fire(self) -> None:
-        self.statistics.tick(time.monotonic_ns())
+        started = time.monotonic_ns()
+        self.statistics.tick(started)
         self._callback()
         COLLECTOR.at_safe_point()
+        busy = time.monotonic_ns() - started
+        self._busy_ns += busy
+        if busy > self._busy_max_ns:
+            self._busy_max_ns = busy
 
     def window_values(self) -> Dict[str, str]:
-        """Return the window's latencies as diagnostic values, and start a new window."""
+        """Return the window's latencies and execution times as diagnostic values; restart it."""
         window = self.statistics.close_window()
+        busy, self._busy_ns = self._busy_ns, 0
+        busy_max, self._busy_max_ns = self._busy_max_ns, 0
         if window.periods == 0:
             return {'periods': '0'}
         return {'periods': str(window.periods), 'wake_latency_p50_us': f'{window.p50_us:.0f}',
                 'wake_latency_p99_us': f'{window.p99_us:.0f}',
                 'wake_latency_max_us': f'{window.max_us:.0f}',
                 'missed_periods': str(window.missed),
-                'missed_periods_total': str(self.statistics.run_summary().missed)}
+                'missed_periods_total': str(self.statistics.run_summary().missed),
+                'execution_mean_us': f'{busy / window.periods * 1e-3:.1f}',
+                'execution_max_us': f'{busy_max * 1e-3:.0f}'}
 
     def release(self) -> None:
         """Let go of the garbage collector (once)."""
@@ -372,15 +383,18 @@ class Diagnostics:
             return None
         return message
 
-    def report(self, level: int, message: str, **values: Any) -> None:
+    def report(self, level: int, message: str,
+               values_of: Optional[Callable[[], Dict[str, Any]]] = None, **values: Any) -> None:
         """
         Set the node's state; publish it at once if the level or the message changed.
 
         Cheap enough for every control period: the message is built only when it is
-        published.
+        published, and so are the values of ``values_of`` (a function returning them), which
+        a loop passes to format its numbers only then.
         """
-        changed = (level, message) != (self._level, self._message)
-        self._level, self._message, self._values = level, message, values
+        changed = level != self._level or message != self._message
+        self._level, self._message = level, message
+        self._values = values_of if values_of is not None else values
         if changed:
             self._publish()
 
@@ -395,7 +409,8 @@ class Diagnostics:
             name=self._name, hardware_id=self._hardware_id, level=self._level,
             message=self._message,
             values=[KeyValue(key=key, value=str(value)) for key, value in
-                    {**self._values, **self._loop_values, **self.drops.values()}.items()])
+                    {**(self._values() if callable(self._values) else self._values),
+                     **self._loop_values, **self.drops.values()}.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self._node.get_clock().now().to_msg()
         self._publisher.publish(array)

@@ -151,9 +151,18 @@ def common_arguments(options: argparse.Namespace) -> List[str]:
 
 
 def package_loop(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[str, Any]:
-    """Run plant, reference and controller in real time; return the controller's latencies."""
-    specs = run_nodes(1, mode='realtime', control_period=options.period,
-                      **scheduling_parameters(options))
+    """
+    Run plant, reference and controller in real time; return the controller's latencies.
+
+    With a priority, the plant and the reference run one below the controller: the plant
+    stands for the cart's hardware, which on a real cart is not on the controller's CPUs, and
+    the controller is the loop that ros2_control would give the priority.
+    """
+    specs = [NodeSpec(spec.kind, spec.namespace, dict(
+                spec.parameters, realtime_priority=max(0, options.priority - 1))
+                if spec.kind != 'controller' else spec.parameters, spec.remaps)
+             for spec in run_nodes(1, mode='realtime', control_period=options.period,
+                                   **scheduling_parameters(options))]
     processes = []
     try:
         for spec in specs:

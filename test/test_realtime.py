@@ -259,3 +259,18 @@ def test_controller_warns_when_a_period_runs_later_than_the_gains_allow(controll
     # The periods the stall took are counted as missed once its window closes.
     bench.spin(lambda: any(int(status_values(status).get('timer_missed_periods_total', 0)) >= 30
                            for status in controller_statuses(bench)))
+
+
+def test_the_nodes_clock_read_fast_is_the_nodes_clock(ros_context):
+    """now_ns is the system clock, or /clock's time once use_sim_time is set, as now() is."""
+    controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME)
+    try:
+        before = controller.get_clock().now().nanoseconds
+        fast = controller.now_ns()
+        after = controller.get_clock().now().nanoseconds
+        assert before <= fast <= after
+        controller.set_parameters([Parameter('use_sim_time', value=True)])
+        # No /clock heard yet: sim time is zero, for now() and for now_ns alike.
+        assert controller.now_ns() == controller.get_clock().now().nanoseconds == 0
+    finally:
+        controller.destroy_node()

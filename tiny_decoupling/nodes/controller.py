@@ -203,7 +203,7 @@ class ControllerNode(ConfiguredNode):
 
         Odometry of the axle centre is converted to point c with the controller's com_offset.
         """
-        now = (lambda: self.get_clock().now().nanoseconds) if self._realtime else (lambda: None)
+        now = self.now_ns if self._realtime else (lambda: None)
         parsed = self.diagnostics.take(guard.name, data, self._readers[guard.name],
                                        lambda *fields: guard.check(*fields, now()))
         if parsed is None:
@@ -256,7 +256,7 @@ class ControllerNode(ConfiguredNode):
 
     def _on_timer(self) -> None:
         """Realtime: run one control period with the newest inputs, or hold if stale."""
-        now = self.get_clock().now().nanoseconds
+        now = self.now_ns()
         timeout = self.configuration.input_timeout
         if self._odometry_guard.age(now) > timeout or self._reference_guard.age(now) > timeout:
             ages = {'odom': self._odometry_guard.age(now),

@@ -325,7 +325,7 @@ class PlantNode(ConfiguredNode):
         realtime = self.configuration.mode == 'realtime'
         reference = self.diagnostics.take(
             'reference', data, self._read_reference, lambda *fields: self._reference_guard.check(
-                *fields, self.get_clock().now().nanoseconds if realtime else self.sim_time_ns))
+                *fields, self.now_ns() if realtime else self.sim_time_ns))
         if reference is not None:
             self._reference_position = reference[1][:2]
 
@@ -476,7 +476,7 @@ class PlantNode(ConfiguredNode):
 
     def _publish_measurement(self) -> None:
         """Realtime: measure the cart, and publish what sensor_delay lets out now."""
-        now = self.get_clock().now().nanoseconds
+        now = self.now_ns()
         measured = self._measure(now)
         if self._delay is not None:
             self._delay.push(now, measured)

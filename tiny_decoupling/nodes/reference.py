@@ -339,7 +339,7 @@ class ReferenceNode(ConfiguredNode):
                 event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _: None))
             self.create_subscription(Path, 'path', self._on_path, _VOLATILE_PATH_QOS, raw=True)
         if self.get_parameter('mode').value == 'realtime':
-            self._started_ns = self.get_clock().now().nanoseconds
+            self._started_ns = self.now_ns()
             loop = self.create_loop_timer(1.0 / self.get_parameter('publish_rate').value,
                                           self._on_timer)
             self.diagnostics.watch('timer', loop)
@@ -349,7 +349,7 @@ class ReferenceNode(ConfiguredNode):
     def _reference_time(self) -> float:
         """Return the reference's time now (s): of the newest tick, or since the start."""
         if self._started_ns is not None:
-            return (self.get_clock().now().nanoseconds - self._started_ns) * 1e-9
+            return (self.now_ns() - self._started_ns) * 1e-9
         return 0.0 if self._last_tick is None else self._last_tick * 1e-9
 
     def _on_command(self, stream: str, data: bytes, twist_of: Any) -> None:
@@ -388,7 +388,7 @@ class ReferenceNode(ConfiguredNode):
 
     def _on_timer(self) -> None:
         """Realtime: the reference at the time since this node started, stamped now."""
-        now = self.get_clock().now().nanoseconds
+        now = self.now_ns()
         self._publish_at(now, (now - self._started_ns) * 1e-9)
 
     def _on_clock(self, data: bytes) -> None:

@@ -155,6 +155,25 @@ class ConfiguredNode(Node):
         self.add_on_set_parameters_callback(self._validate_change)
         self.add_post_set_parameters_callback(self._apply_change)
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        # The node's clock is the system clock unless use_sim_time gives it /clock's time.
+        self._sim_time = self.get_parameter('use_sim_time').value
+        self.add_post_set_parameters_callback(self._follow_sim_time)
+
+    def _follow_sim_time(self, changes: List[RclpyParameter]) -> None:
+        for parameter in changes:
+            if parameter.name == 'use_sim_time':
+                self._sim_time = bool(parameter.value)
+
+    def now_ns(self) -> int:
+        """
+        Return the node's clock's time now (ns), as ``get_clock().now().nanoseconds``.
+
+        Without use_sim_time that clock is the system clock, read here directly: rclpy's
+        ``now()`` takes some 5-15 µs for its Time object, a loop reads it every period.
+        """
+        if self._sim_time:
+            return self.get_clock().now().nanoseconds
+        return time.time_ns()
 
     def _apply_scheduling(self) -> None:
         """Schedule the process as the scheduling parameters ask, if the node has them."""

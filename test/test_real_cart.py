@@ -9,11 +9,10 @@ the friction; the ground truth is recorded apart.
 import json
 import math
 from pathlib import Path
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from sim_runs import sim_main, sim_summary
 
 from tiny_decoupling.bags.reader import read_messages
 from tiny_decoupling.bench.effects import EFFECTS, table, variants
@@ -32,12 +31,8 @@ CART = CartParameters(mass=30.0, inertia=2.2, wheel_radius=0.1, half_track=0.25,
 
 
 def sim(params_file, duration, out, *options):
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params_file),
-         '--duration', str(duration), '--out', str(out), '--in-process', *options],
-        capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return json.loads((out / 'summary.json').read_text())
+    """Run sim composed (--in-process) in this process; return its summary."""
+    return sim_summary(params_file, duration, out, '--in-process', *options)
 
 
 class WithFriction:
@@ -109,11 +104,7 @@ def test_the_papers_gains_do_not_hold_on_the_real_cart(tmp_path):
     document['controller']['ros__parameters'].update(k0=1000.0, k1=100.0)
     params = tmp_path / 'paper_gains.yaml'
     params.write_text(yaml.safe_dump(document))
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params),
-         '--duration', '2', '--out', str(tmp_path / 'out'), '--in-process'],
-        capture_output=True, text=True, timeout=300)
-    assert result.returncode == 1
+    assert sim_main(params, 2, tmp_path / 'out', '--in-process') == 1
     assert json.loads((tmp_path / 'out' / 'summary.json').read_text())['diverged']
 
 

@@ -6,12 +6,13 @@ The controller starts with a rough model of config/real_cart.yaml's cart (mass a
 the circle is then tracked with the wrong model and with the identified one.
 """
 
-import json
+from contextlib import redirect_stdout
+import io
 from pathlib import Path
-import subprocess
-import sys
 
 import pytest
+from sim_runs import sim_summary
+from tiny_decoupling.tools import identify
 import yaml
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
@@ -20,17 +21,9 @@ TRUTH = {'mass': 30.0, 'reduced_inertia': 2.2 - 30.0 * 0.2 ** 2, 'linear_frictio
 MODEL = ('mass', 'inertia', 'linear_friction', 'angular_friction', 'coulomb_friction')
 
 
-def run(*arguments):
-    result = subprocess.run([sys.executable, '-m', *arguments], capture_output=True,
-                            text=True, timeout=300)
-    return result
-
-
 def sim(params_file, duration, out):
-    result = run('tiny_decoupling.tools.sim', '--params-file', str(params_file), '--duration',
-                 str(duration), '--out', str(out), '--in-process')
-    assert result.returncode == 0, result.stderr[-3000:]
-    return json.loads((out / 'summary.json').read_text())
+    """Run sim composed (--in-process) in this process; return its summary."""
+    return sim_summary(params_file, duration, out, '--in-process')
 
 
 def with_controller_model(tmp_path, name, model):
@@ -45,11 +38,13 @@ def with_controller_model(tmp_path, name, model):
 def identified(tmp_path_factory):
     out = tmp_path_factory.mktemp('identify')
     sim(CONFIG / 'excitation.yaml', 30.0, out / 'excitation')
-    result = run('tiny_decoupling.tools.identify', str(out / 'excitation' / 'bag'),
-                 '--wheel-radius', '0.1', '--half-track', '0.25', '--com-offset', '0.2',
-                 '--out', str(out / 'identified.yaml'))
-    assert result.returncode == 0, result.stderr
-    return out, result.stdout
+    table = io.StringIO()
+    with redirect_stdout(table):
+        code = identify.main([str(out / 'excitation' / 'bag'), '--wheel-radius', '0.1',
+                              '--half-track', '0.25', '--com-offset', '0.2',
+                              '--out', str(out / 'identified.yaml')])
+    assert code == 0
+    return out, table.getvalue()
 
 
 def estimates(table):

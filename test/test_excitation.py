@@ -141,19 +141,29 @@ def test_the_reference_is_a_cart_point_c_ahead_of_its_axle(reverse):
 def test_the_motion_is_the_integral_of_its_speeds(reverse):
     """The table against RK4 of x, y, theta from the analytic v(t), w(t), 1 ms steps."""
     reference = Excitation(reverse=reverse, initial_pose=(0.5, 0.5, -1.0), com_offset=0.3)
+    dt = 1e-3
+    steps = int(round((RAMP + reference.period + 2.0) / dt))
 
     def speeds(t):
-        envelope = ramp_envelope(np.array([t]), RAMP)[0][0]
-        return tuple(envelope * (signal.mean + sum(
-            a * math.sin(2 * math.pi * f * t + phi) for f, a, phi in zip(*signal[:3])))
-            for signal in (reference.speed, reference.turn_rate))
+        """Return the analytic v and w at the times ``t`` (an array), as rows."""
+        envelope = ramp_envelope(t, RAMP)[0]
+        rows = []
+        for signal in (reference.speed, reference.turn_rate):
+            total = 0
+            for f, a, phi in zip(*signal[:3]):
+                total = total + a * np.sin(2 * math.pi * f * t + phi)
+            rows.append((envelope * (signal.mean + total)).tolist())
+        return rows
 
+    # Each step's speeds at its start, middle and end, for all the steps at once.
+    start = np.arange(steps) * dt
+    (v0s, w0s), (vms, wms), (v1s, w1s) = (speeds(start + offset)
+                                          for offset in (0.0, dt / 2, dt))
     state = reference.state(0.0)
     x, y, theta = state.x, state.y, state.theta
-    dt = 1e-3
-    for k in range(int(round((RAMP + reference.period + 2.0) / dt))):
+    for k in range(steps):
         t = k * dt
-        (v0, w0), (vm, wm), (v1, w1) = speeds(t), speeds(t + dt / 2), speeds(t + dt)
+        v0, w0, vm, wm, v1, w1 = v0s[k], w0s[k], vms[k], wms[k], v1s[k], w1s[k]
         k1 = (v0 * math.cos(theta), v0 * math.sin(theta), w0)
         k2 = (vm * math.cos(theta + dt / 2 * k1[2]), vm * math.sin(theta + dt / 2 * k1[2]), wm)
         k3 = (vm * math.cos(theta + dt / 2 * k2[2]), vm * math.sin(theta + dt / 2 * k2[2]), wm)

@@ -10,14 +10,12 @@ identifies its bag.
 """
 
 import math
-import os
 from pathlib import Path
 import struct
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from sim_runs import sim_summary
 from tiny_decoupling.bags.cdr import Float64PairWriter, JointStateWriter, OdometryWriter
 from tiny_decoupling.bags.indexed import read_topic_messages
 from tiny_decoupling.bags.reader import read_messages
@@ -388,17 +386,10 @@ def test_a_sim_run_of_the_real_cart_is_identified(tmp_path):
         controller[name] *= 1.3
     params = tmp_path / 'cart.yaml'
     params.write_text(yaml.safe_dump(document))
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params),
-         '--duration', '10', '--out', str(tmp_path / 'run'), '--in-process'],
-        capture_output=True, text=True, timeout=300, env=dict(os.environ))
-    assert result.returncode == 0, result.stderr
+    sim_summary(params, 10, tmp_path / 'run', '--in-process')
     identified = tmp_path / 'identified.yaml'
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.identify', str(tmp_path / 'run' / 'bag'),
-         *GEOMETRY_ARGUMENTS, '--out', str(identified)],
-        capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
+    assert main([str(tmp_path / 'run' / 'bag'), *GEOMETRY_ARGUMENTS, '--out',
+                 str(identified)]) == 0
     values = yaml.safe_load(identified.read_text())['plant']['ros__parameters']
     assert values['mass'] == pytest.approx(30.0, rel=0.05)
     assert values['inertia'] == pytest.approx(2.2, rel=0.05)

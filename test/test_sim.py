@@ -9,6 +9,7 @@ from mcap.reader import make_reader
 import pytest
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
+from sim_runs import sim_main, sim_summary
 from std_msgs.msg import Float64MultiArray
 from tiny_decoupling.bags.reader import read_messages
 import yaml
@@ -92,8 +93,7 @@ def payloads(bag_dir):
 @pytest.mark.parametrize('composition', [[], ['--in-process']], ids=['processes', 'composed'])
 def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path, composition):
     """Lockstep is deterministic: again, and with the nodes composed in one process."""
-    result = run_sim(tmp_path, *composition)
-    assert result.returncode == 0, result.stderr
+    sim_summary(REPO / 'config' / 'paper.yaml', '1.5', tmp_path, *composition)
     first, second = payloads(paper_run / 'bag'), payloads(tmp_path / 'bag')
     assert sorted(first) == sorted(second)
     for topic in first:
@@ -103,16 +103,13 @@ def test_the_same_configuration_records_the_same_payloads(paper_run, tmp_path, c
 @pytest.mark.parametrize('composition,failure', [
     ([], 'plant exited with code 2'), (['--in-process'], 'plant: ')],
     ids=['processes', 'composed'])
-def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, composition, failure):
+def test_a_node_that_cannot_start_fails_the_run_with_a_reason(tmp_path, capfd, composition,
+                                                              failure):
     params = tmp_path / 'bad.yaml'
     params.write_text((REPO / 'config' / 'paper.yaml').read_text().replace(
         'inertia: 5.0', 'inertia: 10.0', 1))  # the plant's: singular
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(params),
-         '--duration', '1', '--out', str(tmp_path / 'out'), *composition],
-        capture_output=True, text=True, timeout=120)
-    assert result.returncode == 1
-    last = result.stderr.strip().splitlines()[-1]
+    assert sim_main(params, 1, tmp_path / 'out', *composition) == 1
+    last = capfd.readouterr().err.strip().splitlines()[-1]
     assert last.startswith(f'sim: run failed: {failure}') and 'singular' in last
 
 
@@ -124,12 +121,7 @@ def test_physical_cart_with_model_mismatch_friction_and_torque_limits(tmp_path):
     params['controller']['ros__parameters'].update(mass=11.0, inertia=13.5, max_torque=100.0)
     path = tmp_path / 'mismatch.yaml'
     path.write_text(yaml.safe_dump(params))
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file', str(path),
-         '--duration', '4', '--out', str(tmp_path / 'out')],
-        capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    summary = json.loads((tmp_path / 'out' / 'summary.json').read_text())
+    summary = sim_summary(path, 4, tmp_path / 'out', '--in-process')
     assert not summary['diverged']
     assert summary['final_position_error_m'] < 1e-3
     torques = [deserialize_message(data, Float64MultiArray).data

@@ -22,6 +22,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from rosgraph_msgs.msg import Clock
+from sim_runs import sim_summary
 from std_msgs.msg import Float64MultiArray, String
 from tiny_decoupling.bags.playback import BUFFER_MESSAGES, timing_summary
 from tiny_decoupling.bags.reader import read_messages, read_metadata
@@ -97,12 +98,7 @@ def assert_spacing(log_times, intended, timing=None):
 def paper_bag(tmp_path_factory):
     """Record a short sim run of the paper: /clock, /odom, /reference, ... at every step."""
     out = tmp_path_factory.mktemp('paper')
-    result = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
-         str(REPO / 'config' / 'paper.yaml'), '--duration', '0.5', '--out', str(out),
-         '--in-process'],
-        capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
+    sim_summary(REPO / 'config' / 'paper.yaml', 0.5, out, '--in-process')
     return out / 'bag'
 
 

@@ -16,14 +16,16 @@ from pathlib import Path
 import signal
 from typing import Any, Dict, Iterator
 
+# Imported with the test module, not by the first run: a run inside a test that takes a
+# snapshot of sys.modules (pytester) would have them, and numpy with them, unloaded after it.
+from tiny_decoupling.tools import plot, sim
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @contextmanager
 def without_figures() -> Iterator[None]:
     """Have sim make no figures, and give back the signal handlers it takes."""
-    from tiny_decoupling.tools import plot
-
     handlers = {number: signal.getsignal(number) for number in STOP_SIGNALS}
     make_figures = plot.make_figures
     plot.make_figures = lambda *_, **__: []
@@ -37,8 +39,6 @@ def without_figures() -> Iterator[None]:
 
 def sim_main(params_file, duration, out, *options) -> int:
     """Run sim's main on these arguments, without figures; return its exit code."""
-    from tiny_decoupling.tools import sim
-
     with without_figures():
         return sim.main(['--params-file', str(params_file), '--duration', str(duration),
                          '--out', str(out), *options])

@@ -7,10 +7,8 @@ registers (entry point ``pytest11``), not from the package's own conftest.
 """
 
 from pathlib import Path
-import subprocess
-import sys
 
-from tiny_decoupling import EXECUTABLES
+from sim_runs import sim_summary
 
 pytest_plugins = ['pytester']
 
@@ -125,11 +123,7 @@ def test_the_controller_answers_a_recorded_run(ros_context, executor, topic_prob
 
 
 def test_a_recorded_run_replayed_into_the_controller_under_test(pytester, tmp_path):
-    run = subprocess.run(
-        [sys.executable, '-m', EXECUTABLES['sim'], '--params-file', str(CONFIG / 'paper.yaml'),
-         '--duration', '0.5', '--in-process', '--out', str(tmp_path / 'run')],
-        capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
+    sim_summary(CONFIG / 'paper.yaml', 0.5, tmp_path / 'run', '--in-process')
     pytester.makepyfile(test_replay_into_controller=REPLAY_TEST.format(
         bag=tmp_path / 'run' / 'bag', steps=500))
     result = pytester.runpytest_subprocess('-p', 'no:cacheprovider')

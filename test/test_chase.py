@@ -20,8 +20,9 @@ from tiny_decoupling.tools.recorder import Recorder
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = str(REPO / 'config' / 'chase.yaml')
-DURATION = 6.0
-STEPS = 6000
+# The chaser is within 1 cm from 1.1 s on (2.5 mm, the paper law's lag): its last second.
+DURATION = 3.0
+STEPS = 3000
 TOPICS = {
     '/clock': 'rosgraph_msgs/msg/Clock',
     '/cart1/odom': 'nav_msgs/msg/Odometry',
@@ -72,4 +73,4 @@ def test_second_cart_on_the_circle_is_chased_by_the_first(
     errors = {stamp: math.dist(pose[:2], poses['/cart2/odom'][stamp][:2])
               for stamp, pose in poses['/cart1/odom'].items()}
     assert errors[0] > 1.0  # the chaser starts elsewhere
-    assert max(error for stamp, error in errors.items() if stamp >= 5_000_000_000) <= 0.01
+    assert max(error for stamp, error in errors.items() if stamp >= 2_000_000_000) <= 0.01

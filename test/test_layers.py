@@ -8,6 +8,8 @@ every package the code imports.
 """
 
 import ast
+import json
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -41,15 +43,54 @@ def imports(path):
     return names
 
 
-@pytest.mark.parametrize('module', modules('core') + modules('bags'))
-def test_core_and_bags_modules_import_without_rclpy(module):
-    check = (f'import sys, {module}; '
-             "loaded = sorted(m for m in sys.modules if m.split('.')[0] in "
-             "('rclpy', 'rosidl_runtime_py', 'rpyutils')); "
-             'assert not loaded, loaded')
-    result = subprocess.run([sys.executable, '-c', check], cwd=REPOSITORY,
-                            capture_output=True, text=True, timeout=60)
+# Imports each module named on its command line in a fresh fork of an interpreter that has
+# loaded numpy only (one interpreter start for them all), and prints, a JSON line a module,
+# the ROS modules it loaded, or the error it raised.
+FORKED_IMPORTS = """
+import json, os, sys, traceback
+import numpy
+for module in sys.argv[1:]:
+    read, write = os.pipe()
+    child = os.fork()
+    if child == 0:
+        os.close(read)
+        try:
+            __import__(module)
+            found = {'loaded': sorted(m for m in sys.modules if m.split('.')[0] in
+                                      ('rclpy', 'rosidl_runtime_py', 'rpyutils'))}
+        except BaseException:
+            found = {'error': traceback.format_exc()}
+        os.write(write, json.dumps(found).encode())
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read) as stream:
+        found = json.loads(stream.read() or '{"error": "the child said nothing"}')
+    _, status = os.waitpid(child, 0)
+    if status:
+        found = {'error': f'the child ended with status {status}'}
+    print(json.dumps({module: found}), flush=True)
+"""
+ROS_FREE = modules('core') + modules('bags')
+
+
+@pytest.fixture(scope='module')
+def fresh_imports():
+    """Return {module: what importing it in a fresh interpreter loaded} of ROS_FREE."""
+    result = subprocess.run([sys.executable, '-c', FORKED_IMPORTS, *ROS_FREE], cwd=REPOSITORY,
+                            capture_output=True, text=True, timeout=120,
+                            env=dict(os.environ, OPENBLAS_NUM_THREADS='1'))
     assert result.returncode == 0, result.stderr
+    found = {}
+    for line in result.stdout.splitlines():
+        found.update(json.loads(line))
+    return found
+
+
+@pytest.mark.parametrize('module', ROS_FREE)
+def test_core_and_bags_modules_import_without_rclpy(fresh_imports, module):
+    found = fresh_imports[module]
+    assert 'error' not in found, found.get('error')
+    assert not found['loaded'], found['loaded']
 
 
 @pytest.mark.parametrize('layer', LAYERS)

@@ -21,6 +21,9 @@ from typing import Sequence, Tuple
 OdometryFields = Tuple[int, Tuple[float, float], Tuple[float, float, float, float],
                        Tuple[float, float, float]]
 
+# The same, flat: (stamp_ns, x, y, qx, qy, qz, qw, v_x, v_y, w).
+FlatOdometryFields = Tuple[int, float, float, float, float, float, float, float, float, float]
+
 _ENCAPSULATION_LE = b'\x00\x01\x00\x00'
 _HEADER = 4  # alignment is counted from the end of the encapsulation header
 
@@ -74,12 +77,13 @@ class OdometryReader:
     Read the fields of serialized nav_msgs/Odometry messages that the loop uses.
 
     The offset of the pose depends on the two frame-id strings; a reader remembers the frame
-    ids of the last message and finds the fields of the next with the same ids at once.
+    ids of the last message and finds the fields of the next with the same ids at once, with
+    one struct for the stamp and the fields.
     """
 
     def __init__(self):
         self._frames = None  # bytes from frame_id's length to the pose, of the last message
-        self._offset = 0
+        self._whole = None  # the remembered layout's struct: stamp, then pose and twist
 
     def read(self, data: bytes) -> OdometryFields:
         """
@@ -88,21 +92,32 @@ class OdometryReader:
         They are ``(stamp_ns, (x, y), (qx, qy, qz, qw), (v_x, v_y, w))``: the stamp, the
         position and orientation of the pose, the twist's forward, lateral and yaw rates.
         """
-        offset = self._offset
-        if data[:2] != b'\x00\x01' or data[_HEADER + 8:offset] != self._frames:
+        stamp, x, y, qx, qy, qz, qw, v_x, v_y, w = self.read_flat(data)
+        return stamp, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
+
+    def read_flat(self, data: bytes) -> FlatOdometryFields:
+        """
+        Return :meth:`read`'s fields as one flat tuple, or raise ValueError.
+
+        That is ``(stamp_ns, x, y, qx, qy, qz, qw, v_x, v_y, w)``, for readers that use each
+        field at once.
+        """
+        whole = self._whole
+        if (whole is not None and len(data) >= whole.size and data.startswith(b'\x00\x01')
+                and data.startswith(self._frames, _HEADER + 8)):
+            sec, nanosec, x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = whole.unpack_from(data)
+        else:
             offset = self._layout(data)
-        elif len(data) < offset + _ODOMETRY_BODY:
-            raise ValueError('odometry is truncated')
-        try:
-            order = data[1]
-            sec, nanosec = _STAMP[order].unpack_from(data, _HEADER)
-            x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = _POSE_TWIST[order].unpack_from(
-                data, offset)
-        except struct.error:
-            raise ValueError('odometry is truncated') from None
+            try:
+                order = data[1]
+                sec, nanosec = _STAMP[order].unpack_from(data, _HEADER)
+                x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = _POSE_TWIST[order].unpack_from(
+                    data, offset)
+            except struct.error:
+                raise ValueError('odometry is truncated') from None
         if sec < 0 or nanosec >= 1_000_000_000:
             raise ValueError(f'odometry stamp ({sec} s, {nanosec} ns) is not a time')
-        return sec * 1_000_000_000 + nanosec, (x, y), (qx, qy, qz, qw), (v_x, v_y, w)
+        return sec * 1_000_000_000 + nanosec, x, y, qx, qy, qz, qw, v_x, v_y, w
 
     def _layout(self, data):
         try:
@@ -110,7 +125,9 @@ class OdometryReader:
         except struct.error:
             raise ValueError('odometry is truncated') from None
         if data[1] == 1:  # the little-endian layout is the one remembered
-            self._frames, self._offset = bytes(data[_HEADER + 8:offset]), offset
+            self._frames = bytes(data[_HEADER + 8:offset])
+            # As long as a whole message: a truncated one is refused as such.
+            self._whole = struct.Struct(f'<{_HEADER}xiI{offset - _HEADER - 8}x7d288x6d288x')
         return offset
 
 
@@ -121,8 +138,10 @@ def read_odometry(data: bytes) -> OdometryFields:
 
 def read_stamp(data: bytes) -> int:
     """Return header.stamp (or a Clock's clock) of a serialized message, in nanoseconds."""
+    if len(data) < 8 or data[0] != 0 or data[1] not in (0, 1):  # _byte_order, inlined
+        raise ValueError('not a plain CDR message')
     try:
-        sec, nanosec = _STAMP[_byte_order(data)].unpack_from(data, _HEADER)
+        sec, nanosec = _STAMP[data[1]].unpack_from(data, _HEADER)
     except struct.error:
         raise ValueError('message is truncated') from None
     if sec < 0 or nanosec >= 1_000_000_000:
@@ -242,10 +261,7 @@ class JointStateWriter:
     def pack(self, stamp_ns: int, position: Sequence[float], velocity: Sequence[float],
              effort: Sequence[float]) -> bytes:
         """Return a joint state at ``stamp_ns``; each array has one entry per name."""
-        head, *arrays = self._parts
-        values = []
-        for prefix, array in zip(arrays, (position, velocity, effort)):
-            values.append(prefix)
-            values.extend(array)
-        return self._struct.pack(_ENCAPSULATION_LE, *divmod(stamp_ns, 1_000_000_000), head,
-                                 *values)
+        head, positions, velocities, efforts = self._parts
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        return self._struct.pack(_ENCAPSULATION_LE, sec, nanosec, head, positions, *position,
+                                 velocities, *velocity, efforts, *effort)

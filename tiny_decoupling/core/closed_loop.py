@@ -12,10 +12,12 @@ import math
 import numpy as np
 
 from tiny_decoupling.core.control import IoLinearizationLaw, PaperLaw, saturate, world_velocity
+from tiny_decoupling.core.guards import (
+    implausible, MAX_PLAUSIBLE_POSITION, MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE)
 from tiny_decoupling.core.model import CartIntegrator, CartParameters
 from tiny_decoupling.core.trajectory import AxleCurve, Circle
 
-__all__ = ['ClosedLoopResult', 'divergence', 'run_closed_loop']
+__all__ = ['ClosedLoopResult', 'divergence', 'run_closed_loop', 'state_fault']
 
 
 @dataclass
@@ -85,3 +87,29 @@ def divergence(state: Sequence[float], reference_pose: Sequence[float],
     if max_position_error and error > max_position_error:
         return f'position error {error:.4g} m exceeds max_position_error {max_position_error:g} m'
     return ''
+
+
+def state_fault(state: Sequence[float], reference_position: Sequence[float] | None,
+                max_position_error: float, com_offset: float) -> str:
+    """
+    Say why a simulated cart must stop ('' if it goes on), for every control period.
+
+    That is :func:`divergence` from ``reference_position`` (the state alone while there is
+    none), or else :func:`~tiny_decoupling.core.guards.implausible` of the state's pose and
+    twist (v, d w, w) of point c.
+    """
+    x, y, theta, v, w = state
+    lateral = com_offset * w
+    # One chained test for a cart that goes on (NaN fails it); the reason is worked out only
+    # for one that stops.
+    if (-MAX_PLAUSIBLE_POSITION <= x <= MAX_PLAUSIBLE_POSITION
+            and -MAX_PLAUSIBLE_POSITION <= y <= MAX_PLAUSIBLE_POSITION
+            and -MAX_PLAUSIBLE_SPEED <= v <= MAX_PLAUSIBLE_SPEED
+            and -MAX_PLAUSIBLE_SPEED <= lateral <= MAX_PLAUSIBLE_SPEED
+            and -MAX_PLAUSIBLE_TURN_RATE <= w <= MAX_PLAUSIBLE_TURN_RATE
+            and -math.inf < theta < math.inf
+            and (not max_position_error or reference_position is None or math.hypot(
+                x - reference_position[0], y - reference_position[1]) <= max_position_error)):
+        return ''
+    return (divergence(state, reference_position or (x, y), max_position_error)
+            or implausible((x, y, theta), (v, lateral, w)))

@@ -33,7 +33,7 @@ def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
     A float for a float, so that the laws pay no numpy call a step; an array gets the very
     same values.
     """
-    if isinstance(angle, float) or not isinstance(angle, (np.ndarray, list, tuple)):
+    if type(angle) is float or not isinstance(angle, (np.ndarray, list, tuple)):
         wrapped = math.remainder(angle, _TWO_PI)
         return math.pi if wrapped == -math.pi else wrapped
     # fmod is exact, and so is the shift by 2 pi of a remainder beyond pi (Sterbenz).
@@ -65,13 +65,15 @@ def reference_acceleration(pose: Sequence[float], twist: Sequence[float],
     q_ddot = R(theta) (a_x - w v_y, a_y + w v_x), theta_ddot = alpha. Without an earlier
     twist (``previous`` None or ``dt`` <= 0) the rates are taken as zero.
     """
+    v_x, v_y, w = twist
     if previous is None or dt <= 0.0:
-        rates = (0.0, 0.0, 0.0)
+        a_x, a_y, alpha = 0.0 - w * v_y, 0.0 + w * v_x, 0.0
     else:
-        rates = tuple((now - before) / dt for now, before in zip(twist, previous))
-    a_x, a_y = rates[0] - twist[2] * twist[1], rates[1] + twist[2] * twist[0]
+        a_x = (v_x - previous[0]) / dt - w * v_y
+        a_y = (v_y - previous[1]) / dt + w * v_x
+        alpha = (w - previous[2]) / dt
     c, s = math.cos(pose[2]), math.sin(pose[2])
-    return (a_x * c - a_y * s, a_x * s + a_y * c, rates[2])
+    return (a_x * c - a_y * s, a_x * s + a_y * c, alpha)
 
 
 def delay_margin(k0: float, k1: float) -> float:
@@ -159,11 +161,12 @@ class PaperLaw:
         p = self.params
         m, d, inertia = p.mass, p.com_offset, p.inertia
         k0, k1 = self.k0, self.k1
-        q_r = reference.pose
-        q_dot_r = world_velocity(q_r, reference.twist)
-        u0 = k0 * (q_r[0] - q[0]) + k1 * (q_dot_r[0] - q_dot[0])
-        u1 = k0 * (q_r[1] - q[1]) + k1 * (q_dot_r[1] - q_dot[1])
-        u2 = k0 * wrap_angle(q_r[2] - q[2]) + k1 * (q_dot_r[2] - q_dot[2])
+        x_r, y_r, theta_r = reference.pose
+        v_r, lateral_r, w_r = reference.twist
+        c_r, s_r = math.cos(theta_r), math.sin(theta_r)  # q_dot_r: world_velocity, inlined
+        u0 = k0 * (x_r - q[0]) + k1 * (v_r * c_r - lateral_r * s_r - q_dot[0])
+        u1 = k0 * (y_r - q[1]) + k1 * (v_r * s_r + lateral_r * c_r - q_dot[1])
+        u2 = k0 * wrap_angle(theta_r - q[2]) + k1 * (w_r - q_dot[2])
         if self.feedforward:
             a = reference.acceleration
             u0, u1, u2 = u0 + a[0], u1 + a[1], u2 + a[2]

@@ -28,6 +28,14 @@ MAX_PLAUSIBLE_TURN_RATE = 1e3  # rad/s
 
 def implausible(pose: Sequence[float], twist: Sequence[float]) -> str:
     """Say why a planar pose and body twist cannot describe a cart ('' if they can)."""
+    # One chained test for what every message of the loop is (NaN fails it too); which bound
+    # a value breaks is worked out only then.
+    if (-MAX_PLAUSIBLE_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
+            and -MAX_PLAUSIBLE_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
+            and -MAX_PLAUSIBLE_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
+            and -MAX_PLAUSIBLE_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
+            and -MAX_PLAUSIBLE_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
+        return ''
     if not (abs(pose[0]) <= MAX_PLAUSIBLE_POSITION and abs(pose[1]) <= MAX_PLAUSIBLE_POSITION):
         return (f'position ({pose[0]:.3g}, {pose[1]:.3g}) m is beyond '
                 f'{MAX_PLAUSIBLE_POSITION:g} m of the origin')
@@ -75,17 +83,21 @@ class InputGuard:
                 return f"{self.name} stamp is {lead:.3f} s ahead of this node's clock"
             if -lead > self.horizon:
                 return f'{self.name} stamp is {-lead:.3f} s old'
-        if self.latest is not None:
-            latest_ns, latest_pose, latest_twist = self.latest
+        latest = self.latest
+        if latest is not None:
+            latest_ns, latest_pose, latest_twist = latest
             if self.ordered and stamp_ns <= latest_ns:
                 return f'{self.name} is older than the newest one (late or out of order)'
-            silence = ((stamp_ns if now_ns is None else now_ns) - latest_ns) * 1e-9
-            if self.max_jump and silence <= self.horizon:
+            max_jump = self.max_jump
+            if max_jump and ((stamp_ns if now_ns is None else now_ns) - latest_ns) * 1e-9 <= (
+                    self.horizon):
                 dt = (stamp_ns - latest_ns) * 1e-9
-                velocity = world_velocity(latest_pose, latest_twist)
-                jump = math.hypot(pose[0] - latest_pose[0] - velocity[0] * dt,
-                                  pose[1] - latest_pose[1] - velocity[1] * dt)
-                if jump > self.max_jump:
+                # Where the newest one was heading: its world velocity (world_velocity).
+                theta, v_x, v_y = latest_pose[2], latest_twist[0], latest_twist[1]
+                c, s = math.cos(theta), math.sin(theta)
+                jump = math.hypot(pose[0] - latest_pose[0] - (v_x * c - v_y * s) * dt,
+                                  pose[1] - latest_pose[1] - (v_x * s + v_y * c) * dt)
+                if jump > max_jump:
                     return (f'{self.name} jumped by {jump:.3g} m from where the last one was '
                             'heading')
         self.latest = (stamp_ns, pose, twist)

@@ -48,24 +48,31 @@ class Circle:
     # Checked by make_reference only: a Circle built directly takes what it always took.
     _limits = {'com_offset': '>= 0'}
 
-    def sample(self, t: float) -> ReferenceSample:
-        """Return the reference at time t (s)."""
+    @cached_property
+    def _constants(self) -> tuple:
+        """Return what :meth:`sample` needs that does not change with t (the fields are frozen)."""
         x0, y0, th0 = self.initial_pose
         v, w, d = self.linear_velocity, self.angular_velocity, self.com_offset
+        turning = abs(w) > 1e-12
+        return (th0, w, d, v, turning, x0 - d * math.cos(th0), y0 - d * math.sin(th0),
+                v / w if turning else 0.0, math.sin(th0), math.cos(th0), (v, d * w, w),
+                -v * w, d * w * w, v * w, x0, y0)
+
+    def sample(self, t: float) -> ReferenceSample:
+        """Return the reference at time t (s)."""
+        (th0, w, d, v, turning, ax0, ay0, radius, s0, c0, twist, minus_vw, dww, vw, x0,
+         y0) = self._constants
         th = th0 + w * t
         c, s = math.cos(th), math.sin(th)
         # Axle centre, then point c ahead of it.
-        if abs(w) > 1e-12:
-            ax = x0 - d * math.cos(th0) + v / w * (s - math.sin(th0))
-            ay = y0 - d * math.sin(th0) - v / w * (c - math.cos(th0))
+        if turning:
+            ax = ax0 + radius * (s - s0)
+            ay = ay0 - radius * (c - c0)
         else:
             ax = x0 - d * c + v * t * c
             ay = y0 - d * s + v * t * s
-        return ReferenceSample(
-            pose=(ax + d * c, ay + d * s, th),
-            twist=(v, d * w, w),
-            acceleration=(-v * w * s - d * w * w * c, v * w * c - d * w * w * s, 0.0),
-        )
+        return ReferenceSample((ax + d * c, ay + d * s, th), twist,
+                               (minus_vw * s - dww * c, vw * c - dww * s, 0.0))
 
 
 def _as_pose(value) -> tuple:

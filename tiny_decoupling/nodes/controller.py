@@ -23,7 +23,7 @@ import functools
 import importlib
 import math
 import sys
-from typing import Any, Dict, List, Optional, Tuple, Type
+from typing import Any, Callable, Dict, List, Optional, Tuple, Type
 
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray
@@ -155,7 +155,6 @@ class ControllerNode(ConfiguredNode):
         # and the stamps are sim time, which no clock of this node reads.
         self._odometry_guard = InputGuard('odom', ordered=self._realtime)
         self._reference_guard = InputGuard('reference', ordered=self._realtime)
-        self._readers = {'odom': PlanarReader(), 'reference': PlanarReader()}
         self._points = {'odom': self.get_parameter('odom_point').value,
                         'reference': self.get_parameter('reference_point').value}
         self._shaper = TorqueShaper()
@@ -171,7 +170,18 @@ class ControllerNode(ConfiguredNode):
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
+        self._take = {guard.name: self._taker(guard)
+                      for guard in (self._odometry_guard, self._reference_guard)}
         self._gate = self.start_when_matched([(self._publisher, 1)], self._subscribe)
+
+    def _taker(self, guard: InputGuard) -> Callable[[bytes], Optional[Tuple[int, Any, Any]]]:
+        """Return the reader of ``guard``'s stream through Diagnostics.take, judged by it."""
+        if not self._realtime:
+            return self.diagnostics.taker(guard.name, PlanarReader(), guard.check)
+        clock = self.get_clock()
+        return self.diagnostics.taker(
+            guard.name, PlanarReader(),
+            lambda *fields: guard.check(*fields, clock.now().nanoseconds))
 
     def on_configuration(self, configuration: ControllerConfiguration) -> None:
         """Apply changed limits; warn once if the model is not a physical cart."""
@@ -179,6 +189,8 @@ class ControllerNode(ConfiguredNode):
         self._shaper.max_torque = configuration.max_torque
         self._shaper.max_torque_rate = configuration.max_torque_rate
         self._delay_margin = delay_margin(*configuration.gains)
+        self._friction = bool(configuration.coulomb_friction
+                              or any(configuration.viscous_friction))
         if self._realtime:
             for guard, max_jump in ((self._odometry_guard, configuration.max_odometry_jump),
                                     (self._reference_guard, configuration.max_reference_jump)):
@@ -199,11 +211,9 @@ class ControllerNode(ConfiguredNode):
 
         Odometry of the axle centre is converted to point c with the controller's com_offset.
         """
-        now = (lambda: self.get_clock().now().nanoseconds) if self._realtime else (lambda: None)
-        parsed = self.diagnostics.take(guard.name, data, self._readers[guard.name],
-                                       lambda *fields: guard.check(*fields, now()))
-        if parsed is None:
-            return None
+        parsed = self._take[guard.name](data)
+        if parsed is None or self._points[guard.name] == 'c':
+            return parsed
         stamp, pose, twist = parsed
         return (stamp, *to_point_c(self._points[guard.name], pose, twist,
                                    self.configuration.cart.com_offset))
@@ -310,8 +320,9 @@ class ControllerNode(ConfiguredNode):
         config = self.configuration
         try:
             torque = config.law.torque(pose, world_velocity(pose, twist), reference)
-            finite = len(torque) == 2 and all(map(math.isfinite, torque))
-            if finite and (config.coulomb_friction or any(config.viscous_friction)):
+            finite = (len(torque) == 2 and math.isfinite(torque[0])
+                      and math.isfinite(torque[1]))
+            if finite and self._friction:
                 friction = friction_torque(config.cart, reference.twist[0], reference.twist[2],
                                            config.viscous_friction, config.coulomb_friction)
                 torque = (torque[0] + friction[0], torque[1] + friction[1])

@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.bags.cdr import (
     ClockWriter, JointStateWriter, OdometryWriter, read_float64_array, read_stamp)
-from tiny_decoupling.core.closed_loop import divergence
+from tiny_decoupling.core.closed_loop import state_fault
 from tiny_decoupling.core.control import saturate
 from tiny_decoupling.core.frames import POINTS
 from tiny_decoupling.core.guards import implausible, InputGuard
@@ -190,6 +190,7 @@ class PlantNode(ConfiguredNode):
         self.cart = SimulatedCart(config.initial_state, config.integrator(), CartSensors(
             config.cart, get('odom_point').value, seed=get('seed').value))
         self.step_index = 0
+        self._realtime = config.mode == 'realtime'  # read-only
         self._period_ns = int(round(config.control_period * 1e9))
         self._step_ns = self._period_ns * config.publish_every  # sim time of a lockstep step
         self._torque = (0.0, 0.0)  # the command, held
@@ -235,6 +236,12 @@ class PlantNode(ConfiguredNode):
         self._torque_subscription = self.create_control_subscription(
             Float64MultiArray, 'wheel_torques', self._on_torque)
         self.diagnostics = Diagnostics(self)
+        # The reference is judged at the plant's time: sim time in lockstep, the clock's else.
+        clock, guard = self.get_clock(), self._reference_guard
+        self._take_reference = self.diagnostics.taker(
+            'reference', self._read_reference,
+            (lambda *fields: guard.check(*fields, clock.now().nanoseconds)) if self._realtime
+            else (lambda *fields: guard.check(*fields, self.step_index * self._period_ns)))
         for topic in self._followers:
             self.create_control_subscription(
                 Odometry, topic, lambda data, topic=topic: self._on_follower(topic, data))
@@ -284,8 +291,9 @@ class PlantNode(ConfiguredNode):
         return self.step_index * self._period_ns
 
     def _on_torque(self, data: bytes) -> None:
-        self._watch_reference()
-        realtime = self.configuration.mode == 'realtime'
+        if self._reference_subscription is None:
+            self._watch_reference()
+        realtime = self._realtime
         try:
             torque = saturate(wheel_torques(read_float64_array(data)),
                               self.configuration.max_torque)
@@ -321,10 +329,7 @@ class PlantNode(ConfiguredNode):
             self._publish_step()
 
     def _on_reference(self, data: bytes) -> None:
-        realtime = self.configuration.mode == 'realtime'
-        reference = self.diagnostics.take(
-            'reference', data, self._read_reference, lambda *fields: self._reference_guard.check(
-                *fields, self.get_clock().now().nanoseconds if realtime else self.sim_time_ns))
+        reference = self._take_reference(data)
         if reference is not None:
             self._reference_position = reference[1][:2]
 
@@ -357,11 +362,9 @@ class PlantNode(ConfiguredNode):
         """Integrate the N control periods of a lockstep step; return False if the run is over."""
         delay, periods = self._delay, self.configuration.publish_every
         if periods == 1 and delay is None:  # the paper's loop: as fast as it can be
-            self._advance()
-            return not self.done.done()
+            return self._advance()
         for _ in range(periods):
-            self._advance()
-            if self.done.done():
+            if not self._advance():
                 return False
             if delay is not None and delay.measures_at(self.step_index):
                 self._take_measurement()
@@ -374,30 +377,33 @@ class PlantNode(ConfiguredNode):
         if now % self._step_ns:  # a tick, for the reference the controller pairs it with
             self._clock_publisher.publish(self._clock_message.pack(now))
 
-    def _advance(self) -> None:
-        """Integrate one control period with the held torque; stop if the run is over."""
+    def _advance(self) -> bool:
+        """Integrate one control period with the held torque; return False if the run is over."""
         config = self.configuration
         period = config.control_period
         state = self.cart.advance(self._torque, period)
         self.step_index += 1
         steps = config.steps
-        x, y, theta, v, w = state
-        reason = (divergence(state, self._reference_position or (x, y), config.max_position_error)
-                  or implausible((x, y, theta), (v, config.cart.com_offset * w, w)))
+        reason = state_fault(state, self._reference_position, config.max_position_error,
+                             config.cart.com_offset)
         if reason:
             self.stop_reason = f'diverged at t={self.sim_time_ns * 1e-9:.3f} s: {reason}; stopped'
             self.get_logger().error(self.stop_reason)
             self.diagnostics.report(Diagnostics.ERROR, self.stop_reason)
             self.exit_code = 3
             self.done.set_result('diverged')
-        elif steps and self.step_index >= steps:
-            wall = self.wall_time = time.monotonic() - self._started_at
-            self.get_logger().info(
-                f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
-                f'real time, {wall / steps * 1e6:.0f} us a step); final state x={x:.4f} '
-                f'y={y:.4f} theta={theta:.4f} v={v:.4f} w={w:.4f}')
-            self.diagnostics.report(Diagnostics.OK, f'finished: ran {steps} steps')
-            self.done.set_result('finished')
+            return False
+        if not steps or self.step_index < steps:
+            return True
+        x, y, theta, v, w = state
+        wall = self.wall_time = time.monotonic() - self._started_at
+        self.get_logger().info(
+            f'ran {steps} steps in {wall:.3f} s wall time ({steps * period / wall:.2f}x '
+            f'real time, {wall / steps * 1e6:.0f} us a step); final state x={x:.4f} '
+            f'y={y:.4f} theta={theta:.4f} v={v:.4f} w={w:.4f}')
+        self.diagnostics.report(Diagnostics.OK, f'finished: ran {steps} steps')
+        self.done.set_result('finished')
+        return False
 
     def _start_lockstep(self) -> None:
         """Publish step 0, or follow /clock (a plant that does not own time)."""
@@ -436,22 +442,29 @@ class PlantNode(ConfiguredNode):
         self._unanswered = self.step_index
 
     def _publish_step_when_followers_ready(self) -> None:
-        previous = self.sim_time_ns - self._step_ns
-        if all(stamp >= previous for stamp in self._followers.values()):
-            self._publish_step()
+        followers = self._followers
+        if followers:
+            previous = self.sim_time_ns - self._step_ns
+            if not all(stamp >= previous for stamp in followers.values()):
+                return
+        self._publish_step()
 
     def _publish_step(self) -> None:
         """Publish the current step (lockstep) and wait for its torque."""
         if self._delay is None:
-            measured = self._measure(self.sim_time_ns)
-        else:
+            now = self.step_index * self._period_ns
+            measured = self._measure(now)
+            self._awaiting_torque = True
+            self._published = measured
+            self._publish_state(measured, now)
+            return
+        measured = self._delay.publish()
+        while measured is None:
+            # The delay builds up (LockstepDelay): /clock only, and on with the torque.
+            self._clock_publisher.publish(self._clock_message.pack(self.sim_time_ns))
+            if not self._advance_step():
+                return
             measured = self._delay.publish()
-            while measured is None:
-                # The delay builds up (LockstepDelay): /clock only, and on with the torque.
-                self._clock_publisher.publish(self._clock_message.pack(self.sim_time_ns))
-                if not self._advance_step():
-                    return
-                measured = self._delay.publish()
         self._awaiting_torque = True
         self._published = measured
         self._publish_state(measured, self.sim_time_ns)

@@ -251,6 +251,7 @@ class ReferenceNode(ConfiguredNode):
         self._publisher = self.create_control_publisher(Odometry, 'reference')
         self._path_publisher = self.create_publisher(Path, 'reference_path', LATCHED_QOS)
         self.diagnostics = Diagnostics(self)
+        self._take_tick = self.diagnostics.taker('/clock', read_stamp)
         self._publish_path()
         self.start_when_matched([(self._publisher, get('reference_subscribers').value)],
                                 self._subscribe)
@@ -390,7 +391,7 @@ class ReferenceNode(ConfiguredNode):
         self._publish_at(now, (now - self._started_ns) * 1e-9)
 
     def _on_clock(self, data: bytes) -> None:
-        tick = self.diagnostics.take('/clock', data, read_stamp)
+        tick = self._take_tick(data)
         if tick is None:
             return
         if tick != self._published_ahead:

@@ -262,6 +262,32 @@ class Diagnostics:
             return None
         return message
 
+    def taker(self, stream: str, read: Callable[[bytes], Any],
+              judge: Optional[Callable[..., Optional[str]]] = None) -> Callable[[bytes], Any]:
+        """Return ``take(data)``: :meth:`take` of ``stream``, bound once for every message."""
+        drop = self.drop
+        if judge is None:
+            def take(data: bytes) -> Any:
+                try:
+                    return read(data)
+                except ValueError as error:
+                    drop(stream, str(error))
+                    return None
+            return take
+
+        def take_judged(data: bytes) -> Any:
+            try:
+                message = read(data)
+            except ValueError as error:
+                drop(stream, str(error))
+                return None
+            reason = judge(*message)
+            if reason:
+                drop(stream, reason)
+                return None
+            return message
+        return take_judged
+
     def report(self, level: int, message: str, **values: Any) -> None:
         """
         Set the node's state; publish it at once if the level or the message changed.
@@ -269,7 +295,7 @@ class Diagnostics:
         Cheap enough for every control period: the message is built only when it is
         published.
         """
-        changed = (level, message) != (self._level, self._message)
+        changed = level != self._level or message != self._message
         self._level, self._message, self._values = level, message, values
         if changed:
             self._publish()

@@ -83,6 +83,7 @@ class OdometryReader:
 
     def __init__(self):
         self._frames = None  # bytes from frame_id's length to the pose, of the last message
+        self._pose = 0  # the offset of the pose in it
         self._whole = None  # the remembered layout's struct: stamp, then pose and twist
 
     def read(self, data: bytes) -> OdometryFields:
@@ -103,8 +104,8 @@ class OdometryReader:
         field at once.
         """
         whole = self._whole
-        if (whole is not None and len(data) >= whole.size and data.startswith(b'\x00\x01')
-                and data.startswith(self._frames, _HEADER + 8)):
+        if (whole is not None and len(data) >= whole.size and data[0] == 0 and data[1] == 1
+                and data[_HEADER + 8:self._pose] == self._frames):
             sec, nanosec, x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = whole.unpack_from(data)
         else:
             offset = self._layout(data)
@@ -119,13 +120,41 @@ class OdometryReader:
             raise ValueError(f'odometry stamp ({sec} s, {nanosec} ns) is not a time')
         return sec * 1_000_000_000 + nanosec, x, y, qx, qy, qz, qw, v_x, v_y, w
 
+    def read_planar(self, data: bytes) -> Tuple[int, Tuple[float, float, float],
+                                                Tuple[float, float, float]]:
+        """
+        Return ``(stamp_ns, (x, y, yaw), (v_x, v_y, w))`` of planar odometry, or raise ValueError.
+
+        The yaw is read from the quaternion of a planar pose; a quaternion that is not of
+        unit length, or any non-finite field, is refused (as ``planar_state`` of
+        :mod:`tiny_decoupling.nodes.messages` refuses them). This is what the loop reads every
+        message with: one call, one struct.
+        """
+        whole = self._whole
+        if (whole is not None and len(data) >= whole.size and data[0] == 0 and data[1] == 1
+                and data[_HEADER + 8:self._pose] == self._frames):
+            sec, nanosec, x, y, _, qx, qy, qz, qw, v_x, v_y, _, _, _, w = whole.unpack_from(data)
+            if sec < 0 or nanosec >= 1_000_000_000:
+                raise ValueError(f'odometry stamp ({sec} s, {nanosec} ns) is not a time')
+            stamp = sec * 1_000_000_000 + nanosec
+        else:
+            stamp, x, y, qx, qy, qz, qw, v_x, v_y, w = self.read_flat(data)
+        # A NaN or an infinity in any field makes the sum non-finite.
+        if not math.isfinite(x + y + qx + qy + qz + qw + v_x + v_y + w):
+            raise ValueError('odometry has a non-finite field')
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f'odometry orientation is not a unit quaternion (norm {norm:.6g})')
+        return stamp, (x, y, math.atan2(2.0 * (qw * qz + qx * qy),
+                                        1.0 - 2.0 * (qy * qy + qz * qz))), (v_x, v_y, w)
+
     def _layout(self, data):
         try:
             offset = _odometry_body_offset(data, _byte_order(data))
         except struct.error:
             raise ValueError('odometry is truncated') from None
         if data[1] == 1:  # the little-endian layout is the one remembered
-            self._frames = bytes(data[_HEADER + 8:offset])
+            self._frames, self._pose = bytes(data[_HEADER + 8:offset]), offset
             # As long as a whole message: a truncated one is refused as such.
             self._whole = struct.Struct(f'<{_HEADER}xiI{offset - _HEADER - 8}x7d288x6d288x')
         return offset

@@ -19,6 +19,10 @@ from tiny_decoupling.core.trajectory import AxleCurve, Circle
 
 __all__ = ['ClosedLoopResult', 'divergence', 'run_closed_loop', 'state_fault']
 
+# The plausible bounds' negatives, made once (state_fault runs every control period).
+_MIN_POSITION, _MIN_SPEED, _MIN_TURN_RATE = (
+    -MAX_PLAUSIBLE_POSITION, -MAX_PLAUSIBLE_SPEED, -MAX_PLAUSIBLE_TURN_RATE)
+
 
 @dataclass
 class ClosedLoopResult:
@@ -102,12 +106,12 @@ def state_fault(state: Sequence[float], reference_position: Sequence[float] | No
     lateral = com_offset * w
     # One chained test for a cart that goes on (NaN fails it); the reason is worked out only
     # for one that stops.
-    if (-MAX_PLAUSIBLE_POSITION <= x <= MAX_PLAUSIBLE_POSITION
-            and -MAX_PLAUSIBLE_POSITION <= y <= MAX_PLAUSIBLE_POSITION
-            and -MAX_PLAUSIBLE_SPEED <= v <= MAX_PLAUSIBLE_SPEED
-            and -MAX_PLAUSIBLE_SPEED <= lateral <= MAX_PLAUSIBLE_SPEED
-            and -MAX_PLAUSIBLE_TURN_RATE <= w <= MAX_PLAUSIBLE_TURN_RATE
-            and -math.inf < theta < math.inf
+    if (_MIN_POSITION <= x <= MAX_PLAUSIBLE_POSITION
+            and _MIN_POSITION <= y <= MAX_PLAUSIBLE_POSITION
+            and _MIN_SPEED <= v <= MAX_PLAUSIBLE_SPEED
+            and _MIN_SPEED <= lateral <= MAX_PLAUSIBLE_SPEED
+            and _MIN_TURN_RATE <= w <= MAX_PLAUSIBLE_TURN_RATE
+            and theta - theta == 0.0  # finite
             and (not max_position_error or reference_position is None or math.hypot(
                 x - reference_position[0], y - reference_position[1]) <= max_position_error)):
         return ''

@@ -166,7 +166,10 @@ class PaperLaw:
         c_r, s_r = math.cos(theta_r), math.sin(theta_r)  # q_dot_r: world_velocity, inlined
         u0 = k0 * (x_r - q[0]) + k1 * (v_r * c_r - lateral_r * s_r - q_dot[0])
         u1 = k0 * (y_r - q[1]) + k1 * (v_r * s_r + lateral_r * c_r - q_dot[1])
-        u2 = k0 * wrap_angle(theta_r - q[2]) + k1 * (w_r - q_dot[2])
+        heading_error = math.remainder(theta_r - q[2], _TWO_PI)  # wrap_angle, inlined
+        if heading_error == -math.pi:
+            heading_error = math.pi
+        u2 = k0 * heading_error + k1 * (w_r - q_dot[2])
         if self.feedforward:
             a = reference.acceleration
             u0, u1, u2 = u0 + a[0], u1 + a[1], u2 + a[2]

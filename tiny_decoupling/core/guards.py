@@ -24,17 +24,20 @@ __all__ = ['DropCounter', 'extrapolate', 'implausible', 'InputGuard', 'MAX_PLAUS
 MAX_PLAUSIBLE_POSITION = 1e6   # m from the frame's origin
 MAX_PLAUSIBLE_SPEED = 1e3      # m/s, each linear component of the twist
 MAX_PLAUSIBLE_TURN_RATE = 1e3  # rad/s
+# Their negatives, made once: every message of the loop is tested against both bounds.
+_MIN_POSITION, _MIN_SPEED, _MIN_TURN_RATE = (
+    -MAX_PLAUSIBLE_POSITION, -MAX_PLAUSIBLE_SPEED, -MAX_PLAUSIBLE_TURN_RATE)
 
 
 def implausible(pose: Sequence[float], twist: Sequence[float]) -> str:
     """Say why a planar pose and body twist cannot describe a cart ('' if they can)."""
     # One chained test for what every message of the loop is (NaN fails it too); which bound
     # a value breaks is worked out only then.
-    if (-MAX_PLAUSIBLE_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
-            and -MAX_PLAUSIBLE_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
-            and -MAX_PLAUSIBLE_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
-            and -MAX_PLAUSIBLE_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
-            and -MAX_PLAUSIBLE_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
+    if (_MIN_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
+            and _MIN_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
+            and _MIN_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
+            and _MIN_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
+            and _MIN_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
         return ''
     if not (abs(pose[0]) <= MAX_PLAUSIBLE_POSITION and abs(pose[1]) <= MAX_PLAUSIBLE_POSITION):
         return (f'position ({pose[0]:.3g}, {pose[1]:.3g}) m is beyond '
@@ -74,9 +77,13 @@ class InputGuard:
     def check(self, stamp_ns: int, pose: Sequence[float], twist: Sequence[float],
               now_ns: int | None = None) -> str:
         """Return the reason to refuse this message, or '' to accept it (and remember it)."""
-        reason = implausible(pose, twist)
-        if reason:
-            return f'{self.name} {reason}'
+        # implausible(pose, twist), its test written out.
+        if not (_MIN_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
+                and _MIN_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
+                and _MIN_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
+                and _MIN_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
+                and _MIN_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
+            return f'{self.name} {implausible(pose, twist)}'
         if now_ns is not None:
             lead = (stamp_ns - now_ns) * 1e-9
             if lead > self.max_lead:
@@ -159,7 +166,8 @@ class TorqueShaper:
 
     def shape(self, torque: Sequence[float], dt: float) -> tuple[float, float]:
         """Return the command to send ``dt`` seconds after the last one."""
-        torque = saturate(torque, self.max_torque)
+        if self.max_torque:
+            torque = saturate(torque, self.max_torque)
         if self.max_torque_rate and dt > 0.0:
             step = self.max_torque_rate * dt
             torque = tuple(min(last + step, max(last - step, value))

@@ -331,6 +331,7 @@ class CartIntegrator:
         self.coulomb_friction = float(coulomb_friction)
         self.applied = (0.0, 0.0)
         self._driven = self.actuator_time_constant > 0.0 or self.coulomb_friction > 0.0
+        self._constants_of = None  # the params that _constants are of
 
     def applied_torque(self, command: Sequence[float]) -> tuple[float, float]:
         """Return the torque the wheels get under ``command``: itself, or the lagged one."""
@@ -354,16 +355,44 @@ class CartIntegrator:
         if self._driven:
             return self._driven_step(state, torque, period)
         p = self.params
-        d = p.com_offset
+        if p is not self._constants_of:  # the cart's constants, derived once
+            self._constants_of = p
+            self._constants = (p.com_offset, p.wheel_radius, p.half_track, 1.0 / p.mass,
+                               1.0 / p.reduced_inertia)
+        d, rho, half_track, inv_m, inv_j = self._constants
         b_v, b_w = self.friction
         # Under a held torque the wheel force and yaw moment are constant over the period.
-        force = (torque[0] + torque[1]) / p.wheel_radius
-        moment = p.half_track * (torque[0] - torque[1]) / p.wheel_radius
-        inv_m, inv_j = 1.0 / p.mass, 1.0 / p.reduced_inertia
+        force = (torque[0] + torque[1]) / rho
+        moment = half_track * (torque[0] - torque[1]) / rho
         cos, sin = math.cos, math.sin
         h = period / self.substeps
         half, sixth = 0.5 * h, h / 6.0
         x, y, th, v, w = state
+        if not (b_v or b_w):
+            # Without viscous friction the accelerations a = F / m and b = M / (I - m d^2) are
+            # the same at the four stages: the same RK4, its repeated stages folded (v and w
+            # are then exact).
+            a, b = force * inv_m, moment * inv_j
+            dv, dw = sixth * (a + 2.0 * a + 2.0 * a + a), sixth * (b + 2.0 * b + 2.0 * b + b)
+            half_a, half_b, h_a, h_b = half * a, half * b, h * a, h * b
+            try:
+                for _ in range(self.substeps):
+                    v2, w2 = v + half_a, w + half_b  # the second stage's, and the third's
+                    v4, w4 = v + h_a, w + h_b
+                    th2, th3 = th + half * w, th + half * w2
+                    th4 = th + h * w2
+                    c1, s1, c2, s2 = cos(th), sin(th), cos(th2), sin(th2)
+                    c3, s3, c4, s4 = cos(th3), sin(th3), cos(th4), sin(th4)
+                    x += sixth * ((v * c1 - d * w * s1) + 2.0 * (v2 * c2 - d * w2 * s2)
+                                  + 2.0 * (v2 * c3 - d * w2 * s3) + (v4 * c4 - d * w4 * s4))
+                    y += sixth * ((v * s1 + d * w * c1) + 2.0 * (v2 * s2 + d * w2 * c2)
+                                  + 2.0 * (v2 * s3 + d * w2 * c3) + (v4 * s4 + d * w4 * c4))
+                    th += sixth * (w + 2.0 * w2 + 2.0 * w2 + w4)
+                    v += dv
+                    w += dw
+            except (ValueError, OverflowError):  # cos(inf): the state has blown up
+                return (math.nan,) * 5
+            return (x, y, th, v, w)
         try:
             for _ in range(self.substeps):
                 # Classical RK4, written out: the derivative depends on (theta, v, w) only,

@@ -11,12 +11,12 @@ name from parameter values. No ROS here.
 """
 
 from dataclasses import dataclass, fields
-from functools import cached_property
+from functools import cached_property, partial
 import math
 from typing import NamedTuple
 
-__all__ = ['AxleCurve', 'Circle', 'FigureEight', 'Line', 'make_reference', 'ReferenceSample',
-           'SHAPES', 'Sinusoid']
+__all__ = ['AxleCurve', 'Circle', 'FigureEight', 'Line', 'make_reference', 'new_sample',
+           'ReferenceSample', 'SHAPES', 'Sinusoid']
 
 _TWO_PI = 2.0 * math.pi
 
@@ -27,6 +27,11 @@ class ReferenceSample(NamedTuple):
     pose: tuple          # (x, y, theta) in m, m, rad
     twist: tuple         # (v_x, v_y, w) in the reference's frame, m/s, m/s, rad/s
     acceleration: tuple  # (x_ddot, y_ddot, theta_ddot) in the world frame
+
+
+# new_sample((pose, twist, acceleration)) is ReferenceSample(pose, twist, acceleration) made
+# as a tuple is, without the named tuple's __new__ in Python: a sample is made at every step.
+new_sample = partial(tuple.__new__, ReferenceSample)
 
 
 @dataclass(frozen=True)
@@ -71,8 +76,8 @@ class Circle:
         else:
             ax = x0 - d * c + v * t * c
             ay = y0 - d * s + v * t * s
-        return ReferenceSample((ax + d * c, ay + d * s, th), twist,
-                               (minus_vw * s - dww * c, vw * c - dww * s, 0.0))
+        return new_sample(((ax + d * c, ay + d * s, th), twist,
+                           (minus_vw * s - dww * c, vw * c - dww * s, 0.0)))
 
 
 def _as_pose(value) -> tuple:

@@ -30,10 +30,10 @@ from std_msgs.msg import Float64MultiArray
 
 from tiny_decoupling.bags.cdr import Float64PairWriter
 from tiny_decoupling.core.control import (
-    delay_margin, friction_torque, LAWS, reference_acceleration, world_velocity)
+    delay_margin, friction_torque, LAWS, reference_acceleration)
 from tiny_decoupling.core.frames import POINTS, to_point_c
 from tiny_decoupling.core.guards import extrapolate, InputGuard, TorqueShaper
-from tiny_decoupling.core.trajectory import ReferenceSample
+from tiny_decoupling.core.trajectory import new_sample, ReferenceSample
 from tiny_decoupling.nodes.messages import PlanarReader
 from tiny_decoupling.nodes.runtime import (
     CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
@@ -170,18 +170,36 @@ class ControllerNode(ConfiguredNode):
         self._command = Float64PairWriter()
         self._publisher = self.create_control_publisher(Float64MultiArray, 'wheel_torques')
         self.diagnostics = Diagnostics(self)
-        self._take = {guard.name: self._taker(guard)
-                      for guard in (self._odometry_guard, self._reference_guard)}
+        self._parse_odometry = self._parser(self._odometry_guard)
+        self._parse_reference = self._parser(self._reference_guard)
         self._gate = self.start_when_matched([(self._publisher, 1)], self._subscribe)
 
-    def _taker(self, guard: InputGuard) -> Callable[[bytes], Optional[Tuple[int, Any, Any]]]:
-        """Return the reader of ``guard``'s stream through Diagnostics.take, judged by it."""
-        if not self._realtime:
-            return self.diagnostics.taker(guard.name, PlanarReader(), guard.check)
-        clock = self.get_clock()
-        return self.diagnostics.taker(
-            guard.name, PlanarReader(),
-            lambda *fields: guard.check(*fields, clock.now().nanoseconds))
+    def _parser(self, guard: InputGuard) -> Callable[[bytes], Optional[Tuple[int, Any, Any]]]:
+        """
+        Return ``parse(data)`` of ``guard``'s stream: (stamp, pose, twist) or None (dropped).
+
+        Taken through Diagnostics.take, judged by ``guard``; odometry of the axle centre is
+        converted to point c with the controller's com_offset.
+        """
+        if self._realtime:
+            clock = self.get_clock()
+            take = self.diagnostics.taker(
+                guard.name, PlanarReader().read,
+                lambda *fields: guard.check(*fields, clock.now().nanoseconds))
+        else:
+            # Lockstep inputs are judged by what they say only (see the guards above).
+            take = self.diagnostics.taker(guard.name, PlanarReader().read, guard.check)
+        point = self._points[guard.name]
+        if point == 'c':
+            return take
+
+        def parse(data: bytes) -> Optional[Tuple[int, Any, Any]]:
+            parsed = take(data)
+            if parsed is None:
+                return None
+            stamp, pose, twist = parsed
+            return (stamp, *to_point_c(point, pose, twist, self.configuration.cart.com_offset))
+        return parse
 
     def on_configuration(self, configuration: ControllerConfiguration) -> None:
         """Apply changed limits; warn once if the model is not a physical cart."""
@@ -205,28 +223,15 @@ class ControllerNode(ConfiguredNode):
             self.create_wall_timer(self._period, self._on_timer)
         self.diagnostics.report(Diagnostics.OK, 'waiting for odom and reference')
 
-    def _parse(self, data: bytes, guard: InputGuard) -> Optional[Tuple[int, Any, Any]]:
-        """
-        Return (stamp, pose, twist) of point c of an input ``guard`` accepts, or None (dropped).
-
-        Odometry of the axle centre is converted to point c with the controller's com_offset.
-        """
-        parsed = self._take[guard.name](data)
-        if parsed is None or self._points[guard.name] == 'c':
-            return parsed
-        stamp, pose, twist = parsed
-        return (stamp, *to_point_c(self._points[guard.name], pose, twist,
-                                   self.configuration.cart.com_offset))
-
     def _on_odometry(self, data: bytes) -> None:
-        parsed = self._parse(data, self._odometry_guard)
+        parsed = self._parse_odometry(data)
         if parsed is not None:
             self._odometry = parsed
             if not self._realtime:
                 self._answer_lockstep()
 
     def _on_reference(self, data: bytes) -> None:
-        parsed = self._parse(data, self._reference_guard)
+        parsed = self._parse_reference(data)
         if parsed is None:
             return
         stamp, pose, twist = parsed
@@ -235,14 +240,19 @@ class ControllerNode(ConfiguredNode):
         if not 0.0 < dt <= self.configuration.input_timeout:
             previous = None  # no earlier twist of this motion to differentiate against
         acceleration = reference_acceleration(pose, twist, previous and previous.twist, dt)
-        sample = ReferenceSample(pose, twist, acceleration)
+        sample = new_sample((pose, twist, acceleration))
         self._latest_reference = (stamp, sample)
         if self._realtime:
             return
-        self._references[stamp] = sample
-        if len(self._references) > self._kept_references:
-            del self._references[next(iter(self._references))]
-        self._answer_lockstep()
+        references = self._references
+        references[stamp] = sample
+        if len(references) > self._kept_references:
+            del references[next(iter(references))]
+        # Only the odometry of this stamp can be waiting for it: one that found its
+        # reference was answered when it came.
+        odometry = self._odometry
+        if odometry is not None and odometry[0] == stamp:
+            self._answer_lockstep()
 
     def _answer_lockstep(self) -> None:
         """Publish the torque for the odometry once the reference of its stamp is there."""
@@ -255,8 +265,9 @@ class ControllerNode(ConfiguredNode):
         dt = 0.0 if self._answered_ns is None else (stamp - self._answered_ns) * 1e-9
         self._answered_ns = stamp
         # What is older than the answered stamp will not be asked for again.
-        for old in [key for key in self._references if key < stamp]:
-            del self._references[old]
+        if min(self._references) < stamp:
+            for old in [key for key in self._references if key < stamp]:
+                del self._references[old]
         if self._send_law_torque(reference, dt):
             self.diagnostics.report(Diagnostics.OK, 'tracking')
 
@@ -318,8 +329,10 @@ class ControllerNode(ConfiguredNode):
         """
         _, pose, twist = self._odometry
         config = self.configuration
+        c, s = math.cos(pose[2]), math.sin(pose[2])  # world_velocity(pose, twist), inlined
+        q_dot = (twist[0] * c - twist[1] * s, twist[0] * s + twist[1] * c, twist[2])
         try:
-            torque = config.law.torque(pose, world_velocity(pose, twist), reference)
+            torque = config.law.torque(pose, q_dot, reference)
             finite = (len(torque) == 2 and math.isfinite(torque[0])
                       and math.isfinite(torque[1]))
             if finite and self._friction:
@@ -333,7 +346,9 @@ class ControllerNode(ConfiguredNode):
             self.get_logger().error(f'the law gave {fault}; sending zero',
                                     throttle_duration_sec=1.0)
             self.diagnostics.report(Diagnostics.ERROR, f'the law gave {fault}: sending zero')
-        self._publish(self._shaper.shape(torque if finite else (0.0, 0.0), dt))
+        command = self._shaper.shape(torque if finite else (0.0, 0.0), dt)
+        first, second = config.order  # _publish(command), inlined
+        self._publisher.publish(self._command.pack(command[first], command[second]))
         return finite
 
     def _publish(self, torque: Tuple[float, float]) -> None:

@@ -87,22 +87,19 @@ def planar_from_odometry(msg: Odometry) -> Planar:
 
 
 class PlanarReader:
-    """:func:`planar_from_odometry` of the serialized Odometry messages of one topic."""
+    """
+    :func:`planar_from_odometry` of the serialized Odometry messages of one topic.
+
+    ``read`` does it in one call (OdometryReader.read_planar); the nodes hand that bound
+    method on, for calling the reader itself costs more.
+    """
 
     def __init__(self):
-        self._read = OdometryReader().read_flat
+        self.read = OdometryReader().read_planar
 
     def __call__(self, data: bytes) -> Planar:
         """Return (stamp_ns, pose, twist) of serialized odometry, or raise ValueError."""
-        # planar_state, written out: this runs for every message of the loop.
-        stamp, x, y, qx, qy, qz, qw, v_x, v_y, w = self._read(data)
-        if not math.isfinite(x + y + qx + qy + qz + qw + v_x + v_y + w):
-            raise ValueError('odometry has a non-finite field')
-        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(f'odometry orientation is not a unit quaternion (norm {norm:.6g})')
-        return stamp, (x, y, math.atan2(2.0 * (qw * qz + qx * qy),
-                                        1.0 - 2.0 * (qy * qy + qz * qz))), (v_x, v_y, w)
+        return self.read(data)
 
 
 def planar_state(stamp: int, position: Sequence[float], orientation: Sequence[float],

@@ -200,13 +200,15 @@ class PlantNode(ConfiguredNode):
             LockstepDelay(config.delay_periods, config.publish_every)
             if config.mode == 'lockstep'
             else DelayLine(round(config.sensor_delay * 1e9)))
+        # A lockstep step is one control period, with nothing held back: the paper's loop.
+        self._one_period = config.publish_every == 1 and self._delay is None
         self._awaiting_torque = False
         self._torque_received_at = None  # realtime: monotonic time of the last torque
         self._torque_refused = ''  # why the newest torque message was refused, if it was
         self._clock_step = -1          # follower: the newest step /clock has reached
         self._reference_position = None
         self._reference_subscription = None
-        self._read_reference = PlanarReader()
+        self._read_reference = PlanarReader().read
         # A reference that jumps by more than the divergence bound is not the cart diverging.
         # Any order: with a sensor delay the reference answers ticks on two grids, and an
         # older reference is as good a bound as the newest one.
@@ -223,7 +225,7 @@ class PlantNode(ConfiguredNode):
         get = self.get_parameter
         self._owns_clock = get('publish_clock').value
         self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
-        self._read_follower = {topic: PlanarReader() for topic in self._followers}
+        self._read_follower = {topic: PlanarReader().read for topic in self._followers}
         self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
         self._joint_state = JointStateWriter('', list(get('joints').value))
         self._clock_message = ClockWriter()
@@ -241,7 +243,8 @@ class PlantNode(ConfiguredNode):
         self._take_reference = self.diagnostics.taker(
             'reference', self._read_reference,
             (lambda *fields: guard.check(*fields, clock.now().nanoseconds)) if self._realtime
-            else (lambda *fields: guard.check(*fields, self.step_index * self._period_ns)))
+            else (lambda stamp, pose, twist: guard.check(
+                stamp, pose, twist, self.step_index * self._period_ns)))
         for topic in self._followers:
             self.create_control_subscription(
                 Odometry, topic, lambda data, topic=topic: self._on_follower(topic, data))
@@ -295,8 +298,7 @@ class PlantNode(ConfiguredNode):
             self._watch_reference()
         realtime = self._realtime
         try:
-            torque = saturate(wheel_torques(read_float64_array(data)),
-                              self.configuration.max_torque)
+            torque = wheel_torques(read_float64_array(data))
         except ValueError as error:
             # Real time: the wheels get zero at once, not the last torque. Lockstep: the step
             # waits for its torque, which a bad message is not.
@@ -310,6 +312,9 @@ class PlantNode(ConfiguredNode):
                                         'wheel torques refused: waiting for a valid one')
             return
         self._torque_refused = ''
+        max_torque = self.configuration.max_torque
+        if max_torque:
+            torque = saturate(torque, max_torque)
         if realtime:
             self._torque = torque
             self._torque_received_at = time.monotonic()
@@ -321,10 +326,13 @@ class PlantNode(ConfiguredNode):
         self._awaiting_torque = False
         self._torque = torque
         self.diagnostics.report(Diagnostics.OK, 'running')
-        if not self._advance_step():
+        if not (self._advance() if self._one_period else self._advance_step()):
             return
         if self._owns_clock:
-            self._publish_step_when_followers_ready()
+            if self._followers:
+                self._publish_step_when_followers_ready()
+            else:
+                self._publish_step()
         elif self._clock_step >= self.step_index:
             self._publish_step()
 
@@ -453,7 +461,13 @@ class PlantNode(ConfiguredNode):
         """Publish the current step (lockstep) and wait for its torque."""
         if self._delay is None:
             now = self.step_index * self._period_ns
-            measured = self._measure(now)
+            # _measure(now), written out.
+            cart = self.cart
+            motors = cart.integrator
+            pose, twist, positions, rates = cart.sensors.measure(cart.state, cart.wheel_angles)
+            measured = (self._odometry.pack(now, pose, twist), self._joint_state.pack(
+                now, positions, rates,
+                motors.applied if motors.actuator_time_constant > 0.0 else self._torque))
             self._awaiting_torque = True
             self._published = measured
             self._publish_state(measured, now)

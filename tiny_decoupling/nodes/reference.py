@@ -232,7 +232,7 @@ class ReferenceNode(ConfiguredNode):
         get = self.get_parameter
         self._frames = (get('frame_id').value, get('child_frame_id').value)
         self._message = OdometryWriter(*self._frames)
-        self._read_target = PlanarReader()
+        self._read_target = PlanarReader().read
         # The chased cart's stamps are passed on as they are: judged by what they say only.
         self._target_guard = InputGuard('target odometry', ordered=False)
         self._last_tick = None       # ns of the previous /clock tick

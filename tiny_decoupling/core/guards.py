@@ -24,10 +24,21 @@ __all__ = ['DropCounter', 'extrapolate', 'implausible', 'InputGuard', 'MAX_PLAUS
 MAX_PLAUSIBLE_POSITION = 1e6   # m from the frame's origin
 MAX_PLAUSIBLE_SPEED = 1e3      # m/s, each linear component of the twist
 MAX_PLAUSIBLE_TURN_RATE = 1e3  # rad/s
+# Their negatives, made once: every message of the loop is tested against both bounds.
+_MIN_POSITION, _MIN_SPEED, _MIN_TURN_RATE = (
+    -MAX_PLAUSIBLE_POSITION, -MAX_PLAUSIBLE_SPEED, -MAX_PLAUSIBLE_TURN_RATE)
 
 
 def implausible(pose: Sequence[float], twist: Sequence[float]) -> str:
     """Say why a planar pose and body twist cannot describe a cart ('' if they can)."""
+    # One chained test for what every message of the loop is (NaN fails it too); which bound
+    # a value breaks is worked out only then.
+    if (_MIN_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
+            and _MIN_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
+            and _MIN_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
+            and _MIN_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
+            and _MIN_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
+        return ''
     if not (abs(pose[0]) <= MAX_PLAUSIBLE_POSITION and abs(pose[1]) <= MAX_PLAUSIBLE_POSITION):
         return (f'position ({pose[0]:.3g}, {pose[1]:.3g}) m is beyond '
                 f'{MAX_PLAUSIBLE_POSITION:g} m of the origin')
@@ -66,26 +77,34 @@ class InputGuard:
     def check(self, stamp_ns: int, pose: Sequence[float], twist: Sequence[float],
               now_ns: int | None = None) -> str:
         """Return the reason to refuse this message, or '' to accept it (and remember it)."""
-        reason = implausible(pose, twist)
-        if reason:
-            return f'{self.name} {reason}'
+        # implausible(pose, twist), its test written out.
+        if not (_MIN_POSITION <= pose[0] <= MAX_PLAUSIBLE_POSITION
+                and _MIN_POSITION <= pose[1] <= MAX_PLAUSIBLE_POSITION
+                and _MIN_SPEED <= twist[0] <= MAX_PLAUSIBLE_SPEED
+                and _MIN_SPEED <= twist[1] <= MAX_PLAUSIBLE_SPEED
+                and _MIN_TURN_RATE <= twist[2] <= MAX_PLAUSIBLE_TURN_RATE):
+            return f'{self.name} {implausible(pose, twist)}'
         if now_ns is not None:
             lead = (stamp_ns - now_ns) * 1e-9
             if lead > self.max_lead:
                 return f"{self.name} stamp is {lead:.3f} s ahead of this node's clock"
             if -lead > self.horizon:
                 return f'{self.name} stamp is {-lead:.3f} s old'
-        if self.latest is not None:
-            latest_ns, latest_pose, latest_twist = self.latest
+        latest = self.latest
+        if latest is not None:
+            latest_ns, latest_pose, latest_twist = latest
             if self.ordered and stamp_ns <= latest_ns:
                 return f'{self.name} is older than the newest one (late or out of order)'
-            silence = ((stamp_ns if now_ns is None else now_ns) - latest_ns) * 1e-9
-            if self.max_jump and silence <= self.horizon:
+            max_jump = self.max_jump
+            if max_jump and ((stamp_ns if now_ns is None else now_ns) - latest_ns) * 1e-9 <= (
+                    self.horizon):
                 dt = (stamp_ns - latest_ns) * 1e-9
-                velocity = world_velocity(latest_pose, latest_twist)
-                jump = math.hypot(pose[0] - latest_pose[0] - velocity[0] * dt,
-                                  pose[1] - latest_pose[1] - velocity[1] * dt)
-                if jump > self.max_jump:
+                # Where the newest one was heading: its world velocity (world_velocity).
+                theta, v_x, v_y = latest_pose[2], latest_twist[0], latest_twist[1]
+                c, s = math.cos(theta), math.sin(theta)
+                jump = math.hypot(pose[0] - latest_pose[0] - (v_x * c - v_y * s) * dt,
+                                  pose[1] - latest_pose[1] - (v_x * s + v_y * c) * dt)
+                if jump > max_jump:
                     return (f'{self.name} jumped by {jump:.3g} m from where the last one was '
                             'heading')
         self.latest = (stamp_ns, pose, twist)
@@ -169,7 +188,8 @@ class TorqueShaper:
 
     def shape(self, torque: Sequence[float], dt: float) -> tuple[float, float]:
         """Return the command to send ``dt`` seconds after the last one."""
-        torque = saturate(torque, self.max_torque)
+        if self.max_torque:
+            torque = saturate(torque, self.max_torque)
         if self.max_torque_rate and dt > 0.0:
             step = self.max_torque_rate * dt
             torque = tuple(min(last + step, max(last - step, value))

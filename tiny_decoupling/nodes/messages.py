@@ -87,14 +87,19 @@ def planar_from_odometry(msg: Odometry) -> Planar:
 
 
 class PlanarReader:
-    """:func:`planar_from_odometry` of the serialized Odometry messages of one topic."""
+    """
+    :func:`planar_from_odometry` of the serialized Odometry messages of one topic.
+
+    ``read`` does it in one call (OdometryReader.read_planar); the nodes hand that bound
+    method on, for calling the reader itself costs more.
+    """
 
     def __init__(self):
-        self._read = OdometryReader().read
+        self.read = OdometryReader().read_planar
 
     def __call__(self, data: bytes) -> Planar:
         """Return (stamp_ns, pose, twist) of serialized odometry, or raise ValueError."""
-        return planar_state(*self._read(data))
+        return self.read(data)
 
 
 def planar_state(stamp: int, position: Sequence[float], orientation: Sequence[float],

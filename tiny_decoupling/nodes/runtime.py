@@ -402,6 +402,32 @@ class Diagnostics:
             return None
         return message
 
+    def taker(self, stream: str, read: Callable[[bytes], Any],
+              judge: Optional[Callable[..., Optional[str]]] = None) -> Callable[[bytes], Any]:
+        """Return ``take(data)``: :meth:`take` of ``stream``, bound once for every message."""
+        drop = self.drop
+        if judge is None:
+            def take(data: bytes) -> Any:
+                try:
+                    return read(data)
+                except ValueError as error:
+                    drop(stream, str(error))
+                    return None
+            return take
+
+        def take_judged(data: bytes) -> Any:
+            try:
+                message = read(data)
+            except ValueError as error:
+                drop(stream, str(error))
+                return None
+            reason = judge(*message)
+            if reason:
+                drop(stream, reason)
+                return None
+            return message
+        return take_judged
+
     def report(self, level: int, message: str,
                values_of: Optional[Callable[[], Dict[str, Any]]] = None, **values: Any) -> None:
         """

@@ -95,3 +95,16 @@ def test_an_empty_run_says_so():
     assert summary.periods == 0 and summary.p99_us is None and summary.max_us is None
     with pytest.raises(ValueError, match='period'):
         WakeStatistics(0.0)
+
+
+def test_skipped_periods_run_late_after_all_are_counted_late_not_missed():
+    """After a stall, an executor may run the expired periods back to back."""
+    statistics = WakeStatistics(1e-3)
+    statistics.start(1_000_000)
+    assert statistics.tick(3_500_000) == 2_500_000  # due at 1 ms, run at 3.5 ms
+    # The periods due at 2 and 3 ms, run right after it: before the next (4 ms) is due.
+    assert statistics.tick(3_600_000) == 1_600_000
+    assert statistics.tick(3_700_000) == 700_000
+    assert statistics.tick(4_050_000) == 50_000
+    window = statistics.close_window()
+    assert (window.periods, window.missed) == (4, 0)

@@ -21,7 +21,8 @@ its callback started minus the time it was due (cyclictest's measure of its own 
 rclpy timer and the package skip a warm-up (the package's start-up) before they count. The
 priority settings are the same for all three: ``--priority`` SCHED_FIFO (cyclictest ``-p``,
 the nodes' ``realtime_priority``), ``--lock-memory`` (``-m``, ``lock_memory``), ``--cpus``
-(``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs, interleaved. Asserts nothing.
+(``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs, interleaved; a ratio is the
+median of each run's ratio to the floors of the same minutes. Asserts nothing.
 SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped, nothing is written, exit 0.
 """
 
@@ -257,7 +258,7 @@ def measure(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[st
 
 
 def medians(runs: Dict[str, Dict[str, list]]) -> Dict[str, Any]:
-    """Return the medians of each statistic, and the package's ratios to the floors' p99."""
+    """Return the medians of each statistic, and the medians of the package's ratios."""
     table: Dict[str, Any] = {}
     for load, by_which in runs.items():
         section = table[load] = {}
@@ -266,12 +267,15 @@ def medians(runs: Dict[str, Dict[str, list]]) -> Dict[str, Any]:
             if results:
                 section[which] = {key: statistics.median(result[key] for result in results)
                                   for key in STATISTICS + ('missed_periods',)}
-        package = section.get('package')
+        # Each run's package against the floors measured in the same minutes, then the
+        # median of those ratios: the machine's own state drifts more between runs.
         for floor in ('rclpy_timer', 'cyclictest'):
-            if package and floor in section:
-                for key in ('p99_us', 'max_us'):
-                    section.setdefault('ratios', {})[f'package_vs_{floor}_{key[:-3]}'] = (
-                        package[key] / section[floor][key])
+            runs_of = zip(by_which['package'], by_which[floor])
+            pairs = [(package, other) for package, other in runs_of
+                     if package is not None and other is not None]
+            for key in ('p99_us', 'max_us') if pairs else ():
+                section.setdefault('ratios', {})[f'package_vs_{floor}_{key[:-3]}'] = (
+                    statistics.median(package[key] / other[key] for package, other in pairs))
     return table
 
 

@@ -4,7 +4,9 @@ Wake-up latencies of a periodic timer: how late each period's callback ran, and 
 The latency of a period is the time its callback started minus the time it was due, as
 cyclictest measures it for its own thread: a timer on an absolute schedule, due every period
 from its start. A callback more than a period late has missed the periods in between (rcl's
-timers, like cyclictest, skip those and keep to the schedule).
+timers, like cyclictest, skip those and keep to the schedule); if their callbacks come after
+all, back to back before the next one is due (an executor that queued each expiry), each is
+counted late, not missed.
 
 Latencies go into a histogram of logarithmic bins (100 a decade, 2.3 % wide, 1 ns to 100 s),
 so that a run of any length costs the same memory and a period costs a few operations; the
@@ -95,6 +97,7 @@ class WakeStatistics:
         self._window_max_ns: Optional[int] = None
         self._run_missed = 0
         self._window_missed = 0
+        self._skipped: Optional[tuple] = None  # (due time of the first, how many) of the last
 
     def start(self, due_ns: int) -> None:
         """Set when the first period is due."""
@@ -117,15 +120,29 @@ class WakeStatistics:
         due = self._due_ns
         if due is None:  # not started: this period's due time is taken as now
             due = now_ns
+        if now_ns < due and self._skipped:
+            # Before its due time: a period counted as skipped, run late after all (an
+            # executor that queues each expiry runs them back to back after a stall).
+            first, count = self._skipped
+            self._skipped = (first + self.period_ns, count - 1) if count > 1 else None
+            if self._window_missed > 0:
+                self._window_missed -= 1
+            else:
+                self._run_missed -= 1
+            return self._record(now_ns - first)
         latency = now_ns - due
         if next_due_ns is None:
             next_due_ns = due + self.period_ns
             if next_due_ns <= now_ns:
                 next_due_ns += (1 + (now_ns - next_due_ns) // self.period_ns) * self.period_ns
         skipped = (next_due_ns - due) // self.period_ns - 1
+        self._skipped = (due + self.period_ns, skipped) if skipped > 0 else None
         if skipped > 0:
             self._window_missed += skipped
         self._due_ns = next_due_ns
+        return self._record(latency)
+
+    def _record(self, latency: int) -> int:
         self._window[bin_of(latency)] += 1
         if self._window_max_ns is None or latency > self._window_max_ns:
             self._window_max_ns = latency

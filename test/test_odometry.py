@@ -450,8 +450,9 @@ def test_follows_the_lockstep_plant(cart_loop, executor, ros_context, topic_prob
                                              Parameter('initial_pose', value=[0.1, 1.0, 0.0])])
     executor.add_node(node)
     odom, plant = topic_probe('wheel_odom', Odometry), topic_probe('odom', Odometry)
-    loop = cart_loop(duration=1.0)
-    # Matched in the process as the plant is made, before step 0 is published.
+    # The plant waits for the odometry node to hear its joint states before step 0: a
+    # publisher known to a subscription in the same process may not yet know it back.
+    loop = cart_loop(duration=1.0, overrides={'plant': {'joint_state_subscribers': 1}})
     assert node.count_publishers('joint_states') == 1
     loop.run(1.0)
 

@@ -111,6 +111,11 @@ class WakeStatistics:
         self._run_missed = self._window_missed = 0
 
     @property
+    def missed_periods(self) -> int:
+        """Return the periods missed so far, the open window's included."""
+        return self._run_missed + self._window_missed
+
+    @property
     def window_max_ns(self) -> int:
         """Return the largest latency of the window (0 when it has no period yet)."""
         return self._window_max_ns or 0
@@ -163,7 +168,7 @@ class WakeStatistics:
     def run_summary(self) -> LatencySummary:
         """Return the summary of every period so far, the open window's included."""
         maxima = [value for value in (self._run_max_ns, self._window_max_ns) if value is not None]
-        return LatencySummary.of(self._run + self._window, self._run_missed + self._window_missed,
+        return LatencySummary.of(self._run + self._window, self.missed_periods,
                                  max(maxima) if maxima else None)
 
     def run_counts(self) -> np.ndarray:

@@ -278,9 +278,9 @@ class ControllerNode(ConfiguredNode):
         """Realtime: run one control period with the newest inputs, or hold if stale."""
         now = self.now_ns()
         timeout = self.configuration.input_timeout
-        if self._odometry_guard.age(now) > timeout or self._reference_guard.age(now) > timeout:
-            ages = {'odom': self._odometry_guard.age(now),
-                    'reference': self._reference_guard.age(now)}
+        odometry_age, reference_age = self._odometry_guard.age(now), self._reference_guard.age(now)
+        if odometry_age > timeout or reference_age > timeout:
+            ages = {'odom': odometry_age, 'reference': reference_age}
             stale = [f'{name} {age:.3f} s old' for name, age in ages.items() if age > timeout]
             if not self._holding and self._odometry is not None:
                 self._holding = True

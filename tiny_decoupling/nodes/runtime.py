@@ -349,7 +349,7 @@ class LoopTimer:
                 'wake_latency_p99_us': f'{window.p99_us:.0f}',
                 'wake_latency_max_us': f'{window.max_us:.0f}',
                 'missed_periods': str(window.missed),
-                'missed_periods_total': str(self.statistics.run_summary().missed),
+                'missed_periods_total': str(self.statistics.missed_periods),
                 'execution_mean_us': f'{busy / window.periods * 1e-3:.1f}',
                 'execution_max_us': f'{busy_max * 1e-3:.0f}'}
 

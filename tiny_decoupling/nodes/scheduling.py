@@ -118,11 +118,6 @@ class SafePointCollector:
         self._enabled_before = True
         self.collections: Dict[int, int] = {0: 0, 1: 0, 2: 0}  # runs by generation
 
-    @property
-    def held(self) -> bool:
-        """Whether a loop holds the collector (automatic collection off)."""
-        return self._holders > 0
-
     def hold(self) -> None:
         """Take the collector for a loop: collect and freeze what exists, then stop automatic."""
         if self._holders == 0:

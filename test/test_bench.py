@@ -70,6 +70,16 @@ def test_bench_realtime_measures_the_loop_against_both_floors_idle_and_loaded(tm
         assert 800 <= run['periods'] + run['missed_periods'] <= 1200
     assert sum(run['histogram'].values()) == run['periods']
     assert report['delay_margin_ms'] == pytest.approx(14.6, abs=0.05)
+    if 'cyclictest' in measured:  # the witness ran alongside each slice of the other two
+        for load in ('realtime', 'realtime_loaded'):
+            for which in ('rclpy_timer', 'package'):
+                row = report[load][which]
+                assert row['slices'] == 2 and 0 <= row['host_stalled_slices'] <= 2
+                assert row['host_max_us'] > 0
+                if row['host_stalled_slices'] < 2:
+                    assert 0 < row['max_us_host_clear'] <= row['max_us']
+        assert 'the machine itself (cyclictest alongside) later than the margin in' \
+            in result.stdout
     assert figure.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     if 'cyclictest' not in measured:
         assert 'cyclictest   not installed (make rt-tests)' in result.stdout
@@ -111,3 +121,39 @@ def test_bench_realtime_says_when_cyclictest_is_absent(monkeypatch, capsys):
                                            'package': []}})
     realtime.print_report(table, options, 14.6)
     assert 'cyclictest   not installed (make rt-tests)' in capsys.readouterr().out
+
+
+def _slice(max_us, host_max_us):
+    """A slice's latencies: 9 periods on time (50 µs late) and one ``max_us`` late."""
+    from tiny_decoupling.bench.realtime import measured
+    from tiny_decoupling.core.wake_statistics import bin_of, BINS, LatencySummary
+    import numpy as np
+    counts = np.zeros(BINS, dtype=np.int64)
+    counts[bin_of(50_000)] += 9
+    counts[bin_of(round(max_us * 1e3))] += 1
+    result = measured(LatencySummary.of(counts, 0, round(max_us * 1e3)), counts)
+    return dict(result, host_max_us=host_max_us)
+
+
+def test_a_slice_in_which_the_machine_itself_stalled_is_told_apart():
+    from tiny_decoupling.bench.realtime import medians, pooled
+    slices = [_slice(2_000, 1_000), _slice(5_000, 3_000), _slice(99_000, 99_900)]
+    run = pooled(slices, margin_ms=14.6)
+    assert run['max_us'] == pytest.approx(99_000) and run['periods'] == 30
+    assert run['slices'] == 3 and run['host_stalled_slices'] == 1
+    assert run['host_max_us'] == 99_900 and run['max_us_host_clear'] == pytest.approx(5_000)
+    # A slice late by the margin exactly is not the machine's stall.
+    assert pooled([_slice(20_000, 14_600)], 14.6)['max_us_host_clear'] == pytest.approx(20_000)
+    # Every slice stalled: nothing to judge the timer by.
+    stalled = pooled([_slice(99_000, 99_900)], 14.6)
+    assert stalled['host_stalled_slices'] == 1 and stalled['max_us_host_clear'] is None
+    # No witness in some slice (cyclictest absent), or no margin: no account of the machine.
+    assert 'host_stalled_slices' not in pooled([_slice(2_000, None)] + slices, 14.6)
+    assert 'host_stalled_slices' not in pooled(slices)
+    # Over runs: slices summed, latencies the medians of the runs'.
+    table = medians({'realtime_loaded': {'cyclictest': [None], 'rclpy_timer': [],
+                                         'package': [run, stalled, run]}})
+    package = table['realtime_loaded']['package']
+    assert package['slices'] == 7 and package['host_stalled_slices'] == 3
+    assert package['host_max_us'] == 99_900
+    assert package['max_us_host_clear'] == pytest.approx(5_000)

@@ -74,13 +74,11 @@ def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
             **({'cpu_affinity': options.cpus} if options.cpus else {})}
 
 
-def cyclictest(options: argparse.Namespace,
-               duration: Optional[float] = None) -> Optional[Dict[str, Any]]:
-    """Run cyclictest for ``duration`` s (``options.duration``); its latencies, None if absent."""
+def cyclictest_command(options: argparse.Namespace, duration: float) -> Optional[List[str]]:
+    """Return cyclictest's command for ``duration`` s at the bench's settings; None if absent."""
     binary = shutil.which('cyclictest')
     if binary is None:
         return None
-    duration = options.duration if duration is None else duration
     interval_us = max(1, round(options.period * 1e6))
     command = [binary, '-t', '1', '-q', '-i', str(interval_us),
                '-l', str(max(1, round(duration / options.period))),
@@ -91,11 +89,53 @@ def cyclictest(options: argparse.Namespace,
         command.append('-m')
     if options.cpus:
         command += ['-a', ','.join(map(str, options.cpus))]
+    return command
+
+
+def cyclictest(options: argparse.Namespace,
+               duration: Optional[float] = None) -> Optional[Dict[str, Any]]:
+    """Run cyclictest for ``duration`` s (``options.duration``); its latencies, None if absent."""
+    duration = options.duration if duration is None else duration
+    command = cyclictest_command(options, duration)
+    if command is None:
+        return None
     done = subprocess.run(command, capture_output=True, text=True,
                           timeout=duration + START_TIMEOUT)
     if done.returncode != 0:
         raise RuntimeError(f'cyclictest failed: {done.stderr.strip()[-500:]}')
     return parse_cyclictest(done.stdout)
+
+
+class Witness:
+    """
+    cyclictest alongside a timer's slice: how late the machine itself was meanwhile.
+
+    A VM's host takes its CPUs away now and then (here about every 30 s under load, for some
+    100 ms): whatever timer runs then is that late, the kernel's own included. The witness
+    tells such a slice from one in which the timer itself was late. Nothing is started if
+    cyclictest is absent (``max_us`` is then None).
+    """
+
+    def __init__(self, options: argparse.Namespace, seconds: float):
+        command = cyclictest_command(options, seconds)
+        self._process = None if command is None else subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self._seconds = seconds
+
+    def max_us(self) -> Optional[float]:
+        """Wait for the witness to end; return its worst latency (µs), None if none ran."""
+        if self._process is None:
+            return None
+        output, errors = self._process.communicate(timeout=self._seconds + START_TIMEOUT)
+        if self._process.returncode != 0:
+            raise RuntimeError(f'cyclictest failed: {errors.strip()[-500:]}')
+        return parse_cyclictest(output)['max_us']
+
+    def stop(self) -> None:
+        """End the witness if it still runs."""
+        if self._process is not None and self._process.poll() is None:
+            self._process.kill()
+            self._process.communicate()
 
 
 def parse_cyclictest(output: str) -> Dict[str, Any]:
@@ -130,16 +170,32 @@ def measured(summary: LatencySummary, counts: np.ndarray) -> Dict[str, Any]:
     return dict(summary.as_dict(), histogram=histogram)
 
 
-def pooled(slices: List[Dict[str, Any]]) -> Dict[str, Any]:
-    """Return the latencies of a timer's slices as those of one run (histograms summed)."""
+def pooled(slices: List[Dict[str, Any]], margin_ms: Optional[float] = None) -> Dict[str, Any]:
+    """
+    Return the latencies of a timer's slices as those of one run (histograms summed).
+
+    When every slice had a witness (``host_max_us``, see :class:`Witness`) and ``margin_ms``
+    is given, also the machine's worst latency over them (``host_max_us``), the slices in
+    which it was later than the margin (``host_stalled_slices`` of ``slices``), and the
+    timer's worst latency in the other slices (``max_us_host_clear``; None if none).
+    """
     counts = np.zeros(BINS, dtype=np.int64)
     for result in slices:
         for index, periods in result['histogram'].items():
             counts[int(index)] += periods
     maxima = [result['max_us'] for result in slices if result['max_us'] is not None]
     max_ns = round(max(maxima) * 1e3) if maxima else None
-    return measured(LatencySummary.of(
+    run = measured(LatencySummary.of(
         counts, sum(result['missed_periods'] for result in slices), max_ns), counts)
+    if margin_ms is None or not slices or any(
+            result.get('host_max_us') is None for result in slices):
+        return run
+    clear = [result for result in slices if result['host_max_us'] <= margin_ms * 1e3]
+    clear_maxima = [result['max_us'] for result in clear if result['max_us'] is not None]
+    run.update(slices=len(slices), host_stalled_slices=len(slices) - len(clear),
+               host_max_us=max(result['host_max_us'] for result in slices),
+               max_us_host_clear=max(clear_maxima) if clear_maxima else None)
+    return run
 
 
 class Measured:
@@ -307,7 +363,8 @@ def load_process(environment: Dict[str, str]) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def measure(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[str, Any]:
+def measure(options: argparse.Namespace, environment: Dict[str, str],
+            margin_ms: Optional[float] = None) -> Dict[str, Any]:
     """Take every measurement, ``options.repeat`` times; return the raw runs."""
     runs: Dict[str, Dict[str, list]] = {load: {which: [] for which in WHICH} for load in LOADS}
     rounds = max(1, math.ceil(options.duration / options.slice - 1e-9))
@@ -315,20 +372,30 @@ def measure(options: argparse.Namespace, environment: Dict[str, str]) -> Dict[st
     for repeat in range(options.repeat):
         for load in LOADS:
             with tempfile.TemporaryDirectory() as directory:
-                results = measure_turns(options, environment, directory, load, rounds, seconds)
+                results = measure_turns(
+                    options, environment, directory, load, rounds, seconds, margin_ms)
             for which in WHICH:
                 result = results[which]
                 runs[load][which].append(result)
                 said = ('not installed (make rt-tests)' if result is None else
                         ', '.join(f'{key} {result[key]:.0f}' for key in STATISTICS))
+                if result is not None and which != 'cyclictest' and 'slices' in result:
+                    said += (f'; the machine later than the margin in '
+                             f'{result["host_stalled_slices"]} of {result["slices"]} slices')
                 print(f'  run {repeat + 1} {load:15} {which:11} {said}', file=sys.stderr,
                       flush=True)
     return runs
 
 
 def measure_turns(options: argparse.Namespace, environment: Dict[str, str], directory: str,
-                  load: str, rounds: int, seconds: float) -> Dict[str, Any]:
-    """Measure the three timers in turns, ``rounds`` slices of ``seconds`` each; pooled."""
+                  load: str, rounds: int, seconds: float,
+                  margin_ms: Optional[float] = None) -> Dict[str, Any]:
+    """
+    Measure the three timers in turns, ``rounds`` slices of ``seconds`` each; pooled.
+
+    While the rclpy timer or the package is measured, cyclictest runs alongside as the
+    witness of the machine's own stalls (:class:`Witness`), judged against ``margin_ms``.
+    """
     loader = load_process(environment) if load == 'realtime_loaded' else None
     slices: Dict[str, List[Dict[str, Any]]] = {which: [] for which in WHICH}
     try:
@@ -336,17 +403,23 @@ def measure_turns(options: argparse.Namespace, environment: Dict[str, str], dire
             for which in WHICH[turn % 3:] + WHICH[:turn % 3]:
                 if which == 'cyclictest':
                     result = cyclictest(options, seconds)
-                    if result is not None:
-                        slices[which].append(result)
+                    if result is not None:  # its own witness
+                        slices[which].append(dict(result, host_max_us=result['max_us']))
                     continue
                 timer = start_measured(which, options, environment,
                                        os.path.join(directory, str(turn)))
+                witness = None
                 try:
+                    witness = Witness(options, seconds)
                     timer.measure_slice(seconds)
-                    slices[which] += timer.slices()
+                    host_max_us = witness.max_us()
+                    slices[which] += [dict(result, host_max_us=host_max_us)
+                                      for result in timer.slices()]
                 finally:
+                    if witness is not None:
+                        witness.stop()
                     timer.stop()
-        return {which: pooled(results) if results else None
+        return {which: pooled(results, margin_ms) if results else None
                 for which, results in slices.items()}
     finally:
         if loader is not None:
@@ -362,8 +435,11 @@ def medians(runs: Dict[str, Dict[str, list]]) -> Dict[str, Any]:
         for which, results in by_which.items():
             results = [result for result in results if result is not None]
             if results:
-                section[which] = {key: statistics.median(result[key] for result in results)
-                                  for key in STATISTICS + ('missed_periods',)}
+                row = section[which] = {
+                    key: statistics.median(result[key] for result in results)
+                    for key in STATISTICS + ('missed_periods',)}
+                if all('host_stalled_slices' in result for result in results):
+                    row.update(_host_medians(results))
         # Each run's package against the floors measured in the same minutes, then the
         # median of those ratios: the machine's own state drifts more between runs.
         for floor in ('rclpy_timer', 'cyclictest'):
@@ -374,6 +450,16 @@ def medians(runs: Dict[str, Dict[str, list]]) -> Dict[str, Any]:
                 section.setdefault('ratios', {})[f'package_vs_{floor}_{key[:-3]}'] = (
                     statistics.median(package[key] / other[key] for package, other in pairs))
     return table
+
+
+def _host_medians(results: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """Return the witness's account over runs: slices summed, latencies their medians."""
+    clear = [result['max_us_host_clear'] for result in results
+             if result['max_us_host_clear'] is not None]
+    return {'slices': sum(result['slices'] for result in results),
+            'host_stalled_slices': sum(result['host_stalled_slices'] for result in results),
+            'host_max_us': statistics.median(result['host_max_us'] for result in results),
+            'max_us_host_clear': statistics.median(clear) if clear else None}
 
 
 def print_report(table: Dict[str, Any], options: argparse.Namespace, margin_ms: float) -> None:
@@ -394,6 +480,14 @@ def print_report(table: Dict[str, Any], options: argparse.Namespace, margin_ms: 
                   f'{row["p999_us"]:9.0f} {row["max_us"]:9.0f} {row["missed_periods"]:7.0f}')
         for name, ratio in section.get('ratios', {}).items():
             print(f'  {_load_name(load)}: {name.replace("_", " ")} {ratio:.2f}x')
+        package = section.get('package', {})
+        if 'host_stalled_slices' in package:
+            clear = package['max_us_host_clear']
+            print(f'  {_load_name(load)}: the machine itself (cyclictest alongside) later than '
+                  f'the margin in {package["host_stalled_slices"]} of {package["slices"]} of '
+                  f"the package's slices (median of runs' worst "
+                  f'{package["host_max_us"] / 1e3:.1f} ms); package max in the others '
+                  + ('n/a' if clear is None else f'{clear / 1e3:.1f} ms'))
     print(f"the gains' delay margin (config/{CONFIG}): {margin_ms:.1f} ms")
 
 
@@ -480,7 +574,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     environment = isolated_environment(210 + os.getpid() % 10)  # DDS domains end at 232
     margin = delay_margin_ms()
     try:
-        runs = measure(options, environment)
+        runs = measure(options, environment, margin)
     except KeyboardInterrupt:
         print(f'bench: stopped by {signals.requested}; nothing written', file=sys.stderr)
         return 0

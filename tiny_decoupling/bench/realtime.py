@@ -27,8 +27,12 @@ rclpy timer and the package skip a warm-up (the package's start-up) before they 
 priority settings are the same for all three: ``--priority`` SCHED_FIFO (cyclictest ``-p``,
 the nodes' ``realtime_priority``), ``--lock-memory`` (``-m``, ``lock_memory``), ``--cpus``
 (``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs; a ratio is the median of each
-run's ratio to the floors of the same slices' rounds. Asserts nothing.
-SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped, nothing is written, exit 0.
+run's ratio to the floors of the same slices' rounds. While the rclpy timer or the package
+is measured, cyclictest runs alongside at SCHED_FIFO 99 as a witness: a slice in which it,
+too, was later than the gains' delay margin is one in which the machine itself stalled (a
+VM's host taking its CPUs), and the timers' worst latency is also given over the other
+slices. Asserts nothing. SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped,
+nothing is written, exit 0.
 """
 
 import argparse
@@ -66,6 +70,7 @@ CYCLICTEST_HISTOGRAM_US = 100_000  # its histogram's range; beyond it only the m
 START_TIMEOUT = 120.0  # s a measuring process may take beyond its warm-up and duration
 HARVEST = signal.SIGUSR1  # to a measuring process: write the slice's latencies, stop yourself
 COUNT = signal.SIGUSR2  # to a measuring process: count from now
+WITNESS_PRIORITY = 99  # cyclictest alongside a slice: above all the bench starts
 
 
 def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
@@ -110,14 +115,17 @@ class Witness:
     """
     cyclictest alongside a timer's slice: how late the machine itself was meanwhile.
 
-    A VM's host takes its CPUs away now and then (here about every 30 s under load, for some
-    100 ms): whatever timer runs then is that late, the kernel's own included. The witness
-    tells such a slice from one in which the timer itself was late. Nothing is started if
-    cyclictest is absent (``max_us`` is then None).
+    A VM's host takes its CPUs away now and then (here about every 30 s, for some 100 ms):
+    whatever timer runs then is that late, the kernel's own included. The witness runs at
+    SCHED_FIFO 99, above anything the bench starts, so that only the machine itself can hold
+    it up: it tells such a slice from one in which the timer itself was late. Nothing is
+    started if cyclictest is absent, and ``max_us`` is None then, or if the OS refused it
+    that priority.
     """
 
     def __init__(self, options: argparse.Namespace, seconds: float):
-        command = cyclictest_command(options, seconds)
+        command = cyclictest_command(
+            argparse.Namespace(**dict(vars(options), priority=WITNESS_PRIORITY)), seconds)
         self._process = None if command is None else subprocess.Popen(
             command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self._seconds = seconds
@@ -126,9 +134,9 @@ class Witness:
         """Wait for the witness to end; return its worst latency (µs), None if none ran."""
         if self._process is None:
             return None
-        output, errors = self._process.communicate(timeout=self._seconds + START_TIMEOUT)
+        output, _ = self._process.communicate(timeout=self._seconds + START_TIMEOUT)
         if self._process.returncode != 0:
-            raise RuntimeError(f'cyclictest failed: {errors.strip()[-500:]}')
+            return None  # no real-time priority for it here: no account of the machine
         return parse_cyclictest(output)['max_us']
 
     def stop(self) -> None:

@@ -124,7 +124,7 @@ def test_bench_realtime_says_when_cyclictest_is_absent(monkeypatch, capsys):
 
 
 def _slice(max_us, host_max_us):
-    """A slice's latencies: 9 periods on time (50 µs late) and one ``max_us`` late."""
+    """Return a slice's latencies: 9 periods 50 µs late and one ``max_us`` late."""
     from tiny_decoupling.bench.realtime import measured
     from tiny_decoupling.core.wake_statistics import bin_of, BINS, LatencySummary
     import numpy as np

@@ -1,6 +1,7 @@
 """`bench` runs end to end: every loop of a small fleet against its two floors, and the JSON."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -110,6 +111,40 @@ def test_cyclictest_histograms_are_read_with_the_periods_beyond_their_range():
     assert run['p99_us'] == pytest.approx(950.0, rel=0.03)
     with pytest.raises(RuntimeError, match='no maximum'):
         parse_cyclictest('000001 000002\n')
+
+
+# cyclictest -t 2 -a 0,1 -q -h 3: the witness, a thread on each CPU, a column each.
+WITNESS_OUTPUT = """000000 000000\t000000
+000001 000004\t000001
+000002 000000\t000003
+# Total: 000000005 000000004
+# Min Latencies: 00001 00001
+# Avg Latencies: 00001 00120
+# Max Latencies: 00002 00480
+# Histogram Overflows: 00000 00001
+# Histogram Overflow at cycle number:
+# Thread 0:
+# Thread 1: 00004
+"""
+
+
+def test_the_witness_has_a_thread_on_every_cpu_and_its_worst_is_any_thread_s():
+    from tiny_decoupling.bench import realtime
+    options = realtime.parser().parse_args(['--priority', '50'])
+    command = realtime.cyclictest_command(options, 2.0, every_cpu=True)
+    if command is None:
+        pytest.skip('cyclictest is not installed')
+    cpus = sorted(os.sched_getaffinity(0))
+    assert command[command.index('-t') + 1] == str(len(cpus))
+    assert command[command.index('-a') + 1] == ','.join(map(str, cpus))
+    # The CPUs of --cpus are the ones watched, and the measured cyclictest has one thread.
+    options = realtime.parser().parse_args(['--cpus', '0'])
+    assert realtime.cyclictest_command(options, 2.0, every_cpu=True)[2:5] == ['1', '-q', '-i']
+    single = realtime.cyclictest_command(realtime.parser().parse_args([]), 2.0)
+    assert single[single.index('-t') + 1] == '1' and '-a' not in single
+    # The stall of the second CPU's thread is the witness's, its periods pooled.
+    run = realtime.parse_cyclictest(WITNESS_OUTPUT)
+    assert run['max_us'] == 480.0 and run['periods'] == 9
 
 
 def test_bench_realtime_says_when_cyclictest_is_absent(monkeypatch, capsys):

@@ -79,21 +79,30 @@ def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
             **({'cpu_affinity': options.cpus} if options.cpus else {})}
 
 
-def cyclictest_command(options: argparse.Namespace, duration: float) -> Optional[List[str]]:
-    """Return cyclictest's command for ``duration`` s at the bench's settings; None if absent."""
+def cyclictest_command(options: argparse.Namespace, duration: float,
+                       every_cpu: bool = False) -> Optional[List[str]]:
+    """
+    Return cyclictest's command for ``duration`` s at the bench's settings; None if absent.
+
+    One thread, on the CPUs of ``--cpus``; with ``every_cpu``, one thread pinned to each of
+    them (each the bench may use if none are given).
+    """
     binary = shutil.which('cyclictest')
     if binary is None:
         return None
     interval_us = max(1, round(options.period * 1e6))
-    command = [binary, '-t', '1', '-q', '-i', str(interval_us),
+    cpus = options.cpus
+    if every_cpu:
+        cpus = cpus or sorted(os.sched_getaffinity(0))
+    command = [binary, '-t', str(len(cpus) if every_cpu else 1), '-q', '-i', str(interval_us),
                '-l', str(max(1, round(duration / options.period))),
                '-h', str(CYCLICTEST_HISTOGRAM_US)]
     if options.priority:
         command += ['-p', str(options.priority)]
     if options.lock_memory:
         command.append('-m')
-    if options.cpus:
-        command += ['-a', ','.join(map(str, options.cpus))]
+    if cpus:
+        command += ['-a', ','.join(map(str, cpus))]
     return command
 
 
@@ -118,14 +127,16 @@ class Witness:
     A VM's host takes its CPUs away now and then (here about every 30 s, for some 100 ms):
     whatever timer runs then is that late, the kernel's own included. The witness runs at
     SCHED_FIFO 99, above anything the bench starts, so that only the machine itself can hold
-    it up: it tells such a slice from one in which the timer itself was late. Nothing is
-    started if cyclictest is absent, and ``max_us`` is None then, or if the OS refused it
-    that priority.
+    it up: it tells such a slice from one in which the timer itself was late. It has a
+    thread on each CPU the timers may run on, since the host may take one virtual CPU and
+    leave the other. Nothing is started if cyclictest is absent, and ``max_us`` is None then,
+    or if the OS refused it that priority.
     """
 
     def __init__(self, options: argparse.Namespace, seconds: float):
         command = cyclictest_command(
-            argparse.Namespace(**dict(vars(options), priority=WITNESS_PRIORITY)), seconds)
+            argparse.Namespace(**dict(vars(options), priority=WITNESS_PRIORITY)), seconds,
+            every_cpu=True)
         self._process = None if command is None else subprocess.Popen(
             command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self._seconds = seconds
@@ -151,17 +162,19 @@ def parse_cyclictest(output: str) -> Dict[str, Any]:
     Return cyclictest's histogram output (``-q -h N``) as the package's latency summary.
 
     Its bins are 1 µs wide; each is counted in the package's bin of its middle, and the
-    periods beyond its range at its maximum, which it reports exactly.
+    periods beyond its range at its maximum, which it reports exactly. With several threads
+    (a column each), their periods are pooled and the maximum is the worst of theirs.
     """
     counts = np.zeros(BINS, dtype=np.int64)
     max_us, overflows = None, 0
     for line in output.splitlines():
         if line.startswith('# Max Latencies:'):
-            max_us = int(line.split(':')[1].split()[0])
+            max_us = max(int(field) for field in line.split(':')[1].split())
         elif line.startswith('# Histogram Overflows:'):
-            overflows = int(line.split(':')[1].split()[0])
+            overflows = sum(int(field) for field in line.split(':')[1].split())
         elif line and line[0].isdigit():
-            latency_us, periods = (int(field) for field in line.split()[:2])
+            latency_us, *columns = (int(field) for field in line.split())
+            periods = sum(columns)
             if periods:
                 counts[bin_of(latency_us * 1000 + 500)] += periods
     if max_us is None:

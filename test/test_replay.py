@@ -89,9 +89,10 @@ def assert_spacing(log_times, intended, timing=None):
     if not kept and timing is not None and timing['lateness_max_s'] > STARVED:
         pytest.skip(f'the replay was starved of CPU ({timing["lateness_max_s"] * 1e3:.0f} ms '
                     f'late); spacing errors {errors} ns')
-    assert np.median(errors) < SPACING_MEDIAN_TOLERANCE, errors
-    assert max(errors) < SPACING_MAX_TOLERANCE, errors
-    assert abs(ratio - 1.0) < RATIO_TOLERANCE, ratio
+    said = f'spacing errors {errors} ns, logged spacing {actual.tolist()} ns, replay {timing}'
+    assert np.median(errors) < SPACING_MEDIAN_TOLERANCE, said
+    assert max(errors) < SPACING_MAX_TOLERANCE, said
+    assert abs(ratio - 1.0) < RATIO_TOLERANCE, f'ratio {ratio}; {said}'
 
 
 @pytest.fixture(scope='module')

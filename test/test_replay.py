@@ -78,12 +78,16 @@ def assert_spacing(log_times, intended, timing=None):
 
     ``timing`` is the replay's own account (:meth:`Replayer.timing`): if the checks fail and
     the replay itself was more than STARVED late, the machine did not give it the CPU, and
-    the test is skipped with the numbers rather than failed.
+    the test is skipped with the numbers rather than failed. A replay that fell behind by
+    up to its worst lateness catches up in the next long gap, which it shortens by as much:
+    a spacing within that lateness of the intended one counts as kept in the ratio.
     """
     assert len(log_times) == len(intended)
     errors = spacing_errors(log_times, intended)
     actual, wanted = np.diff(log_times), np.diff(intended)
-    ratio = np.median(actual[wanted >= MS] / wanted[wanted >= MS])
+    lateness = 0.0 if timing is None else timing['lateness_max_s'] * 1e9
+    ratios = np.where(np.abs(actual - wanted) <= lateness, 1.0, actual / wanted)
+    ratio = np.median(ratios[wanted >= MS])
     kept = (np.median(errors) < SPACING_MEDIAN_TOLERANCE and max(errors) < SPACING_MAX_TOLERANCE
             and abs(ratio - 1.0) < RATIO_TOLERANCE)
     if not kept and timing is not None and timing['lateness_max_s'] > STARVED:

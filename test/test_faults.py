@@ -31,6 +31,7 @@ from tiny_decoupling.tools.recorder import Recorder
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = str(REPO / 'config' / 'physical.yaml')
 TORQUE_TIMEOUT = 0.1
+CONTROLLER_PERIOD = 0.005
 # Tracking, at these gains: the friction the controller does not model (20 N s/m against
 # 2.5 m/s on 10 kg) holds the cart some 6 cm behind the reference; the faults put it metres
 # off.
@@ -44,7 +45,8 @@ NODE_ARGS = {
     # 14.6 ms of loop delay, which odometry at 100 Hz and a stall or two exceed; these take
     # 65 ms.
     'controller': ['-p', 'mode:=realtime', '-p', 'input_timeout:=0.1',
-                   '-p', 'control_period:=0.005', '-p', 'k0:=100.0', '-p', 'k1:=20.0'],
+                   '-p', f'control_period:={CONTROLLER_PERIOD}',
+                   '-p', 'k0:=100.0', '-p', 'k1:=20.0'],
 }
 
 
@@ -173,7 +175,9 @@ def test_faults_are_survived(loop):
     # Counted on the plant's own ticks: torque_timeout, give or take a publish period
     # (10 ms), and any stall of the plant's timer (a loaded 2-core machine has them). The
     # last torque came some time in the tick gap before it was first published, and the
-    # zero is published at most a tick gap after torque_timeout has passed.
+    # zero is published at most a tick gap after torque_timeout has passed. The controller's
+    # last command may repeat the one before it (a period with no new odometry gives the
+    # same torque): it came up to a controller period after its value first shows.
     latency = stamps[first_zero] - stamps[last_torque]
     arrived_within = stamps[last_torque] - stamps[last_torque - 1]
     stall = max(b - a for a, b in zip(stamps[last_torque:first_zero],
@@ -182,7 +186,7 @@ def test_faults_are_survived(loop):
     print(f'zero torque {latency:.3f} s after the last command (tick gaps: '
           f'{arrived_within:.3f} s before it, up to {stall:.3f} s after)')
     assert TORQUE_TIMEOUT - max(publish_period, arrived_within) <= latency
-    assert latency <= TORQUE_TIMEOUT + max(publish_period, stall)
+    assert latency <= TORQUE_TIMEOUT + CONTROLLER_PERIOD + max(publish_period, stall)
     loop.spin_until(lambda: loop.speed() < 0.05)
 
     # The controller is restarted: tracking resumes by itself.

@@ -71,6 +71,9 @@ def test_bench_realtime_measures_the_loop_against_both_floors_idle_and_loaded(tm
         assert 800 <= run['periods'] + run['missed_periods'] <= 1200
     assert sum(run['histogram'].values()) == run['periods']
     assert report['delay_margin_ms'] == pytest.approx(14.6, abs=0.05)
+    # The timers ran on every CPU but the load's (the last), the load on the other core.
+    cpus = sorted(os.sched_getaffinity(0))
+    assert report['cpus'] == (cpus[:-1] or cpus)
     if 'cyclictest' in measured:  # the witness ran alongside each slice of the other two
         for load in ('realtime', 'realtime_loaded'):
             for which in ('rclpy_timer', 'package'):
@@ -137,11 +140,18 @@ def test_the_witness_has_a_thread_on_every_cpu_and_its_worst_is_any_thread_s():
     cpus = sorted(os.sched_getaffinity(0))
     assert command[command.index('-t') + 1] == str(len(cpus))
     assert command[command.index('-a') + 1] == ','.join(map(str, cpus))
-    # The CPUs of --cpus are the ones watched, and the measured cyclictest has one thread.
-    options = realtime.parser().parse_args(['--cpus', '0'])
-    assert realtime.cyclictest_command(options, 2.0, every_cpu=True)[2:5] == ['1', '-q', '-i']
-    single = realtime.cyclictest_command(realtime.parser().parse_args([]), 2.0)
-    assert single[single.index('-t') + 1] == '1' and '-a' not in single
+    # Every CPU is watched whatever --cpus says (the plant and the reference run on any);
+    # the measured cyclictest has one thread, on the timers' CPUs.
+    options = realtime.parser().parse_args(['--cpus', str(cpus[0])])
+    watched = realtime.cyclictest_command(options, 2.0, every_cpu=True)
+    assert watched[watched.index('-t') + 1] == str(len(cpus))
+    assert watched[watched.index('-a') + 1] == ','.join(map(str, cpus))
+    single = realtime.cyclictest_command(options, 2.0)
+    assert single[single.index('-t') + 1] == '1'
+    assert single[single.index('-a') + 1] == str(cpus[0])
+    # By default the timers run on every CPU but the load's, the last one.
+    assert realtime.load_cpu() == cpus[-1]
+    assert realtime.timer_cpus() == (cpus[:-1] or cpus)
     # The stall of the second CPU's thread is the witness's, its periods pooled.
     run = realtime.parse_cyclictest(WITNESS_OUTPUT)
     assert run['max_us'] == 480.0 and run['periods'] == 9

@@ -21,7 +21,9 @@ package started, warmed up, counted for the slice, stopped), so that a machine w
 drifts over the minutes of a run (a VM's host) weighs on the three alike.
 
 Each is measured idle and then under a fixed synthetic load: a process that streams through
-32 MB of memory without pause on the last CPU. The wake-up latency of a period is the time
+32 MB of memory without pause on the last CPU. The three timers run on the other CPUs
+(``--cpus``, by default every CPU but the load's); the package's plant and reference, which
+stand for the cart's hardware, on any. The wake-up latency of a period is the time
 its callback started minus the time it was due (cyclictest's measure of its own thread); the
 rclpy timer and the package skip a warm-up (the package's start-up) before they count. The
 priority settings are the same for all three: ``--priority`` SCHED_FIFO (cyclictest ``-p``,
@@ -74,9 +76,20 @@ WITNESS_PRIORITY = 99  # cyclictest alongside a slice: above all the bench start
 
 
 def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
-    """Return the nodes' scheduling parameters of the bench's priority settings."""
+    """Return the controller's scheduling parameters of the bench's priority settings."""
     return {'realtime_priority': options.priority, 'lock_memory': options.lock_memory,
             **({'cpu_affinity': options.cpus} if options.cpus else {})}
+
+
+def load_cpu() -> int:
+    """Return the CPU the synthetic load runs on: the last one bench may use."""
+    return max(os.sched_getaffinity(0))
+
+
+def timer_cpus() -> List[int]:
+    """Return the CPUs the timers run on by default: every one but the load's, if any."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return [cpu for cpu in cpus if cpu != load_cpu()] or cpus
 
 
 def cyclictest_command(options: argparse.Namespace, duration: float,
@@ -84,16 +97,14 @@ def cyclictest_command(options: argparse.Namespace, duration: float,
     """
     Return cyclictest's command for ``duration`` s at the bench's settings; None if absent.
 
-    One thread, on the CPUs of ``--cpus``; with ``every_cpu``, one thread pinned to each of
-    them (each the bench may use if none are given).
+    One thread, on the CPUs of ``--cpus``; with ``every_cpu``, one thread pinned to each CPU
+    the bench may use.
     """
     binary = shutil.which('cyclictest')
     if binary is None:
         return None
     interval_us = max(1, round(options.period * 1e6))
-    cpus = options.cpus
-    if every_cpu:
-        cpus = cpus or sorted(os.sched_getaffinity(0))
+    cpus = sorted(os.sched_getaffinity(0)) if every_cpu else options.cpus
     command = [binary, '-t', str(len(cpus) if every_cpu else 1), '-q', '-i', str(interval_us),
                '-l', str(max(1, round(duration / options.period))),
                '-h', str(CYCLICTEST_HISTOGRAM_US)]
@@ -278,9 +289,9 @@ def start_measured(which: str, options: argparse.Namespace, environment: Dict[st
     Start the bare rclpy timer or the package's loop; return it once warmed up.
 
     For the package, with a priority, the plant and the reference run one below the
-    controller: the plant stands for the cart's hardware, which on a real cart is not on the
-    controller's CPUs, and the controller is the loop that ros2_control would give the
-    priority.
+    controller and on any CPU: the plant stands for the cart's hardware, which on a real
+    cart is not on the controller's CPUs, and the controller is the loop that ros2_control
+    would give the priority and the CPUs.
     """
     os.makedirs(directory, exist_ok=True)
     slices_path = os.path.join(directory, f'{which}.jsonl')
@@ -289,9 +300,12 @@ def start_measured(which: str, options: argparse.Namespace, environment: Dict[st
     else:
         specs = run_nodes(1, mode='realtime', control_period=options.period,
                           **scheduling_parameters(options))
-        below = {'realtime_priority': max(0, options.priority - 1)}
-        specs = [NodeSpec(spec.kind, spec.namespace, dict(spec.parameters, **below)
-                          if spec.kind != 'controller' else spec.parameters, spec.remaps)
+        hardware = {'realtime_priority': max(0, options.priority - 1),
+                    'lock_memory': options.lock_memory}
+        specs = [NodeSpec(spec.kind, spec.namespace, dict(spec.parameters) if
+                          spec.kind == 'controller' else {
+                              key: value for key, value in spec.parameters.items()
+                              if key != 'cpu_affinity'} | hardware, spec.remaps)
                  for spec in specs]
         # The controller, which is measured, last.
         specs.sort(key=lambda spec: spec.kind == 'controller')
@@ -379,8 +393,7 @@ def node_process(options: argparse.Namespace) -> int:
 
 def load_process(environment: Dict[str, str]) -> subprocess.Popen:
     """Start the synthetic load on the last CPU this process may use."""
-    cpu = max(os.sched_getaffinity(0))
-    return subprocess.Popen([sys.executable, '-c', LOAD, str(cpu)], env=environment,
+    return subprocess.Popen([sys.executable, '-c', LOAD, str(load_cpu())], env=environment,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
@@ -570,7 +583,8 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument('--priority', type=int, default=0,
                         help='SCHED_FIFO priority of all three (0: none)')
     parser.add_argument('--lock-memory', action='store_true', help='mlockall in all three')
-    parser.add_argument('--cpus', type=int, nargs='+', help='CPUs all three run on')
+    parser.add_argument('--cpus', type=int, nargs='+',
+                        help="CPUs the three timers run on (default: all but the load's)")
     parser.add_argument('--out', help='write the results as JSON here')
     parser.add_argument('--figure', help='draw the histograms into this PNG')
     parser.add_argument('--node', help=argparse.SUPPRESS)  # a node of the package's loop
@@ -592,6 +606,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print('bench --realtime: --period, --duration, --slice and --repeat must be positive, '
               '--warmup not negative, --priority from 0 to 99', file=sys.stderr)
         return 2
+    if options.cpus is None:
+        options.cpus = timer_cpus()
     environment = isolated_environment(210 + os.getpid() % 10)  # DDS domains end at 232
     margin = delay_margin_ms()
     try:

@@ -152,6 +152,9 @@ def test_the_witness_has_a_thread_on_every_cpu_and_its_worst_is_any_thread_s():
     # By default the timers run on every CPU but the load's, the last one.
     assert realtime.load_cpu() == cpus[-1]
     assert realtime.timer_cpus() == (cpus[:-1] or cpus)
+    # The plant and the reference, the cart's hardware, on the others: with the load.
+    assert realtime.hardware_cpus(realtime.timer_cpus()) == (cpus[-1:] if cpus[:-1] else cpus)
+    assert realtime.hardware_cpus(cpus) == cpus  # timers on every CPU: the plant on any
     # The stall of the second CPU's thread is the witness's, its periods pooled.
     run = realtime.parse_cyclictest(WITNESS_OUTPUT)
     assert run['max_us'] == 480.0 and run['periods'] == 9

@@ -23,18 +23,18 @@ drifts over the minutes of a run (a VM's host) weighs on the three alike.
 Each is measured idle and then under a fixed synthetic load: a process that streams through
 32 MB of memory without pause on the last CPU. The three timers run on the other CPUs
 (``--cpus``, by default every CPU but the load's); the package's plant and reference, which
-stand for the cart's hardware, on any. The wake-up latency of a period is the time
-its callback started minus the time it was due (cyclictest's measure of its own thread); the
-rclpy timer and the package skip a warm-up (the package's start-up) before they count. The
-priority settings are the same for all three: ``--priority`` SCHED_FIFO (cyclictest ``-p``,
-the nodes' ``realtime_priority``), ``--lock-memory`` (``-m``, ``lock_memory``), ``--cpus``
-(``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs; a ratio is the median of each
-run's ratio to the floors of the same slices' rounds. While the rclpy timer or the package
-is measured, cyclictest runs alongside at SCHED_FIFO 99 as a witness: a slice in which it,
-too, was later than the gains' delay margin is one in which the machine itself stalled (a
-VM's host taking its CPUs), and the timers' worst latency is also given over the other
-slices. Asserts nothing. SIGINT, SIGTERM or SIGHUP stop it: its processes are stopped,
-nothing is written, exit 0.
+stand for the cart's hardware, on the rest (with the load). The wake-up latency of a period
+is the time its callback started minus the time it was due (cyclictest's measure of its own
+thread); the rclpy timer and the package skip a warm-up (the package's start-up) before
+they count. The priority settings are the same for all three: ``--priority`` SCHED_FIFO
+(cyclictest ``-p``, the nodes' ``realtime_priority``), ``--lock-memory`` (``-m``,
+``lock_memory``), ``--cpus`` (``-a``, ``cpu_affinity``). Medians of ``--repeat`` runs; a
+ratio is the median of each run's ratio to the floors of the same slices' rounds. While the
+rclpy timer or the package is measured, cyclictest runs alongside at SCHED_FIFO 99 as a
+witness: a slice in which it, too, was later than the gains' delay margin is one in which
+the machine itself stalled (a VM's host taking its CPUs), and the timers' worst latency is
+also given over the other slices. Asserts nothing. SIGINT, SIGTERM or SIGHUP stop it: its
+processes are stopped, nothing is written, exit 0.
 """
 
 import argparse
@@ -84,6 +84,12 @@ def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
 def load_cpu() -> int:
     """Return the CPU the synthetic load runs on: the last one bench may use."""
     return max(os.sched_getaffinity(0))
+
+
+def hardware_cpus(timer_cpus: Optional[List[int]]) -> List[int]:
+    """Return the CPUs of the plant and the reference: those the timers do not use, if any."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return [cpu for cpu in cpus if cpu not in (timer_cpus or [])] or cpus
 
 
 def timer_cpus() -> List[int]:
@@ -289,9 +295,9 @@ def start_measured(which: str, options: argparse.Namespace, environment: Dict[st
     Start the bare rclpy timer or the package's loop; return it once warmed up.
 
     For the package, with a priority, the plant and the reference run one below the
-    controller and on any CPU: the plant stands for the cart's hardware, which on a real
-    cart is not on the controller's CPUs, and the controller is the loop that ros2_control
-    would give the priority and the CPUs.
+    controller and on the CPUs the timers do not use: the plant stands for the cart's
+    hardware, which on a real cart is not on the controller's CPUs, and the controller is
+    the loop that ros2_control would give the priority and the CPUs.
     """
     os.makedirs(directory, exist_ok=True)
     slices_path = os.path.join(directory, f'{which}.jsonl')
@@ -301,11 +307,11 @@ def start_measured(which: str, options: argparse.Namespace, environment: Dict[st
         specs = run_nodes(1, mode='realtime', control_period=options.period,
                           **scheduling_parameters(options))
         hardware = {'realtime_priority': max(0, options.priority - 1),
-                    'lock_memory': options.lock_memory}
+                    'lock_memory': options.lock_memory,
+                    'cpu_affinity': hardware_cpus(options.cpus)}
         specs = [NodeSpec(spec.kind, spec.namespace, dict(spec.parameters) if
-                          spec.kind == 'controller' else {
-                              key: value for key, value in spec.parameters.items()
-                              if key != 'cpu_affinity'} | hardware, spec.remaps)
+                          spec.kind == 'controller' else dict(spec.parameters, **hardware),
+                          spec.remaps)
                  for spec in specs]
         # The controller, which is measured, last.
         specs.sort(key=lambda spec: spec.kind == 'controller')

@@ -81,21 +81,29 @@ def scheduling_parameters(options: argparse.Namespace) -> Dict[str, Any]:
             **({'cpu_affinity': options.cpus} if options.cpus else {})}
 
 
+def bench_cpus() -> List[int]:
+    """Return the CPUs bench may use, in order."""
+    return sorted(os.sched_getaffinity(0))
+
+
 def load_cpu() -> int:
     """Return the CPU the synthetic load runs on: the last one bench may use."""
-    return max(os.sched_getaffinity(0))
+    return bench_cpus()[-1]
+
+
+def other_cpus(taken: Optional[List[int]]) -> List[int]:
+    """Return the CPUs bench may use but ``taken``; all of them if that leaves none."""
+    return [cpu for cpu in bench_cpus() if cpu not in (taken or [])] or bench_cpus()
 
 
 def hardware_cpus(timer_cpus: Optional[List[int]]) -> List[int]:
     """Return the CPUs of the plant and the reference: those the timers do not use, if any."""
-    cpus = sorted(os.sched_getaffinity(0))
-    return [cpu for cpu in cpus if cpu not in (timer_cpus or [])] or cpus
+    return other_cpus(timer_cpus)
 
 
 def timer_cpus() -> List[int]:
     """Return the CPUs the timers run on by default: every one but the load's, if any."""
-    cpus = sorted(os.sched_getaffinity(0))
-    return [cpu for cpu in cpus if cpu != load_cpu()] or cpus
+    return other_cpus([load_cpu()])
 
 
 def cyclictest_command(options: argparse.Namespace, duration: float,
@@ -110,7 +118,7 @@ def cyclictest_command(options: argparse.Namespace, duration: float,
     if binary is None:
         return None
     interval_us = max(1, round(options.period * 1e6))
-    cpus = sorted(os.sched_getaffinity(0)) if every_cpu else options.cpus
+    cpus = bench_cpus() if every_cpu else options.cpus
     command = [binary, '-t', str(len(cpus) if every_cpu else 1), '-q', '-i', str(interval_us),
                '-l', str(max(1, round(duration / options.period))),
                '-h', str(CYCLICTEST_HISTOGRAM_US)]
@@ -145,8 +153,8 @@ class Witness:
     whatever timer runs then is that late, the kernel's own included. The witness runs at
     SCHED_FIFO 99, above anything the bench starts, so that only the machine itself can hold
     it up: it tells such a slice from one in which the timer itself was late. It has a
-    thread on each CPU the timers may run on, since the host may take one virtual CPU and
-    leave the other. Nothing is started if cyclictest is absent, and ``max_us`` is None then,
+    thread on each CPU bench may use, since the host may take one virtual CPU and leave the
+    other. Nothing is started if cyclictest is absent, and ``max_us`` is None then,
     or if the OS refused it that priority.
     """
 

@@ -160,6 +160,14 @@ def test_the_witness_has_a_thread_on_every_cpu_and_its_worst_is_any_thread_s():
     assert run['max_us'] == 480.0 and run['periods'] == 9
 
 
+def test_bench_realtime_refuses_cpus_it_may_not_use_in_one_line(capsys):
+    from tiny_decoupling.bench import realtime
+    absent = max(os.sched_getaffinity(0)) + 1
+    assert realtime.main(['--cpus', str(absent)]) == 2
+    said = capsys.readouterr().err
+    assert said.count('\n') == 1 and f'--cpus {absent} is not among the CPUs' in said
+
+
 def test_bench_realtime_says_when_cyclictest_is_absent(monkeypatch, capsys):
     from tiny_decoupling.bench import realtime
     monkeypatch.setattr(realtime.shutil, 'which', lambda name: None)

@@ -622,6 +622,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     if options.cpus is None:
         options.cpus = timer_cpus()
+    elif not set(options.cpus) <= set(bench_cpus()):
+        print(f'bench --realtime: --cpus {" ".join(map(str, options.cpus))} is not among the '
+              f'CPUs this process may use ({" ".join(map(str, bench_cpus()))})',
+              file=sys.stderr)
+        return 2
     environment = isolated_environment(210 + os.getpid() % 10)  # DDS domains end at 232
     margin = delay_margin_ms()
     try:

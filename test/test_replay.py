@@ -86,7 +86,7 @@ def assert_spacing(log_times, intended, timing=None):
     errors = spacing_errors(log_times, intended)
     actual, wanted = np.diff(log_times), np.diff(intended)
     lateness = 0.0 if timing is None else timing['lateness_max_s'] * 1e9
-    ratios = np.where(np.abs(actual - wanted) <= lateness, 1.0, actual / wanted)
+    ratios = np.where(np.array(errors) <= lateness, 1.0, actual / wanted)
     ratio = np.median(ratios[wanted >= MS])
     kept = (np.median(errors) < SPACING_MEDIAN_TOLERANCE and max(errors) < SPACING_MAX_TOLERANCE
             and abs(ratio - 1.0) < RATIO_TOLERANCE)

@@ -86,8 +86,10 @@ def assert_spacing(log_times, intended, timing=None):
     errors = spacing_errors(log_times, intended)
     actual, wanted = np.diff(log_times), np.diff(intended)
     lateness = 0.0 if timing is None else timing['lateness_max_s'] * 1e9
-    ratios = np.where(np.array(errors) <= lateness, 1.0, actual / wanted)
-    ratio = np.median(ratios[wanted >= MS])
+    # Only the spacings of a millisecond or more have a ratio (some are 0: one timestamp).
+    long = wanted >= MS
+    ratios = np.where(np.array(errors)[long] <= lateness, 1.0, actual[long] / wanted[long])
+    ratio = np.median(ratios)
     kept = (np.median(errors) < SPACING_MEDIAN_TOLERANCE and max(errors) < SPACING_MAX_TOLERANCE
             and abs(ratio - 1.0) < RATIO_TOLERANCE)
     if not kept and timing is not None and timing['lateness_max_s'] > STARVED:

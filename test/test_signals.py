@@ -332,6 +332,36 @@ def test_sim_signalled_with_its_group_closes_the_bag(tmp_path, first, second):
         assert 'Traceback' not in log.read_text(), log
 
 
+def test_sim_stopping_takes_a_stop_message_the_progress_timer_beat(ros_context, executor,
+                                                                    tmp_path):
+    """
+    A signal reaches the run twice: as a flag its progress timer polls, and as a message.
+
+    When the timer ends the run first, the message comes while sim takes the nodes' last
+    words, and must not break out of that.
+    """
+    from types import SimpleNamespace
+
+    from tiny_decoupling.tools.sim import Experiment
+
+    experiment = Experiment(PAPER, 1.0, tmp_path / 'run', ros_context)
+    executor.add_node(experiment.recorder)
+    signals = SimpleNamespace(requested=None, on_signal=None)
+    experiment.stop_on(signals)
+    topic = f'/_sim_{os.getpid()}/stop'
+    deadline = time.monotonic() + 10.0
+    while experiment.recorder.count_subscribers(topic) < 1:
+        assert time.monotonic() < deadline, 'the stop message has no subscription'
+        executor.spin_once(timeout_sec=0.01)
+    signals.requested = 'SIGINT'
+    assert experiment.poll_signals()  # the progress timer, first
+    assert experiment.finished.result() == 'interrupted'
+    signals.on_signal()  # the signal handler's message, after
+    experiment.stop(executor)
+    assert experiment.recorder.failure is None
+    assert (tmp_path / 'run' / 'bag' / 'metadata.yaml').exists()
+
+
 def test_sim_composed_signalled_stops_and_closes_the_bag(tmp_path):
     """A composed run's executor never runs out of work: the signal still stops it."""
     sim, _ = start_sim(tmp_path, '--in-process', nodes=0)

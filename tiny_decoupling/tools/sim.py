@@ -147,8 +147,10 @@ class Experiment:
             signals.on_signal()
 
     def _on_stop_message(self, _: Empty) -> None:
-        self.poll_signals()
-        raise StopSpinning  # out of the executor, between two callbacks
+        # The progress timer may have seen the signal first and ended the run: the message
+        # then comes while stop() takes the nodes' last words, and has nothing left to end.
+        if not self.finished.done() and self.poll_signals():
+            raise StopSpinning  # out of the executor, between two callbacks
 
     def poll_signals(self) -> bool:
         """Settle the run as interrupted if a stop signal came; return True if one did."""

@@ -332,8 +332,8 @@ def test_sim_signalled_with_its_group_closes_the_bag(tmp_path, first, second):
         assert 'Traceback' not in log.read_text(), log
 
 
-def test_sim_stopping_takes_a_stop_message_the_progress_timer_beat(ros_context, executor,
-                                                                    tmp_path):
+def test_sim_stopping_takes_a_stop_message_the_progress_timer_beat(
+        ros_context, executor, tmp_path):
     """
     A signal reaches the run twice: as a flag its progress timer polls, and as a message.
 

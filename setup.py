@@ -48,10 +48,10 @@ class InstallDataWithLaunchers(install_data):
         out = Path(tempfile.mkdtemp(prefix=f'{package_name}-launchers-'))
         atexit.register(shutil.rmtree, out, ignore_errors=True)
         launchers = []
-        for name, module in EXECUTABLES.items():
+        for name in EXECUTABLES:
             path = out / name
-            path.write_text(
-                f'{shebang()}import sys\nfrom {module} import main\nsys.exit(main())\n')
+            path.write_text(f'{shebang()}import sys\nfrom {package_name}.executables import run\n'
+                            f'sys.exit(run({name!r}))\n')
             path.chmod(0o755)
             launchers.append(str(path))
         self.data_files = [*(self.data_files or []), (f'lib/{package_name}', launchers)]
@@ -85,7 +85,7 @@ setup(
     cmdclass={'install_data': InstallDataWithLaunchers},
     entry_points={
         'console_scripts': [
-            f'{name} = {module}:main' for name, module in EXECUTABLES.items()
+            f'{name} = {package_name}.executables:{name}' for name in EXECUTABLES
         ],
         # The package's fixtures in every project's pytest (tiny_decoupling/testing.py).
         'pytest11': [f'{package_name} = {package_name}.testing'],

@@ -66,8 +66,9 @@ def test_command_line_carries_namespace_remaps_and_parameters():
     spec = NodeSpec('plant', '/cart1', {'publish_clock': False, 'follower_topics': ['/x']},
                     (('reference', '/reference'),))
     arguments = command(spec, PAPER)
-    assert arguments[1:5] == ['-m', 'tiny_decoupling.nodes.plant', '--ros-args', '-r']
-    assert arguments[5:8] == ['__ns:=/cart1', '-r', 'reference:=/reference']
+    assert arguments[1:6] == ['-m', 'tiny_decoupling.executables', 'plant_node', '--ros-args',
+                              '-r']
+    assert arguments[6:9] == ['__ns:=/cart1', '-r', 'reference:=/reference']
     assert 'publish_clock:=false' in arguments and 'follower_topics:=["/x"]' in arguments
     assert 'mass:=10.0' in arguments and 'initial_pose:=[0.1, 1.0, 0.0]' in arguments
 

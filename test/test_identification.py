@@ -29,7 +29,7 @@ from tiny_decoupling.nodes.composition import node_parameters
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
 from tiny_decoupling.nodes.runtime import CART_PARAMETERS
-from tiny_decoupling.tools.identify import JointStateReader, main, read_joint_state
+from tiny_decoupling.tools.identify import JointStateReader, main, read_joint_state, write_params
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -419,3 +419,23 @@ def test_the_indexed_reader_reads_what_the_reader_reads(bag, tmp_path):
         message for message in expected if message[0] == topics[0]]
     files[-1].write_bytes(files[-1].read_bytes()[:-200])
     assert list(read_topic_messages(split, topics)) == list(read_messages(split, topics))
+
+
+def test_the_params_file_is_replaced_whole_or_not_at_all(real_cart, tmp_path, monkeypatch):
+    """A stop (or a failure) while identify writes --out leaves the old file as it was."""
+    out = tmp_path / 'cart.yaml'
+    write_params(real_cart, out)
+    written = out.read_text()
+    assert yaml.safe_load(written)['plant']['ros__parameters']
+    out.write_text('# the previous cart\n')
+
+    def stopped(*_):
+        raise KeyboardInterrupt
+    monkeypatch.setattr('os.replace', stopped)
+    with pytest.raises(KeyboardInterrupt):
+        write_params(real_cart, out)
+    assert out.read_text() == '# the previous cart\n'
+    assert sorted(path.name for path in tmp_path.iterdir()) == ['cart.yaml']
+    monkeypatch.undo()
+    write_params(real_cart, out)
+    assert out.read_text() == written

@@ -28,6 +28,7 @@ from tiny_decoupling import EXECUTABLES
 from tiny_decoupling.bags.reader import read_messages
 from tiny_decoupling.bags.writer import BagWriter
 from tiny_decoupling.nodes.composition import STEP_TOPICS
+from tiny_decoupling.nodes.lifetime import STOP_SIGNALS
 from tiny_decoupling.nodes.qos import CONTROL_QOS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -79,13 +80,13 @@ def start(tmp_path, module, *arguments, ignored=()):
     """
     Start an executable in a session of its own, its output to a log.
 
-    That is ``python -m`` its module, the ``ignored`` signals ignored from the start.
+    That is its entry point, as installed, the ``ignored`` signals ignored from the start.
     """
     log = tmp_path / f'{module}.log'
     with open(log, 'w') as stream:
         process = subprocess.Popen(
             [sys.executable, '-c', SIGNALS_AT_START, ','.join(str(int(n)) for n in ignored),
-             '-m', EXECUTABLES[module], *arguments], stdout=stream,
+             '-m', 'tiny_decoupling.executables', module, *arguments], stdout=stream,
             stderr=subprocess.STDOUT, start_new_session=True)
     process.log = log
     _STARTED.append(process)
@@ -136,6 +137,34 @@ def ended_cleanly(process, timeout=60.0, orphans_end_within=0.0):
         time.sleep(0.01)  # polling /proc
     assert group_members(process.pid) == [], f'left behind: {group_members(process.pid)}'
     return output
+
+
+def catches_sigterm(pid):
+    """Whether process ``pid`` has a handler of its own for SIGTERM (Python has none)."""
+    try:
+        status = Path('/proc', str(pid), 'status').read_text()
+    except OSError:
+        return False  # ended
+    caught = next(line for line in status.splitlines() if line.startswith('SigCgt:'))
+    return bool(int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+
+
+@pytest.mark.parametrize('executable', sorted(EXECUTABLES))
+def test_a_stop_signal_while_an_executable_starts_ends_it_quietly(tmp_path, executable):
+    """
+    Ctrl-C, a closing terminal or a supervisor's SIGTERM in the second of its imports.
+
+    The signal comes to the group as soon as the entry point handles it: before the module
+    of the executable (rclpy, numpy) is imported.
+    """
+    signum = STOP_SIGNALS[sorted(EXECUTABLES).index(executable) % len(STOP_SIGNALS)]
+    process = start(tmp_path, executable)
+    deadline = time.monotonic() + 30.0
+    while not catches_sigterm(process.pid):  # polled without a pause: the window is short
+        assert process.poll() is None, process.log.read_text()
+        assert time.monotonic() < deadline, 'the entry point never handled SIGTERM'
+    os.killpg(process.pid, signum)
+    assert ended_cleanly(process) == f'{executable}: stopped by {signum.name} while starting\n'
 
 
 def send(process, signum, by_group):
@@ -330,6 +359,26 @@ def test_sim_signalled_with_its_group_closes_the_bag(tmp_path, first, second):
     assert_closed_partial_run(tmp_path / 'run', [first.name, second.name])
     for log in (tmp_path / 'run' / 'logs').iterdir():
         assert 'Traceback' not in log.read_text(), log
+
+
+def test_sim_signalled_with_its_group_as_its_nodes_start_closes_the_bag(tmp_path):
+    """
+    Ctrl-C to the group just as sim has started its nodes, each still importing rclpy.
+
+    sim starts them with the stop signals blocked, so none is caught half-started: each
+    ends with its one line and exit 0, and sim closes an empty bag.
+    """
+    sim = start(tmp_path, 'sim', '--params-file', PAPER, '--duration', '600', '--out',
+                str(tmp_path / 'run'))
+    wait_until(lambda: len(children(sim.pid)) == 3, sim)
+    os.killpg(sim.pid, signal.SIGINT)
+    ended_cleanly(sim)
+    for log in (tmp_path / 'run' / 'logs').iterdir():
+        assert log.read_text().endswith(' stopped by SIGINT while starting\n'), log
+    summary = json.loads((tmp_path / 'run' / 'summary.json').read_text())
+    assert summary['interrupted'] == 'SIGINT' and summary['steps'] == 0
+    assert summary['node_exit_codes'] == {'reference': 0, 'controller': 0, 'plant': 0}
+    assert (tmp_path / 'run' / 'bag' / 'metadata.yaml').is_file()
 
 
 def test_sim_stopping_takes_a_stop_message_the_progress_timer_beat(

@@ -9,7 +9,9 @@ The package is in layers, each importing only those above it in this list:
 - ``nodes``: the plant, reference and controller nodes and what they share (parameters,
   diagnostics, QoS, messages, process lifetime, composition);
 - ``tools``: the executables around the nodes (recorder, replay, sim, plot, compare);
-- ``bench``: the benchmarks.
+- ``bench``: the benchmarks;
+- ``executables``: the entry points, which handle the stop signals before they import the
+  module of the executable they run.
 """
 
 # Executable name -> module whose main() it runs; setup.py installs one entry per row.

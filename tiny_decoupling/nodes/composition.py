@@ -244,7 +244,9 @@ def node_parameters(params_file: str, node_name: str) -> Dict[str, Any]:
 
 def command(spec: NodeSpec, params_file: str) -> List[str]:
     """Return the command line that starts ``spec`` as its own process."""
-    arguments = [sys.executable, '-m', EXECUTABLES[f'{spec.kind}_node'], '--ros-args']
+    # Through the entry points' module, as the installed executables start.
+    arguments = [sys.executable, '-m', 'tiny_decoupling.executables', f'{spec.kind}_node',
+                 '--ros-args']
     if spec.namespace:
         arguments += ['-r', f'__ns:={spec.namespace}']
     arguments += spec.remap_arguments

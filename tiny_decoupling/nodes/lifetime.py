@@ -17,12 +17,13 @@ child ends: start children from the main thread.
 """
 
 import atexit
+import contextlib
 import ctypes
 import os
 from pathlib import Path
 import signal
 import sys
-from typing import Callable, Dict, Mapping, Optional
+from typing import Callable, Dict, Iterator, Mapping, Optional
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # The environment variable that gives a child its parent's PID.
@@ -72,6 +73,43 @@ class StopSignals:
             self.on_signal()
         if self._interrupt:
             raise KeyboardInterrupt(name)
+
+
+def stop_while_starting(program: str) -> None:
+    """
+    Until a :class:`StopSignals` takes them, have a stop signal end the process at once.
+
+    For an executable's first second, while it imports rclpy and numpy: nothing is open yet,
+    so the signal ends it with exit code 0 and one line, as a later one does once what it
+    holds is closed, rather than with a KeyboardInterrupt's traceback or killed by the
+    signal. A signal ignored at start stays ignored.
+    """
+    def stop(signum: int, frame: object) -> None:
+        _say(f'{program}: stopped by {signal.Signals(signum).name} while starting\n')
+        os._exit(0)
+
+    for number in STOP_SIGNALS:
+        if signal.getsignal(number) != signal.SIG_IGN:
+            signal.signal(number, stop)
+    # A process of the package starts them blocked (see stop_signals_blocked): one that came
+    # since is taken now.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+@contextlib.contextmanager
+def stop_signals_blocked() -> Iterator[None]:
+    """
+    Hold the stop signals back meanwhile; deliver those that came once it ends.
+
+    Executables started in it start with them blocked, through the interpreter's own start,
+    until :func:`stop_while_starting` handles them: a Ctrl-C to the group then cannot catch
+    one half-started.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _say(text: str) -> None:

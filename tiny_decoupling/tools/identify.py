@@ -30,6 +30,7 @@ import numpy as np
 from tiny_decoupling.bags.indexed import read_topic_messages
 from tiny_decoupling.core.identification import (
     Geometry, Identification, identify, NotIdentifiable, parameters_document, WheelRecord)
+from tiny_decoupling.nodes.lifetime import StopSignals
 from tiny_decoupling.nodes.runtime import CART_PARAMETERS
 from tiny_decoupling.tools.analysis import resolve_topic, run_from_messages
 import yaml
@@ -259,7 +260,13 @@ def write_params(identification: Identification, path: Path) -> None:
             'controller: its model).\n'
             + yaml.safe_dump(parameters_document(identification), sort_keys=False))
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
+    # Written beside it and renamed over it: the file is the old one or the new one, whole.
+    partial = path.with_name(f'.{path.name}.partial')
+    try:
+        partial.write_text(text)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
 
 
 def plot_validation(identification: Identification, path: Path, title: str) -> None:
@@ -333,6 +340,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     in one line on stderr).
     """
     options = _parser().parse_args(argv)
+    # A stop signal raises KeyboardInterrupt: identify stops where it is, with exit code 0,
+    # and what it has written is whole (write_params replaces the file in one step).
+    signals = StopSignals(interrupt=True)
+    try:
+        return _identify(options)
+    except KeyboardInterrupt:
+        print(f'identify: stopped by {signals.requested}', file=sys.stderr)
+        return 0
+
+
+def _identify(options: argparse.Namespace) -> int:
+    """Identify the cart of ``options.bag`` and write what ``options`` ask for."""
     geometry = Geometry(options.wheel_radius, options.half_track, options.com_offset)
     started = time.perf_counter()
     try:

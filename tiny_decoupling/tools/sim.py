@@ -39,7 +39,7 @@ from tiny_decoupling.nodes.composition import (
     closest_name, command, create_node, node_parameters, NodeSpec, read_params_file, run_nodes,
     section_matches, STEP_TOPICS, stop_processes)
 from tiny_decoupling.nodes.controller import PARAMETERS as CONTROLLER_PARAMETERS
-from tiny_decoupling.nodes.lifetime import child_environment, StopSignals
+from tiny_decoupling.nodes.lifetime import child_environment, stop_signals_blocked, StopSignals
 from tiny_decoupling.nodes.odometry import PARAMETERS as ODOMETRY_PARAMETERS
 from tiny_decoupling.nodes.plant import PARAMETERS as PLANT_PARAMETERS
 from tiny_decoupling.nodes.reference import PARAMETERS as REFERENCE_PARAMETERS
@@ -124,9 +124,10 @@ class Experiment:
                 continue
             log = open(logs / f'{spec.kind}.log', 'w')
             # The nodes stay in sim's process group (Ctrl-C reaches them too) and end with it.
-            self.processes[spec.kind] = (subprocess.Popen(
-                command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, env=child_environment()), log)
+            with stop_signals_blocked():  # until each handles them
+                self.processes[spec.kind] = (subprocess.Popen(
+                    command(spec, self.params_file), stdout=log, stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL, env=child_environment()), log)
         self.started = time.monotonic()
         self._torques, self._stepped_at = 0, time.monotonic()
         self.recorder.create_timer(self.PROGRESS_PERIOD, self._poll)

@@ -97,12 +97,17 @@ def test_node_parameters_are_what_rclpy_gives_the_node(ros_context, tmp_path, na
     ('- plant\n', 'not a mapping of node names to ros__parameters (it is a list)'),
     ('plant:\n  mass: 3.0\n', "'mass' (under /plant) is a number outside any ros__parameters"),
     ('plant:\n  ros__parameters:\n', "ros__parameters of '/plant' is not a mapping"),
+    (b'plant:\n  ros__parameters:\n    frame_id: "\xff"\n', 'not UTF-8 text (invalid start byte)'),
+    ('plant:\n  ros__parameters:\n    x: ' + '[' * 3000 + ']' * 3000 + '\n', 'nested too deeply'),
+    ('{a: ' * 3000 + '1' + '}' * 3000 + '\n', 'nested too deeply'),
     # What only rcl refuses, said without its source locations.
     ('plant:\n  ros__parameters:\n    joints: [1, a]\n', 'Sequence should be of same type'),
 ])
 def test_bad_params_files_are_refused_in_one_line(tmp_path, text, words):
     path = tmp_path / 'params.yaml'
-    if text is not None:
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    elif text is not None:
         path.write_text(text)
     with pytest.raises(ConfigurationError) as error:
         parse_ros_arguments(['node', '--ros-args', '--params-file', str(path)])

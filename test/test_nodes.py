@@ -20,6 +20,7 @@ from tiny_decoupling.nodes.composition import run_nodes
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import (
     fill_odometry, make_odometry, planar_from_odometry, time_from_ns)
+from tiny_decoupling.nodes.odometry import OdometryNode
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.nodes.qos import CONTROL_QOS
 from tiny_decoupling.nodes.reference import ReferenceNode
@@ -157,12 +158,40 @@ def test_lockstep_loop_tracks_the_circle_exactly_as_the_math_core(cart_loop, fee
     (PlantNode, 'substeps', 2.5, 'substeps'),
     (PlantNode, 'initial_pose', [0.0, 1.0], 'initial_pose must be 3 finite numbers'),
     (ControllerNode, 'law', 'magic', 'law must be one of'),
+    (ControllerNode, 'law', 'os:system', "law 'os:system' is not a law"),
+    (ControllerNode, 'law', 'json:JSONDecoder', "law 'json:JSONDecoder' is not a law"),
+    (ControllerNode, 'law', f'{__name__}:LawThatCannotBeMade',
+     'law test_nodes:LawThatCannotBeMade cannot be made: RuntimeError: no such motor'),
     (ControllerNode, 'k0', -5.0, 'k0'),
     (ReferenceNode, 'initial_pose', [0.0, math.nan, 0.0], 'initial_pose'),
+    (PlantNode, 'follower_topics', ['bad topic!'], 'follower_topics must be a ROS topic name, '
+     "got 'bad topic!': topic name must not contain characters other than"),
+    (PlantNode, 'follower_topics', [''], 'follower_topics must be a ROS topic name'),
+    (ReferenceNode, 'target_topic', 'bad topic!', 'target_topic must be a ROS topic name'),
 ])
 def test_bad_parameters_are_refused_at_start(ros_context, node_class, name, value, words):
     with pytest.raises(ConfigurationError, match=words):
         node_class(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
+
+
+class LawThatCannotBeMade:
+    """A law of a user's whose constructor fails."""
+
+    def __init__(self, *_):
+        raise RuntimeError('no such motor')
+
+    def torque(self, *_):
+        """Never reached."""
+
+
+def test_an_empty_list_of_joints_is_the_default_on_every_node(ros_context):
+    """An empty array has no type in ROS: ``-p joints:=[]`` leaves the default, on each node."""
+    for node_class in (PlantNode, ControllerNode, OdometryNode):
+        node = node_class(context=ros_context, cli_args=['--ros-args', '-p', 'joints:=[]'])
+        try:
+            assert node.parameter_value('joints') == ['right_wheel_joint', 'left_wheel_joint']
+        finally:
+            node.destroy_node()
 
 
 def test_bad_parameter_change_is_refused_and_the_old_value_stays(ros_context):

@@ -15,8 +15,10 @@ from std_msgs.msg import Float64MultiArray
 from tiny_decoupling.core.trajectory import Circle
 from tiny_decoupling.nodes.controller import ControllerNode
 from tiny_decoupling.nodes.messages import fill_odometry, make_odometry
+from tiny_decoupling.nodes.odometry import OdometryNode
 from tiny_decoupling.nodes.plant import PlantNode
 from tiny_decoupling.nodes.qos import CONTROL_QOS
+from tiny_decoupling.nodes.reference import ReferenceNode
 
 REALTIME = [Parameter('mode', value='realtime'), Parameter('input_timeout', value=0.2)]
 
@@ -262,15 +264,38 @@ def test_controller_warns_when_a_period_runs_later_than_the_gains_allow(controll
 
 
 def test_the_nodes_clock_read_fast_is_the_nodes_clock(ros_context):
-    """now_ns is the system clock, or /clock's time once use_sim_time is set, as now() is."""
+    """now_ns is the system clock, or /clock's time with use_sim_time, as now() is."""
     controller = ControllerNode(context=ros_context, parameter_overrides=REALTIME)
+    simulated = ControllerNode(context=ros_context, parameter_overrides=[
+        *REALTIME, Parameter('use_sim_time', value=True)])
     try:
         before = controller.get_clock().now().nanoseconds
         fast = controller.now_ns()
         after = controller.get_clock().now().nanoseconds
         assert before <= fast <= after
-        controller.set_parameters([Parameter('use_sim_time', value=True)])
         # No /clock heard yet: sim time is zero, for now() and for now_ns alike.
-        assert controller.now_ns() == controller.get_clock().now().nanoseconds == 0
+        assert simulated.now_ns() == simulated.get_clock().now().nanoseconds == 0
     finally:
         controller.destroy_node()
+        simulated.destroy_node()
+
+
+@pytest.mark.parametrize('node_class', [ControllerNode, PlantNode, ReferenceNode, OdometryNode])
+def test_use_sim_time_is_refused_at_run_time(ros_context, node_class):
+    """
+    A running node's stamps and input timeouts are of the clock it started on.
+
+    Switched under it, every input would be stale by decades, or ahead by as much, and the
+    controller's watchdog, which ages inputs on that clock, would not hold the torque at 0.
+    """
+    node = node_class(context=ros_context, parameter_overrides=REALTIME)
+    try:
+        result, = node.set_parameters([Parameter('use_sim_time', value=True)])
+        assert not result.successful
+        assert result.reason.startswith('use_sim_time is set at start only')
+        assert node.get_parameter('use_sim_time').value is False
+        assert node.now_ns() > 1e18 and node.get_clock().now().nanoseconds > 1e18
+        result, = node.set_parameters([Parameter('use_sim_time', value=False)])
+        assert result.successful  # what it is already
+    finally:
+        node.destroy_node()

@@ -147,10 +147,15 @@ def read_params_file(params_file: str) -> List[Tuple[str, Dict[str, Any]]]:
     no sections).
     """
     try:
-        with open(params_file) as stream:
+        with open(params_file, encoding='utf-8') as stream:  # as rcl reads it
             document = yaml.safe_load(stream)
     except OSError as error:
         raise ParamsFileError(f'params file {params_file}: {error.strerror}') from None
+    except UnicodeDecodeError as error:
+        raise ParamsFileError(
+            f'params file {params_file}: not UTF-8 text ({error.reason})') from None
+    except RecursionError:
+        raise ParamsFileError(f'params file {params_file}: nested too deeply') from None
     except yaml.YAMLError as error:
         mark = getattr(error, 'problem_mark', None)
         where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
@@ -180,7 +185,10 @@ def read_params_file(params_file: str) -> List[Tuple[str, Dict[str, Any]]]:
                     f'params file {params_file}: {key!r} '
                     f'({f"under {namespace}" if namespace else "at the top level"}) '
                     f'is {_kind(value)} outside any ros__parameters')
-    walk('', document)
+    try:
+        walk('', document)
+    except RecursionError:
+        raise ParamsFileError(f'params file {params_file}: nested too deeply') from None
     return sections
 
 

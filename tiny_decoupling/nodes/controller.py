@@ -129,8 +129,12 @@ class ControllerConfiguration:
             if unknown:
                 raise ValueError(f'law {values["law"]} asks for controller parameters '
                                  f'{", ".join(unknown)}, which the controller does not have')
-            law = chosen(cart, values['k0'], values['k1'], values['feedforward'],
-                         **{name: values[name] for name in wanted})
+            try:
+                law = chosen(cart, values['k0'], values['k1'], values['feedforward'],
+                             **{name: values[name] for name in wanted})
+            except Exception as error:  # a class of the user's: whatever it raises, refused
+                raise ValueError(f'law {values["law"]} cannot be made: '
+                                 f'{type(error).__name__}: {error}') from None
         wheels, joints = list(values['wheel_joints']), list(values['joints'])
         if len(wheels) != 2 or wheels[0] == wheels[1]:
             raise ValueError('wheel_joints must name 2 different joints [right, left]')
@@ -154,9 +158,13 @@ def law_class(name: str) -> Type:
         raise ValueError(f'law must be one of {", ".join(LAWS)}, or a class as module:Class, '
                          f'got {name!r}')
     try:
-        return getattr(importlib.import_module(module), attribute)
+        chosen = getattr(importlib.import_module(module), attribute)
     except (ImportError, AttributeError) as error:
         raise ValueError(f'law {name!r} cannot be imported: {error}') from None
+    # Only a law is made: not any callable a name can reach (os:system).
+    if not (isinstance(chosen, type) and callable(getattr(chosen, 'torque', None))):
+        raise ValueError(f'law {name!r} is not a law: a class with a torque() method')
+    return chosen
 
 
 class ControllerNode(ConfiguredNode):

@@ -35,8 +35,8 @@ from tiny_decoupling.core.sensors import (
     CartSensors, delay_in_periods, DelayLine, LockstepDelay, SimulatedCart)
 from tiny_decoupling.nodes.messages import PlanarReader, wheel_torques
 from tiny_decoupling.nodes.runtime import (
-    CART_PARAMETERS, cart_parameters, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter,
-    StartGate)
+    CART_PARAMETERS, cart_parameters, check_topic_name, ConfiguredNode, Diagnostics,
+    LOOP_PARAMETERS, Parameter, StartGate)
 from tiny_decoupling.nodes.session import run
 
 PARAMETERS = CART_PARAMETERS + [
@@ -126,6 +126,8 @@ class PlantConfiguration:
             raise ValueError('initial_velocity must be 2 finite numbers [v, w]')
         if len(values['joints']) != 2:
             raise ValueError('joints must name 2 joints [right, left]')
+        for topic in values['follower_topics']:
+            check_topic_name('follower_topics', topic)
         if values['follower_topics'] and not values['publish_clock']:
             raise ValueError('follower_topics needs publish_clock: only the clock owner waits')
         period = values['control_period']
@@ -227,7 +229,7 @@ class PlantNode(ConfiguredNode):
         self._followers = {topic: -1 for topic in self.parameter_value('follower_topics')}
         self._read_follower = {topic: PlanarReader().read for topic in self._followers}
         self._odometry = OdometryWriter(get('frame_id').value, get('child_frame_id').value)
-        self._joint_state = JointStateWriter('', list(get('joints').value))
+        self._joint_state = JointStateWriter('', list(self.parameter_value('joints')))
         self._clock_message = ClockWriter()
         self._odometry_publisher = self.create_control_publisher(Odometry, 'odom')
         self._joint_publisher = self.create_control_publisher(JointState, 'joint_states')

@@ -58,7 +58,8 @@ from tiny_decoupling.nodes.messages import (
     check_stamp, deserialized, PlanarReader, time_from_ns)
 from tiny_decoupling.nodes.qos import LATCHED_QOS
 from tiny_decoupling.nodes.runtime import (
-    ConfigurationError, ConfiguredNode, Diagnostics, LOOP_PARAMETERS, Parameter)
+    check_topic_name, ConfigurationError, ConfiguredNode, Diagnostics, LOOP_PARAMETERS,
+    Parameter)
 from tiny_decoupling.nodes.session import run
 
 DRIVEN_SHAPES = ('twist', 'path')
@@ -160,6 +161,7 @@ class ReferenceConfiguration:
                   'path_smoothing': values['path_smoothing']}
         if shape in DRIVEN_SHAPES:
             axle_at_rest(values['initial_pose'], values['com_offset'])  # refuses a bad pose
+        check_topic_name('target_topic', values['target_topic'])
         if shape == 'chase' or shape in DRIVEN_SHAPES:
             return ReferenceConfiguration(None, 0.0, **driven)
         if shape == 'excitation':
@@ -320,7 +322,7 @@ class ReferenceNode(ConfiguredNode):
         shape = self.configuration.shape
         if shape == 'chase':
             self.create_control_subscription(
-                Odometry, self.get_parameter('target_topic').value, self._on_target)
+                Odometry, self.parameter_value('target_topic'), self._on_target)
             return
         if shape == 'twist':
             # Raw, as every subscription of the package's nodes: bytes that do not

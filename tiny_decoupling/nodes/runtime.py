@@ -16,13 +16,15 @@ from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.exceptions import (
+    InvalidTopicNameException, ParameterException, ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSPolicyKind, QoSProfile
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
+from rclpy.validate_topic_name import validate_topic_name
 
 from tiny_decoupling.core.guards import DropCounter
 from tiny_decoupling.core.model import CartParameters
@@ -110,6 +112,16 @@ CART_PARAMETERS = [
 ]
 
 
+def check_topic_name(parameter: str, name: Any) -> None:
+    """Raise ValueError naming ``parameter`` unless ``name`` can be a ROS topic's name."""
+    try:
+        validate_topic_name(name)
+    except (InvalidTopicNameException, TypeError) as error:
+        # rclpy's message: 'Invalid topic name: <why>:', the name, a caret under the fault.
+        why = str(error).splitlines()[0].removeprefix('Invalid topic name: ').rstrip(':')
+        raise ValueError(f'{parameter} must be a ROS topic name, got {name!r}: {why}') from None
+
+
 def cart_parameters(values: Dict[str, Any]) -> CartParameters:
     """Return the CartParameters of a node's parameter values (ValueError names a bad one)."""
     return CartParameters(**{spec.name: float(values[spec.name]) for spec in CART_PARAMETERS})
@@ -157,12 +169,6 @@ class ConfiguredNode(Node):
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         # The node's clock is the system clock unless use_sim_time gives it /clock's time.
         self._sim_time = self.get_parameter('use_sim_time').value
-        self.add_post_set_parameters_callback(self._follow_sim_time)
-
-    def _follow_sim_time(self, changes: List[RclpyParameter]) -> None:
-        for parameter in changes:
-            if parameter.name == 'use_sim_time':
-                self._sim_time = bool(parameter.value)
 
     def now_ns(self) -> int:
         """
@@ -224,6 +230,13 @@ class ConfiguredNode(Node):
                             for name, value in values.items()})
 
     def _validate_change(self, changes: List[RclpyParameter]) -> SetParametersResult:
+        # Refused before rclpy's own callback (added earlier, so called later) switches the
+        # clock: every stamp the node holds, and the age of its inputs, are of the old one.
+        if any(parameter.name == 'use_sim_time' and parameter.value != self._sim_time
+               for parameter in changes):
+            return SetParametersResult(successful=False, reason=(
+                'use_sim_time is set at start only: the stamps and input timeouts of a '
+                'running node are of the clock it started on'))
         values = self._current_values()
         values.update((parameter.name, parameter.value) for parameter in changes
                       if parameter.name in values)

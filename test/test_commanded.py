@@ -566,3 +566,31 @@ def test_samples_do_not_depend_on_the_order_they_are_asked_in():
     in_order = {t: reference.preview(t) for t in sorted(times)}
     fresh = PathReference(PATH_LIMITS, 0.1, waypoints=test_path())
     assert all(fresh.preview(t) == in_order[t] for t in times)
+
+
+@pytest.mark.parametrize('gap', [150.0, 3e3, 1e4, 5e5])
+def test_a_path_that_starts_far_from_the_cart_is_refused_and_the_motion_goes_on(gap):
+    """A path in another frame (UTM, some 5e5 m out) would have its join driven too fast."""
+    reference = PathReference(initial_pose=(0.0, 0.0, 0.0), com_offset=1.0)
+    line = np.column_stack((np.linspace(0.0, 5.0, 50), np.zeros(50)))
+    reference.set_path(0.0, line)
+    before = reference.sample(3.0)
+    here = reference.state(3.0).x
+    with pytest.raises(ValueError, match=f'path starts {gap - here:.6g} m from the '
+                       'reference cart, farther than 100 m'):
+        reference.set_path(3.0, line + [gap, 0.0])
+    assert reference.sample(3.0) == before
+    assert reference.state(30.0).x == pytest.approx(5.0)  # at the end of the line, at rest
+
+
+@pytest.mark.parametrize('gap', [10.0, 50.0, 99.0])
+def test_a_path_that_starts_within_reach_is_joined_within_the_limits(gap):
+    limits = MotionLimits()
+    reference = PathReference(limits, initial_pose=(0.0, 0.0, 0.0), com_offset=1.0)
+    line = np.column_stack((np.linspace(0.0, 5.0, 50), np.zeros(50)))
+    reference.set_path(0.0, line)
+    reference.set_path(3.0, line + [gap + reference.state(3.0).x, 0.0])
+    states = [reference.state(t) for t in np.arange(3.0, reference.rest_time + 1.0, 0.01)]
+    assert max(abs(state.v) for state in states) <= limits.max_linear_velocity + 1e-9
+    assert max(abs(state.w) for state in states) <= limits.max_angular_velocity + 1e-9
+    assert states[-1].v == 0.0

@@ -181,6 +181,39 @@ def test_a_latched_path_and_a_volatile_one_are_both_followed(
         pose[:2], atol=1e-9)
 
 
+def test_a_route_sent_again_after_another_is_followed_again(
+        ros_context, executor, topic_probe, spin_until):
+    """
+    An operator resends a stored route (the same bytes, `ros2 topic pub --once`) after another.
+
+    The copy a transient-local publisher's message makes through the second subscription is
+    dropped; the same bytes sent again later are a new message, followed again.
+    """
+    latched = topic_probe.node.create_publisher(Path, 'path', LATCHED_QOS)
+    volatile = topic_probe.node.create_publisher(Path, 'path', VOLATILE)
+    drawings = topic_probe('reference_path', Path, qos=VOLATILE)
+    node = reference_node(ros_context, executor, shape='path')
+    Ticks(topic_probe, spin_until)
+    spin_until(lambda: latched.get_subscription_count() == 2
+               and volatile.get_subscription_count() == 1
+               and node.count_subscribers('reference_path') == 1, what='the node on path')
+    north = test_path()
+    south = north * np.array([1.0, -1.0])
+    # (The path followed sent again is a planner's same plan: the motion goes on, undrawn.)
+    for publisher, copies, routes in ((latched, 1, (north, south, north)),
+                                      (volatile, 0, (south, north, south))):
+        for points in routes:
+            drawn, duplicates = len(drawings), node.duplicate_paths
+            publisher.publish(path_message(points))
+            spin_until(lambda: len(drawings) == drawn + 1
+                       and node.duplicate_paths == duplicates + copies,
+                       what='the path taken, its copy dropped')
+            # The drawing ends where the reference cart's point C does: D past the path's end.
+            end = drawings.last.poses[-1].pose.position
+            assert math.dist((end.x, end.y), points[-1]) == pytest.approx(D)
+    assert node.diagnostics.drops.counts == {}
+
+
 def test_path_waypoints_are_driven_from_the_start_with_no_planner(
         ros_context, executor, topic_probe, spin_until):
     flat = [value for point in test_path() for value in point]

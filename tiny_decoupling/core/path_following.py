@@ -32,7 +32,7 @@ from tiny_decoupling.core.commanded import (
     axle_at_rest, AxleState, MotionLimits, PlannedMotion, Rest, stopped, twist_phases)
 from tiny_decoupling.core.control import wrap_angle
 from tiny_decoupling.core.path_curve import (
-    Blend, cell_of, path_points, path_splines, SPACING, Spline)
+    Blend, cell_of, MAX_LENGTH, path_points, path_splines, SPACING, Spline)
 from tiny_decoupling.core.speed_profile import keeps_limits, planned_profile, speed_profile
 
 __all__ = ['PathReference', 'speed_profile', 'waypoints_from_parameter']
@@ -357,13 +357,22 @@ class PathReference(PlannedMotion):
         Raises
         ------
         ValueError
-            For a bad path (see :func:`tiny_decoupling.core.path_curve.path_points`), or one
-            of more than MAX_PARTS parts; the motion is left as it was.
+            For a bad path (see :func:`tiny_decoupling.core.path_curve.path_points`), one of
+            more than MAX_PARTS parts, or one that starts more than MAX_LENGTH from where the
+            reference cart is then (the join to it is driven too, and is held to the same
+            length); the motion is left as it was.
 
         """
         points = path_points(points)
+        t = self._input_time(t)
+        here = self.state(t)
+        gap = math.hypot(points[0][0] - here.x, points[0][1] - here.y)
+        if gap > MAX_LENGTH:
+            raise ValueError(
+                f'path starts {gap:.6g} m from the reference cart, farther than '
+                f'{MAX_LENGTH:g} m: send a path from where the cart is (in its frame)')
         bases = path_splines(points, self.smoothing)
-        self._follow(self._input_time(t), points, bases)
+        self._follow(t, points, bases)
 
     def reconfigure(self, limits: MotionLimits, smoothing: float) -> None:
         """

@@ -227,7 +227,7 @@ class ReferenceNode(ConfiguredNode):
     DRAW_PERIOD = 0.2    # s of the reference's time between drawings of a twist plan
     ROLLING_PERIOD = 1.0  # s of the reference's time between drawings of an excitation
     ROLLING_POINTS = 100  # poses of each: a drawing costs ~40 us a pose, in the loop
-    SEEN_PATHS = 8       # paths remembered to drop the second copy of (two subscriptions)
+    SEEN_PATHS = 8       # paths of each subscription kept to know the other's copy of
 
     def __init__(self, **kwargs: Any):
         super().__init__('reference', _TABLE, ReferenceConfiguration.build, **kwargs)
@@ -246,7 +246,9 @@ class ReferenceNode(ConfiguredNode):
         self._rolling, self._newest = self.configuration.shape == 'excitation', 0.0
         if self._rolling:
             self.add_on_set_parameters_callback(self._keep_excitation)
-        self._seen_paths: deque = deque(maxlen=self.SEEN_PATHS)
+        # The messages each path subscription heard that the other has not (yet).
+        self._unmatched_paths = {durability: deque(maxlen=self.SEEN_PATHS)
+                                 for durability in ('latched', 'volatile')}
         self.duplicate_paths = 0  # second copies of a path: heard on both subscriptions, or resent
         self._path_points = None  # of the path followed
         self._read_path = PathReader(self._frames[0])
@@ -338,9 +340,11 @@ class ReferenceNode(ConfiguredNode):
             # publisher (Nav2's planner), but no volatile publisher; a volatile one hears
             # both, live. Both, then, and the second copy of a message dropped.
             self.create_subscription(
-                Path, 'path', self._on_path, _LATCHED_PATH_QOS, raw=True,
+                Path, 'path', lambda data: self._on_path('latched', data), _LATCHED_PATH_QOS,
+                raw=True,
                 event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _: None))
-            self.create_subscription(Path, 'path', self._on_path, _VOLATILE_PATH_QOS, raw=True)
+            self.create_subscription(Path, 'path', lambda data: self._on_path('volatile', data),
+                                     _VOLATILE_PATH_QOS, raw=True)
         if self.get_parameter('mode').value == 'realtime':
             self._started_ns = self.now_ns()
             loop = self.create_loop_timer(1.0 / self.get_parameter('publish_rate').value,
@@ -363,11 +367,16 @@ class ReferenceNode(ConfiguredNode):
             self._motion.command(self._reference_time(), *command)
             self._draw_pending = True
 
-    def _on_path(self, data: bytes) -> None:
-        if data in self._seen_paths:  # the same message through the other subscription
+    def _on_path(self, heard_on: str, data: bytes) -> None:
+        """Take a path heard on the ``heard_on`` subscription, unless it is the other's copy."""
+        # Each subscription hears a message once: one the other heard and this one had not
+        # is its copy. The same bytes sent again later (a route resent) are a new message.
+        other = self._unmatched_paths['volatile' if heard_on == 'latched' else 'latched']
+        if data in other:
+            other.remove(data)
             self.duplicate_paths += 1
             return
-        self._seen_paths.append(data)
+        self._unmatched_paths[heard_on].append(data)
         points = self.diagnostics.take('path', data, self._read_path)
         if points is None:
             return

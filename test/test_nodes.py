@@ -463,3 +463,28 @@ def test_a_best_effort_lockstep_fleet_runs_to_its_end_and_tracks(
         assert plant.done.result() == 'finished' and plant.step_index == 300
         np.testing.assert_allclose(plant.state, expected.state[-1], rtol=1e-6, atol=1e-8)
         assert math.dist(plant.state[:2], Circle().sample(duration).pose[:2]) < 1e-3
+
+
+@pytest.mark.parametrize('shape, name, value', [
+    ('circle', 'linear_velocity', 5.0), ('circle', 'angular_velocity', -1.0),
+    ('circle', 'initial_pose', [1e5, 0.0, 0.0]), ('circle', 'com_offset', 1000.0),
+    ('line', 'linear_velocity', 2.0), ('figure_eight', 'size', 3.0),
+    ('sinusoid', 'period', 2.0), ('sinusoid', 'amplitude', 2.0),
+])
+def test_a_motion_of_time_cannot_change_while_it_runs(ros_context, shape, name, value):
+    """A circle of another speed is elsewhere at the same instant: the reference would jump."""
+    node = ReferenceNode(context=ros_context, parameter_overrides=[
+        Parameter('shape', value=shape)])
+    try:
+        trajectory, before = node.configuration.trajectory, node.parameter_value(name)
+        result, = node.set_parameters([Parameter(name, value=value)])
+        assert not result.successful
+        assert result.reason == (f'{name} cannot change while shape {shape} runs: its motion '
+                                 'would jump (set it at start)')
+        assert node.parameter_value(name) == before
+        # The same value again, and a limit, are taken; the motion stays the same.
+        assert node.set_parameters([Parameter(name, value=before)])[0].successful
+        assert node.set_parameters([Parameter('max_linear_velocity', value=2.0)])[0].successful
+        assert node.configuration.trajectory.sample(1.0) == trajectory.sample(1.0)
+    finally:
+        node.destroy_node()

@@ -71,6 +71,11 @@ EXCITATION_AHEAD = 10.0
 EXCITATION_NAMES = LIMIT_NAMES + ('excitation_radius', 'excitation_band',
                                   'excitation_components', 'excitation_seed',
                                   'excitation_reverse', 'initial_pose', 'com_offset')
+# What a motion given as a function of time is made of, by shape: fixed while it runs (a
+# circle of another speed is elsewhere at the same time).
+FIXED_WHILE_RUNNING = dict({shape: ('linear_velocity', 'angular_velocity', 'size', 'period',
+                                    'amplitude', 'initial_pose', 'com_offset')
+                            for shape in SHAPES}, excitation=EXCITATION_NAMES)
 
 PARAMETERS = [
     Parameter('shape', 'circle', 'Reference motion; chase follows target_topic, twist drives '
@@ -244,8 +249,8 @@ class ReferenceNode(ConfiguredNode):
         self._draw_pending, self._drawn_at = False, -math.inf
         # An excitation is drawn ahead of the newest time published, again and again.
         self._rolling, self._newest = self.configuration.shape == 'excitation', 0.0
-        if self._rolling:
-            self.add_on_set_parameters_callback(self._keep_excitation)
+        if self.configuration.shape in FIXED_WHILE_RUNNING:
+            self.add_on_set_parameters_callback(self._keep_motion)
         # The messages each path subscription heard that the other has not (yet).
         self._unmatched_paths = {durability: deque(maxlen=self.SEEN_PATHS)
                                  for durability in ('latched', 'volatile')}
@@ -296,13 +301,15 @@ class ReferenceNode(ConfiguredNode):
             raise ConfigurationError(str(error)) from None
         return None
 
-    def _keep_excitation(self, changes: List[Any]) -> SetParametersResult:
-        """Refuse a run-time change of what the running excitation is made of."""
-        changed = [parameter.name for parameter in changes if parameter.name in EXCITATION_NAMES
+    def _keep_motion(self, changes: List[Any]) -> SetParametersResult:
+        """Refuse a run-time change of what the running motion of time is made of."""
+        shape = self.configuration.shape
+        changed = [parameter.name for parameter in changes
+                   if parameter.name in FIXED_WHILE_RUNNING[shape]
                    and _plain(parameter.value) != _plain(self.parameter_value(parameter.name))]
         if changed:
             return SetParametersResult(successful=False, reason=(
-                f'{", ".join(changed)} cannot change while shape excitation runs: its motion '
+                f'{", ".join(changed)} cannot change while shape {shape} runs: its motion '
                 'would jump (set it at start)'))
         return SetParametersResult(successful=True)
 

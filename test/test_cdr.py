@@ -113,6 +113,12 @@ def test_read_float64_array_reads_what_rclpy_writes(msg):
     assert read_float64_array(serialize_message(msg)) == tuple(msg.data)
 
 
+def test_an_empty_float64_array_is_empty_without_the_padding_rclpy_adds():
+    """rclpy writes 20 bytes; a writer that adds no padding after the count, 16."""
+    data = serialize_message(Float64MultiArray())
+    assert read_float64_array(data) == read_float64_array(data[:16]) == ()
+
+
 def test_read_float64_array_refuses_truncated_bytes():
     data = serialize_message(Float64MultiArray(data=[1.0, 2.0]))
     for end in (0, 6, 12, 20, len(data) - 1):

@@ -197,6 +197,8 @@ def read_float64_array(data: bytes) -> Tuple[float, ...]:
             offset = _align(_skip_string(data, offset, order), 4) + 8
         offset = _align(offset, 4) + 4  # data_offset
         (count,) = uint32.unpack_from(data, offset)
+        if count == 0:  # nothing follows: not even the padding before the doubles
+            return ()
         offset = _align(offset + 4, 8)
         if offset + 8 * count > len(data):
             raise ValueError('Float64MultiArray is truncated')

@@ -114,7 +114,7 @@ def test_read_float64_array_reads_what_rclpy_writes(msg):
 
 
 def test_an_empty_float64_array_is_empty_without_the_padding_rclpy_adds():
-    """rclpy writes 20 bytes; a writer that adds no padding after the count, 16."""
+    """The bytes of rclpy, 20, and of a writer with no padding after the count, 16."""
     data = serialize_message(Float64MultiArray())
     assert read_float64_array(data) == read_float64_array(data[:16]) == ()
 

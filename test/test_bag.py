@@ -571,6 +571,38 @@ def test_reindex_leaves_a_closed_bag_as_it_was(written):
         reindex(directory / 'missing')
 
 
+@pytest.mark.parametrize('damage', ['magic overwritten', 'short', 'another format'])
+def test_reindex_refuses_a_file_that_is_no_mcap_and_leaves_the_bag_as_it_was(
+        written, damage, capsys):
+    """A file whose start is overwritten used to be replaced by an empty MCAP file."""
+    directory, _ = written
+    path = directory / 'run_0.mcap'
+    data = path.read_bytes()
+    path.write_bytes({'magic overwritten': b'XXXXXXXX' + data[8:], 'short': b'\x00\x01',
+                      'another format': b'\x89PNG\r\n\x1a\n' + bytes(100)}[damage])
+    (directory / 'metadata.yaml').unlink()
+    damaged = path.read_bytes()
+    with pytest.raises(ValueError, match='run_0.mcap is not an MCAP file'):
+        reindex(directory)
+    assert path.read_bytes() == damaged and sorted(p.name for p in directory.iterdir()) == [
+        'run_0.mcap']
+    from tiny_decoupling.tools.recorder import reindex_main
+    assert reindex_main(directory) == 2
+    assert capsys.readouterr().err == (
+        f'error: {path} is not an MCAP file (it does not start with the MCAP magic): the bag '
+        'is left as it is\n')
+
+
+def test_reindex_completes_a_file_its_writer_was_killed_in_as_it_opened_it(written):
+    """Cut within the magic, or empty: nothing in it to lose, so an empty file is written."""
+    directory, messages = written
+    for cut in (0, 3):
+        path = directory / 'run_0.mcap'
+        path.write_bytes(path.read_bytes()[:cut])
+        assert reindex(directory)['message_count'] == 0
+        assert list(read_messages(directory)) == []
+
+
 # ----------------------------------------------------------------------------------------------
 # The files, not metadata.yaml, say what a bag holds
 

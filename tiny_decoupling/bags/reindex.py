@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Any, Dict
 
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.writer import Writer
+from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC, Writer
 
 from tiny_decoupling.bags.bag_file import (
     BagWriteError, mcap_writer, remove_quietly, write_replacing)
@@ -114,7 +114,8 @@ def reindex(bag_dir) -> Dict[str, Any]:
     then ``metadata.yaml`` is written from the files, replacing any there was. Run it only on
     a bag no writer is writing any more. Every file is written aside and renamed over the old
     one once complete: what cannot be written (a full or read-only disk) raises
-    :class:`~tiny_decoupling.bags.bag_file.BagWriteError` and leaves the bag as it was.
+    :class:`~tiny_decoupling.bags.bag_file.BagWriteError` and leaves the bag as it was; a file
+    that is no MCAP file raises ValueError, before anything is written.
     Returns the new metadata, as :func:`tiny_decoupling.bags.reader.read_metadata` does.
     """
     directory = Path(bag_dir)
@@ -127,6 +128,15 @@ def reindex(bag_dir) -> Dict[str, Any]:
         except OSError as error:
             raise BagWriteError(stale, error) from None
     files = found_mcap_files(directory)
+    # A file that is no MCAP file (its start overwritten, another format) holds nothing the
+    # rewrite could keep: refused, and left as it is, before anything is written. One cut
+    # within its magic (empty: a writer killed as it opened it) holds nothing to lose.
+    for path in files:
+        with open(path, 'rb') as stream:
+            start = stream.read(len(MCAP_MAGIC))
+            if start != MCAP_MAGIC[:len(start)]:
+                raise ValueError(f'{path} is not an MCAP file (it does not start with the MCAP '
+                                 'magic): the bag is left as it is')
     metadata = reconstruct_metadata(directory, files)
     for path in files:
         if not _is_complete(path):

@@ -447,7 +447,7 @@ def reindex_main(bag_dir) -> int:
     """Repair a killed recorder's bag and say what it holds; return the exit code."""
     try:
         info = reindex(bag_dir)
-    except (FileNotFoundError, NotADirectoryError) as error:
+    except (FileNotFoundError, NotADirectoryError, ValueError) as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
     except OSError as error:

@@ -598,3 +598,19 @@ def test_sim_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(small_dis
     information = yaml.safe_load((out / 'bag' / 'metadata.yaml').read_text())
     assert information['rosbag2_bagfile_information']['message_count'] == count
     print(f'sim on a 3 MiB tmpfs: {count} messages in the bag')
+
+
+def test_sim_on_a_disk_already_full_says_so_in_one_line(small_disk):
+    """No room for the bag's first bytes: refused before a node starts, in one line."""
+    (small_disk / 'fill').write_bytes(bytes(3 * 1024 * 1024 - 40 * 1024))
+    out = small_disk / 'run'
+    finished = subprocess.run(
+        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
+         str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', '5', '--out', str(out)],
+        cwd=REPOSITORY, env=executable_environment(), capture_output=True, text=True,
+        timeout=300)
+    assert finished.returncode == 1, finished.stderr
+    assert 'Traceback' not in finished.stderr
+    [line] = failure_lines(finished.stderr)
+    assert line == (f'sim: run failed: cannot write {out / "bag"}: [Errno 28] No space left '
+                    'on device')

@@ -375,8 +375,11 @@ def test_sim_signalled_with_its_group_as_its_nodes_start_closes_the_bag(tmp_path
     ended_cleanly(sim)
     for log in (tmp_path / 'run' / 'logs').iterdir():
         assert log.read_text().endswith(' stopped by SIGINT while starting\n'), log
-    summary = json.loads((tmp_path / 'run' / 'summary.json').read_text())
+    # Strict JSON, as other languages read it: nothing stepped is null, not NaN.
+    summary = json.loads((tmp_path / 'run' / 'summary.json').read_text(), parse_constant=(
+        lambda name: pytest.fail(f'{name} in summary.json is not JSON')))
     assert summary['interrupted'] == 'SIGINT' and summary['steps'] == 0
+    assert summary['wall_time_s'] is summary['real_time_factor'] is None
     assert summary['node_exit_codes'] == {'reference': 0, 'controller': 0, 'plant': 0}
     assert (tmp_path / 'run' / 'bag' / 'metadata.yaml').is_file()
 

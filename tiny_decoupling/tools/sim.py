@@ -33,6 +33,7 @@ from rclpy.executors import Executor
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
+from tiny_decoupling.bags.bag_file import BagWriteError
 from tiny_decoupling.core.frames import from_point_c, point_c_from_axle
 from tiny_decoupling.core.guards import MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE
 from tiny_decoupling.nodes.composition import (
@@ -445,8 +446,11 @@ def run_experiment(params_file: str, duration: float, out_dir: Union[str, Path],
     # Once the bag is closed, what is left is letting go of rclpy, which can hang: the
     # session's teardown watchdog ends sim then.
     with ros_session() as session:
-        experiment = Experiment(params_file, duration, out_dir, session.context, realtime,
-                                in_process)
+        try:
+            experiment = Experiment(params_file, duration, out_dir, session.context, realtime,
+                                    in_process)
+        except BagWriteError as error:  # a disk full, or gone, before the first message
+            raise RunFailed(str(error)) from None
         session.add(experiment.recorder)
         try:
             outcome = _run(experiment, session, signals)
@@ -464,10 +468,22 @@ def run_experiment(params_file: str, duration: float, out_dir: Union[str, Path],
     if isinstance(outcome, RunFailed):
         raise outcome
     summary, run = _summary(experiment, outcome, signals.requested)
+    summary = _json_ready(summary)
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     # Figures take seconds: a run asked to stop goes without them.
     figures = [] if summary['interrupted'] else make_figures(run, out_dir)
     return summary, figures
+
+
+def _json_ready(value: Any) -> Any:
+    """Return ``value`` with every float that is not finite as None: NaN is no JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(item) for item in value]
+    return value
 
 
 def _run(experiment: Experiment, session: Session,
@@ -551,14 +567,15 @@ def _timing(bag_dir: Path, steps: int, period: float, realtime: bool,
             torque_times.append(log_time)
         elif first is None:
             first = log_time
+    # None (JSON's null) where nothing was stepped: NaN is no JSON.
     wall = ((torque_times[-1] - first) * 1e-9 if first is not None and torque_times
-            else float('nan'))
+            else None)
     timing = {
         'expected_steps': steps,
         'control_period_s': period,
         'wall_time_s': wall,
-        'real_time_factor': steps * period / wall if wall > 0 else float('nan'),
-        'step_time_us': wall / steps * 1e6 if steps else float('nan'),
+        'real_time_factor': steps * period / wall if wall else None,
+        'step_time_us': wall / steps * 1e6 if wall is not None and steps else None,
     }
     spacing = np.diff(np.array(torque_times, dtype=float) * 1e-9)
     if realtime and spacing.size:

@@ -13,17 +13,13 @@ from sim_runs import sim_summary
 pytest_plugins = ['pytester']
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
-PHYSICAL = CONFIG / 'physical.yaml'
 
-GAINS_TEST = f"""
-import pytest
-
-@pytest.mark.parametrize('k0, k1', [(400.0, 40.0), (0.0, 0.0)])
-def test_the_cart_ends_within_a_centimetre(cart_loop, k0, k1):
-    loop = cart_loop('{PHYSICAL}', overrides={{'controller': {{'k0': k0, 'k1': k1}}}})
-    summary = loop.run(5.0)
-    assert summary['final_position_error_m'] < 0.01
-"""
+# docs/testing.md's first test, as written, with the gains that fail added: in a
+# directory of its own, it finds the package's config wherever the package is installed.
+FIRST_TEST = (Path(__file__).resolve().parents[1] / 'docs' / 'testing.md').read_text().split(
+    '## A first test\n\n```python\n', 1)[1].split('```', 1)[0]
+GAINS_TEST = FIRST_TEST.replace('[(400.0, 40.0)]', '[(400.0, 40.0), (0.0, 0.0)]', 1)
+assert GAINS_TEST != FIRST_TEST
 
 CUSTOM_LAW_TEST = """
 class ConstantTorque:

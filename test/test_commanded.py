@@ -543,10 +543,13 @@ def test_the_longest_path_plans_well_within_a_controllers_input_timeout(moving):
     assert plan_seconds(points, moving) < 0.1
 
 
-def test_a_path_too_long_or_too_dense_is_refused_before_it_is_planned():
+def test_a_path_too_long_or_too_dense_is_refused_before_it_is_planned(monkeypatch):
     reference = PathReference(waypoints=test_path())
     before = reference.preview(4.0)
-    start = time.process_time()
+
+    def planned(*_):
+        pytest.fail('a path refused by its points was smoothed and planned first')
+    monkeypatch.setattr('tiny_decoupling.core.path_following.path_splines', planned)
     for bad, words in (([(0.0, 0.0), (1e5, 0.0)], f'longer than {MAX_LENGTH:g} m'),
                        ([(0.0, 0.0), (MAX_LENGTH + 0.01, 0.0)], 'longer than'),
                        ([(1e-6 * k, 0.0) for k in range(MAX_POINTS + 1)],
@@ -554,7 +557,6 @@ def test_a_path_too_long_or_too_dense_is_refused_before_it_is_planned():
                        ([(0.0, 0.0)] * 100_000, 'more than')):
         with pytest.raises(ValueError, match=words):
             reference.set_path(1.0, bad)
-    assert time.process_time() - start < 0.1
     assert reference.preview(4.0) == before
     with pytest.raises(ValueError, match='path_waypoints: .*longer than'):
         waypoints_from_parameter([0.0, 0.0, MAX_LENGTH + 1.0, 0.0])

@@ -236,6 +236,8 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
             ((bad, 1.0, tmp_path / 'out'), f'params file {bad}: plant: control_period must be a '
              "number, got 'fast'"),
             ((paper, float('nan'), tmp_path / 'out'), '--duration must be a positive number'),
+            ((paper, 1e308, tmp_path / 'out'), '--duration must be at most 1e+09 s (the '
+             'longest run a plant takes), got 1e+308'),
             ((paper, 1.0, a_file), f'--out {a_file}: is a file, not a directory'),
             ((paper, 1.0, a_file / 'run'), f'--out {a_file / "run"}: cannot write there: Not a '
              'directory')]:

@@ -385,6 +385,10 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
     parse_ros_arguments(['sim', '--ros-args', '--params-file', str(params_file)])
     if not (duration > 0 and math.isfinite(duration)):
         raise ConfigurationError('--duration must be a positive number of seconds')
+    longest = next(spec.high for spec in PLANT_PARAMETERS if spec.name == 'duration')
+    if duration > longest:
+        raise ConfigurationError(f'--duration must be at most {longest:g} s (the longest run '
+                                 f'a plant takes), got {duration:g}')
     try:
         period = control_period(params_file)
     except ValueError as error:

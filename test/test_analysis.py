@@ -452,6 +452,18 @@ def test_plot_main_fails_on_a_bag_without_usable_data(tmp_path, small_run, capsy
     assert not (tmp_path / 'figures').exists()
 
 
+def test_plot_main_says_in_one_line_where_it_cannot_write(tmp_path, small_run, capsys):
+    """An --out that is a file, or below one: it used to end in a traceback."""
+    from tiny_decoupling.tools.plot import main
+
+    bag_dir = write_bag(tmp_path / 'bag', lockstep_messages(small_run))
+    a_file = tmp_path / 'a_file'
+    a_file.write_text('x')
+    for out, why in ((a_file, 'File exists'), (a_file / 'figures', 'Not a directory')):
+        assert main([str(bag_dir), '--out', str(out)]) == 1
+        assert capsys.readouterr().err == f'plot: cannot write {out}: {why}\n'
+
+
 def test_plot_main_fails_on_a_missing_bag(tmp_path, capsys):
     from tiny_decoupling.tools.plot import main
 

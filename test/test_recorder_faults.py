@@ -6,6 +6,7 @@ in process with a file that fails as a full disk does, and with the `recorder` a
 executables on a real 3 MiB tmpfs.
 """
 
+from argparse import ArgumentTypeError
 import errno
 import os
 from pathlib import Path
@@ -31,7 +32,7 @@ from tiny_decoupling.bags.reader import read_messages, read_metadata
 from tiny_decoupling.bags.reindex import reindex
 from tiny_decoupling.bags.writer import BagWriter, RESERVE_SIZE
 from tiny_decoupling.testing import open_context
-from tiny_decoupling.tools.command_line import topic_argument
+from tiny_decoupling.tools.command_line import parse_remap, topic_argument
 from tiny_decoupling.tools.recorder import main as recorder_main
 from tiny_decoupling.tools.recorder import Recorder
 import yaml
@@ -204,6 +205,34 @@ def test_a_type_that_cannot_be_recorded_is_refused_by_name(ros_context, tmp_path
 ])
 def test_topics_are_given_with_or_without_a_type(text, parsed):
     assert topic_argument(text) == parsed
+
+
+@pytest.mark.parametrize('text', ['bad topic name', '/odom!', '1odom'])
+def test_a_topic_that_is_no_ros_name_is_refused_by_the_argument(text):
+    """It used to reach rcl, which raised RCLError with its source location."""
+    with pytest.raises(ArgumentTypeError, match=f'TOPIC must be a ROS topic name, got {text!r}'):
+        topic_argument(text)
+
+
+@pytest.mark.parametrize('rule, words', [
+    ('/odom:=bad name', "TO must be a ROS topic name, got 'bad name'"),
+    ('bad name:=/odom', "FROM must be a ROS topic name, got 'bad name'"),
+])
+def test_a_remapping_to_no_ros_name_is_refused(rule, words):
+    with pytest.raises(ValueError, match=words):
+        parse_remap(rule)
+    assert parse_remap('/odom:=/cart1/odom') == ('/odom', '/cart1/odom')
+
+
+def test_an_integer_flush_period_is_the_double_it_means(ros_context, tmp_path):
+    """`-p flush_period:=1` was refused with rclpy's InvalidParameterTypeException."""
+    recorder = Recorder(tmp_path / 'bag', {}, context=ros_context,
+                        cli_args=['--ros-args', '-p', 'flush_period:=1'])
+    try:
+        assert recorder.get_parameter('flush_period').value == 1.0
+    finally:
+        recorder.close()
+        recorder.destroy_node()
 
 
 def test_command_line_topic_with_a_bad_type_is_one_line(tmp_path, capsys):

@@ -11,7 +11,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from rclpy.node import Node
 
-from tiny_decoupling.nodes.runtime import ConfigurationError
+from tiny_decoupling.nodes.runtime import check_topic_name, ConfigurationError
 from tiny_decoupling.nodes.session import parse_ros_arguments
 
 
@@ -40,6 +40,10 @@ def topic_argument(text: str) -> Tuple[str, Optional[str]]:
     if not name or (colon and not type_name):
         raise ArgumentTypeError(
             f'{text!r} is not TOPIC or TOPIC:TYPE (e.g. /odom:nav_msgs/msg/Odometry)')
+    try:
+        check_topic_name('TOPIC', name)
+    except ValueError as error:
+        raise ArgumentTypeError(str(error)) from None
     return name, type_name or None
 
 
@@ -53,6 +57,8 @@ def parse_remap(rule: str) -> Tuple[str, str]:
     source, separator, target = rule.partition(':=')
     if not separator or not source or not target:
         raise ValueError(f'a remapping is FROM:=TO, not {rule!r}')
+    check_topic_name('FROM', source)
+    check_topic_name('TO', target)
     return source, target
 
 

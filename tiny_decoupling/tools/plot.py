@@ -338,7 +338,12 @@ def _plot(options):
     for note in run.notes:
         LOGGER.info('note: %s', note)
     out_dir = options.out if options.out is not None else options.bag.resolve().parent
-    for path in make_figures(run, out_dir):
+    try:
+        figures = make_figures(run, out_dir)
+    except OSError as error:  # a file, a read-only disk, /proc: said before a figure is drawn
+        print(f'plot: cannot write {out_dir}: {error.strerror}', file=sys.stderr)
+        return 1
+    for path in figures:
         print(path)
     if options.summary:
         print(json.dumps(summarize(run), indent=2))

@@ -42,6 +42,7 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Set, Tuple
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.task import Future
 
 from tiny_decoupling.bags.bag_file import BagWriteError
@@ -175,6 +176,11 @@ class Recorder(Node):
         # its traceback: `done` completes instead, and on_exit raises it.
         self.failure: Optional[BagWriteError] = None
         self.done = Future()
+        # `-p flush_period:=1` means the double it says, as on the package's nodes.
+        given = self._parameter_overrides.get('flush_period')
+        if given is not None and given.type_ == Parameter.Type.INTEGER:
+            self._parameter_overrides['flush_period'] = Parameter(
+                'flush_period', value=float(given.value))
         flush_period = self.declare_parameter(
             'flush_period', FLUSH_PERIOD, ParameterDescriptor(
                 description='Seconds of wall time between hand-overs of the MCAP chunk in '

@@ -255,6 +255,30 @@ def test_a_missing_bag_exits_with_2(tmp_path, capfd):
     assert 'no bag at' in capfd.readouterr().err
 
 
+@pytest.mark.parametrize('damage, words', [
+    ('sqlite3', 'is a sqlite3 bag: only MCAP bags are read'),
+    ('not mcap', 'bag_0.mcap is not an MCAP file (it does not start with the MCAP magic)'),
+])
+def test_a_bag_that_is_no_mcap_bag_exits_with_2_in_one_line(irregular_bag, tmp_path, capfd,
+                                                            damage, words):
+    """It used to say it replayed 0 messages, and exit 0."""
+    import shutil
+
+    bag = Path(shutil.copytree(irregular_bag, tmp_path / 'bag'))
+    if damage == 'sqlite3':
+        metadata = bag / 'metadata.yaml'
+        metadata.write_text(metadata.read_text().replace('storage_identifier: mcap',
+                                                         'storage_identifier: sqlite3'))
+        assert 'sqlite3' in metadata.read_text()
+    else:
+        [path] = bag.glob('*.mcap')
+        path.rename(bag / 'bag_0.mcap')
+        (bag / 'bag_0.mcap').write_bytes(b'SQLite format 3\x00' + bytes(200))
+    assert replay.main([str(bag)]) == 2
+    [line] = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert words in line
+
+
 # ----------------------------------------------------------------------------------------------
 # record -> replay -> record
 

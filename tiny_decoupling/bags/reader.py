@@ -96,6 +96,43 @@ def found_mcap_files(directory: Path) -> List[Path]:
     return found
 
 
+def starts_as_mcap(path: Path) -> bool:
+    """
+    Tell whether a file starts with the MCAP magic, or with a part of it.
+
+    A file cut within its magic (empty: a writer killed as it opened it) holds nothing, and
+    is no other format's either.
+    """
+    with open(path, 'rb') as stream:
+        start = stream.read(len(MCAP_MAGIC))
+    return start == MCAP_MAGIC[:len(start)]
+
+
+def check_mcap_bag(directory) -> None:
+    """
+    Raise ValueError unless the bag ``directory`` is of MCAP files: what this package reads.
+
+    A bag of another storage (sqlite3) says so in its metadata.yaml; a ``.mcap`` file that
+    is no MCAP file is named. A directory without ``.mcap`` files raises FileNotFoundError;
+    no directory at all is left for the reading to say.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return
+    try:
+        information = yaml.safe_load((directory / METADATA_FILE).read_text())
+        storage = information['rosbag2_bagfile_information']['storage_identifier']
+    except Exception:  # no metadata.yaml, or not one that says: the files tell
+        storage = None
+    if storage not in (None, 'mcap'):
+        raise ValueError(f'{directory} is a {storage} bag: only MCAP bags are read (ros2 bag '
+                         'convert writes an MCAP copy)')
+    for path in found_mcap_files(directory):
+        if not starts_as_mcap(path):
+            raise ValueError(f'{path} is not an MCAP file (it does not start with the MCAP '
+                             'magic)')
+
+
 def summary_of(stream) -> Tuple[Optional[SeekingReader], Optional[Any]]:
     """Return (reader, summary) of a complete MCAP file, or (None, None) for one cut short."""
     try:

@@ -5,7 +5,7 @@ from pathlib import Path
 from typing import Any, Dict
 
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC, Writer
+from mcap.writer import Writer
 
 from tiny_decoupling.bags.bag_file import (
     BagWriteError, mcap_writer, remove_quietly, write_replacing)
@@ -13,7 +13,7 @@ from tiny_decoupling.bags.layout import (
     dump_yaml, METADATA_FILE, metadata_record, METADATA_RECORD_NAME, RECOVERING_SUFFIX,
     RESERVE_FILE)
 from tiny_decoupling.bags.reader import (
-    found_mcap_files, reconstruct_metadata, summary_of, walk_records)
+    found_mcap_files, reconstruct_metadata, starts_as_mcap, summary_of, walk_records)
 
 
 def _is_complete(path: Path) -> bool:
@@ -129,14 +129,11 @@ def reindex(bag_dir) -> Dict[str, Any]:
             raise BagWriteError(stale, error) from None
     files = found_mcap_files(directory)
     # A file that is no MCAP file (its start overwritten, another format) holds nothing the
-    # rewrite could keep: refused, and left as it is, before anything is written. One cut
-    # within its magic (empty: a writer killed as it opened it) holds nothing to lose.
+    # rewrite could keep: refused, and left as it is, before anything is written.
     for path in files:
-        with open(path, 'rb') as stream:
-            start = stream.read(len(MCAP_MAGIC))
-            if start != MCAP_MAGIC[:len(start)]:
-                raise ValueError(f'{path} is not an MCAP file (it does not start with the MCAP '
-                                 'magic): the bag is left as it is')
+        if not starts_as_mcap(path):
+            raise ValueError(f'{path} is not an MCAP file (it does not start with the MCAP '
+                             'magic): the bag is left as it is')
     metadata = reconstruct_metadata(directory, files)
     for path in files:
         if not _is_complete(path):

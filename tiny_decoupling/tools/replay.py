@@ -43,6 +43,7 @@ from tiny_decoupling.bags.consistency import checked_metadata
 from tiny_decoupling.bags.playback import (
     BUFFER_BYTES, BUFFER_MESSAGES, ReadAhead, timing_summary, window)
 from tiny_decoupling.bags.qos import NANOSECONDS_PER_SECOND
+from tiny_decoupling.bags.reader import check_mcap_bag
 from tiny_decoupling.nodes.messages import time_from_ns
 from tiny_decoupling.nodes.qos import CLOCK_QOS, PLAYBACK_DEPTH, playback_qos
 from tiny_decoupling.nodes.runtime import StartGate
@@ -165,6 +166,7 @@ class Replayer(Node):
         # The files, not metadata.yaml, say what the bag holds and when it starts: a
         # metadata.yaml that under-states the span would cut the replay short, one that
         # over-states it would delay the first message.
+        check_mcap_bag(bag)  # a sqlite3 bag, or files of another format: refused by name
         metadata, disagreements = checked_metadata(bag)
         for disagreement in disagreements:
             self.get_logger().warning(f'{disagreement}: replaying what the files hold')

@@ -228,6 +228,8 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
     slow = write(tmp_path / 'slow.yaml', 'plant:\n  ros__parameters:\n    control_period: 0.01\n')
     bad = write(tmp_path / 'bad.yaml', 'plant:\n  ros__parameters:\n    control_period: fast\n')
     a_file = write(tmp_path / 'a_file', '')
+    (tmp_path / 'thesis' / 'bag').mkdir(parents=True)
+    thesis = write(tmp_path / 'thesis' / 'bag' / 'thesis.tex', 'four years')
     for arguments, message in [
             ((paper, 0.0004, tmp_path / 'out'), '--duration 0.0004 s is shorter than one '
              'control period of the plant (0.001 s): the run would have no step'),
@@ -238,12 +240,16 @@ def test_sim_refuses_a_run_that_could_not_start_or_end(tmp_path):
             ((paper, float('nan'), tmp_path / 'out'), '--duration must be a positive number'),
             ((paper, 1e308, tmp_path / 'out'), '--duration must be at most 1e+09 s (the '
              'longest run a plant takes), got 1e+308'),
+            ((paper, 1.0, ''), '--out must name a directory (an empty one writes here)'),
+            ((paper, 1.0, thesis.parents[1]), f'--out {thesis.parents[1]}: {thesis.parent} '
+             'holds what is no bag (thesis.tex): not replaced; give another --out'),
             ((paper, 1.0, a_file), f'--out {a_file}: is a file, not a directory'),
             ((paper, 1.0, a_file / 'run'), f'--out {a_file / "run"}: cannot write there: Not a '
              'directory')]:
         with pytest.raises(ConfigurationError) as error:
             sim.check_configuration(*arguments)
         assert str(error.value).startswith(message)
+    assert thesis.read_text() == 'four years'
     assert sim.check_configuration(paper, 0.001, tmp_path / 'out') == []
     assert (tmp_path / 'out').is_dir() and not any((tmp_path / 'out').iterdir())
 

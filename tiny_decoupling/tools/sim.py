@@ -34,6 +34,7 @@ from rclpy.task import Future
 from std_msgs.msg import Empty
 
 from tiny_decoupling.bags.bag_file import BagWriteError
+from tiny_decoupling.bags.layout import METADATA_FILE, RECOVERING_SUFFIX, RESERVE_FILE
 from tiny_decoupling.core.frames import from_point_c, point_c_from_axle
 from tiny_decoupling.core.guards import MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE
 from tiny_decoupling.nodes.composition import (
@@ -398,9 +399,20 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
         raise ConfigurationError(
             f'--duration {duration:g} s is shorter than one control period of the plant '
             f'({period:g} s): the run would have no step')
+    if not str(out_dir):
+        raise ConfigurationError('--out must name a directory (an empty one writes here)')
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigurationError(f'--out {out_dir}: is a file, not a directory')
+    # Its bag/ is replaced: only when it holds a bag, not a user's files.
+    bag = out_dir / 'bag'
+    strangers = sorted(path.name for path in (bag.iterdir() if bag.is_dir() else ()) if not (
+        path.is_file() and (path.suffix == '.mcap' or path.name.endswith(RECOVERING_SUFFIX)
+                            or path.name in (METADATA_FILE, RESERVE_FILE))))
+    if strangers or (bag.exists() and not bag.is_dir()):
+        raise ConfigurationError(
+            f'--out {out_dir}: {bag} holds what is no bag ({", ".join(strangers[:3]) or "a file"}'
+            f'{", ..." if len(strangers) > 3 else ""}): not replaced; give another --out')
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=out_dir).close()

@@ -275,6 +275,20 @@ def test_command_line_writes_table_json_and_plots(tmp_path, capsys):
         assert (out / f'{name}.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
+def test_an_out_that_cannot_be_written_is_refused_before_the_runs(tmp_path, capsys,
+                                                                  monkeypatch):
+    """It used to be found after all 124 runs, in a traceback."""
+    def runs(*_):
+        pytest.fail('the runs started before --out was checked')
+    monkeypatch.setattr('tiny_decoupling.tools.compare.run_comparison', runs)
+    a_file = tmp_path / 'a_file'
+    a_file.write_text('x')
+    for out, why in ((a_file, 'is a file, not a directory'),
+                     (a_file / 'below', 'cannot write there: Not a directory')):
+        assert main(['--out', str(out)]) == 2
+        assert capsys.readouterr().err == f'compare: --out {out}: {why}\n'
+
+
 @pytest.mark.parametrize('arguments', [['--duration', '0'], ['--duration', 'nan'],
                                        ['--jobs', '0']])
 def test_command_line_refuses_bad_values(tmp_path, arguments, capsys):

@@ -284,6 +284,18 @@ def bag(tmp_path_factory):
     return directory
 
 
+def test_an_output_that_cannot_be_written_is_refused_before_the_fit(tmp_path, capsys):
+    """It used to be found after the fit, in a traceback; the bag is not even read."""
+    a_file = tmp_path / 'a_file'
+    a_file.write_text('x')
+    missing = tmp_path / 'no_bag'
+    for option, path, why in (('--out', tmp_path, 'is a directory'),
+                              ('--out', a_file / 'cart.yaml', 'is a file, not a directory'),
+                              ('--plot', a_file / 'v.png', 'is a file, not a directory')):
+        assert main([str(missing), *GEOMETRY_ARGUMENTS, option, str(path)]) == 2
+        assert capsys.readouterr().err == f'identify: {option} {path}: {why}\n'
+
+
 def test_identify_prints_the_table_and_writes_the_params_and_the_plot(bag, tmp_path, capsys):
     out, plot = tmp_path / 'cart.yaml', tmp_path / 'validation.png'
     code = main([str(bag), *GEOMETRY_ARGUMENTS, '--out', str(out), '--plot', str(plot)])

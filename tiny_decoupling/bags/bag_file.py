@@ -5,8 +5,10 @@ Every write goes to the OS at once, so a writer killed at any moment leaves ever
 chunk on disk; a file whose write fails is ended where it is on disk.
 """
 
+import os
 from pathlib import Path
-from typing import Any, Dict, Optional
+import tempfile
+from typing import Any, Dict, Optional, Union
 
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer, Metadata
@@ -263,3 +265,21 @@ class BagFile:
             self.closed = True
             self.stream.close()
         return False
+
+
+def cannot_write_in(directory: Union[str, os.PathLike]) -> Optional[str]:
+    """
+    Return why files cannot be written in ``directory`` (made if it is missing), or None.
+
+    For what writes files (a bag, figures, a params file) to say so before its work, not
+    after it.
+    """
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        return 'is a file, not a directory'
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=directory).close()
+    except OSError as error:
+        return f'cannot write there: {error.strerror}'
+    return None

@@ -26,6 +26,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 import numpy as np
 
+from tiny_decoupling.bags.bag_file import cannot_write_in
 from tiny_decoupling.core.control import delay_margin
 from tiny_decoupling.core.metrics import SETTLE_THRESHOLD_M
 from tiny_decoupling.nodes.lifetime import StopSignals
@@ -422,6 +423,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if options.jobs is not None and options.jobs < 1:
         print('compare: --jobs must be at least 1', file=sys.stderr)
+        return 2
+    why = cannot_write_in(options.out)  # said before the runs, not after them
+    if why is not None:
+        print(f'compare: --out {options.out}: {why}', file=sys.stderr)
         return 2
     settings = Settings(duration=duration)
     jobs = options.jobs or default_jobs()

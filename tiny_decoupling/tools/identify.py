@@ -27,6 +27,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from tiny_decoupling.bags.bag_file import cannot_write_in
 from tiny_decoupling.bags.indexed import read_topic_messages
 from tiny_decoupling.core.identification import (
     Geometry, Identification, identify, NotIdentifiable, parameters_document, WheelRecord)
@@ -340,6 +341,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     in one line on stderr).
     """
     options = _parser().parse_args(argv)
+    for option, path in (('--out', options.out), ('--plot', options.plot)):
+        # Said before the fit, not after it.
+        why = ('is a directory' if path is not None and path.is_dir() else
+               None if path is None else cannot_write_in(path.parent))
+        if why is not None:
+            print(f'identify: {option} {path}: {why}', file=sys.stderr)
+            return 2
     # A stop signal raises KeyboardInterrupt: identify stops where it is, with exit code 0,
     # and what it has written is whole (write_params replaces the file in one step).
     signals = StopSignals(interrupt=True)

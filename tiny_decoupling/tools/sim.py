@@ -24,7 +24,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -33,7 +32,7 @@ from rclpy.executors import Executor
 from rclpy.task import Future
 from std_msgs.msg import Empty
 
-from tiny_decoupling.bags.bag_file import BagWriteError
+from tiny_decoupling.bags.bag_file import BagWriteError, cannot_write_in
 from tiny_decoupling.bags.layout import METADATA_FILE, RECOVERING_SUFFIX, RESERVE_FILE
 from tiny_decoupling.core.frames import from_point_c, point_c_from_axle
 from tiny_decoupling.core.guards import MAX_PLAUSIBLE_SPEED, MAX_PLAUSIBLE_TURN_RATE
@@ -403,7 +402,7 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
         raise ConfigurationError('--out must name a directory (an empty one writes here)')
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigurationError(f'--out {out_dir}: is a file, not a directory')
+        raise ConfigurationError(f'--out {out_dir}: {cannot_write_in(out_dir)}')
     # Its bag/ is replaced: only when it holds a bag, not a user's files.
     bag = out_dir / 'bag'
     strangers = sorted(path.name for path in (bag.iterdir() if bag.is_dir() else ()) if not (
@@ -413,12 +412,9 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
         raise ConfigurationError(
             f'--out {out_dir}: {bag} holds what is no bag ({", ".join(strangers[:3]) or "a file"}'
             f'{", ..." if len(strangers) > 3 else ""}): not replaced; give another --out')
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=out_dir).close()
-    except OSError as error:
-        raise ConfigurationError(
-            f'--out {out_dir}: cannot write there: {error.strerror}') from None
+    why = cannot_write_in(out_dir)
+    if why is not None:
+        raise ConfigurationError(f'--out {out_dir}: {why}')
     return configuration_warnings(params_file) + odometry_consistency(params_file)
 
 

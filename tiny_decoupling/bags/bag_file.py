@@ -269,17 +269,28 @@ class BagFile:
 
 def cannot_write_in(directory: Union[str, os.PathLike]) -> Optional[str]:
     """
-    Return why files cannot be written in ``directory`` (made if it is missing), or None.
+    Return why files cannot be written in ``directory``, or None.
 
     For what writes files (a bag, figures, a params file) to say so before its work, not
-    after it.
+    after it. The directories it makes to try are removed again: a run stopped before it
+    writes leaves nothing.
     """
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
         return 'is a file, not a directory'
+    made, missing = [], directory
+    while not missing.exists() and missing != missing.parent:
+        made.append(missing)  # the deepest first
+        missing = missing.parent
     try:
         directory.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=directory).close()
     except OSError as error:
         return f'cannot write there: {error.strerror}'
+    finally:
+        for path in made:
+            try:
+                path.rmdir()
+            except OSError:
+                break
     return None

@@ -415,6 +415,7 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
     why = cannot_write_in(out_dir)
     if why is not None:
         raise ConfigurationError(f'--out {out_dir}: {why}')
+    out_dir.mkdir(parents=True, exist_ok=True)
     return configuration_warnings(params_file) + odometry_consistency(params_file)
 
 

@@ -609,16 +609,22 @@ def test_reindex_on_a_read_only_disk_changes_nothing(small_disk, capsys):
     assert sorted(p.name for p in out.iterdir()) == ['bag_0.mcap', 'metadata.yaml']
 
 
-def test_sim_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(small_disk):
-    out = small_disk / 'run'
+def failed_sim_line(out, duration):
+    """Run sim on the paper into ``out``; check it failed in one line, exit 1; return it."""
     finished = subprocess.run(
         [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
-         str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', '60', '--out', str(out)],
-        cwd=REPOSITORY, env=executable_environment(), capture_output=True, text=True,
-        timeout=300)
+         str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', str(duration), '--out',
+         str(out)], cwd=REPOSITORY, env=executable_environment(), capture_output=True,
+        text=True, timeout=300)
     assert finished.returncode == 1, finished.stderr
     assert 'Traceback' not in finished.stderr
     [line] = failure_lines(finished.stderr)
+    return line
+
+
+def test_sim_on_a_disk_that_fills_up_says_so_and_leaves_a_readable_bag(small_disk):
+    out = small_disk / 'run'
+    line = failed_sim_line(out, 60)
     assert line.startswith(f'sim: run failed: cannot write {out / "bag" / "bag_0.mcap"}: '
                            '[Errno 28] No space left on device; ')
     with Reader(out / 'bag') as reader:
@@ -633,13 +639,5 @@ def test_sim_on_a_disk_already_full_says_so_in_one_line(small_disk):
     """No room for the bag's first bytes: refused before a node starts, in one line."""
     (small_disk / 'fill').write_bytes(bytes(3 * 1024 * 1024 - 40 * 1024))
     out = small_disk / 'run'
-    finished = subprocess.run(
-        [sys.executable, '-m', 'tiny_decoupling.tools.sim', '--params-file',
-         str(REPOSITORY / 'config' / 'paper.yaml'), '--duration', '5', '--out', str(out)],
-        cwd=REPOSITORY, env=executable_environment(), capture_output=True, text=True,
-        timeout=300)
-    assert finished.returncode == 1, finished.stderr
-    assert 'Traceback' not in finished.stderr
-    [line] = failure_lines(finished.stderr)
-    assert line == (f'sim: run failed: cannot write {out / "bag"}: [Errno 28] No space left '
-                    'on device')
+    assert failed_sim_line(out, 5) == (
+        f'sim: run failed: cannot write {out / "bag"}: [Errno 28] No space left on device')

@@ -47,15 +47,18 @@ def write_replacing(path: Path, text: str) -> None:
     """
     Write a text file through a temporary one renamed over it: never half a file at ``path``.
 
-    BagWriteError if it cannot be written; the temporary file is gone then, ``path`` as it was.
+    BagWriteError if it cannot be written; the temporary file is gone then, ``path`` as it was,
+    as it is when anything else (a stop signal's KeyboardInterrupt) cuts the writing short.
     """
     partial = path.with_name(f'.{path.name}.partial')
     try:
         partial.write_text(text, encoding='utf-8')
         partial.replace(path)
-    except OSError as error:
+    except BaseException as error:
         remove_quietly(partial)
-        raise BagWriteError(path, error) from None
+        if isinstance(error, OSError):
+            raise BagWriteError(path, error) from None
+        raise
 
 
 def remove_quietly(path: Path) -> None:

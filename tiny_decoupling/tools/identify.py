@@ -27,7 +27,7 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tiny_decoupling.bags.bag_file import cannot_write_in
+from tiny_decoupling.bags.bag_file import cannot_write_in, write_replacing
 from tiny_decoupling.bags.indexed import read_topic_messages
 from tiny_decoupling.core.identification import (
     Geometry, Identification, identify, NotIdentifiable, parameters_document, WheelRecord)
@@ -261,13 +261,7 @@ def write_params(identification: Identification, path: Path) -> None:
             'controller: its model).\n'
             + yaml.safe_dump(parameters_document(identification), sort_keys=False))
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Written beside it and renamed over it: the file is the old one or the new one, whole.
-    partial = path.with_name(f'.{path.name}.partial')
-    try:
-        partial.write_text(text)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
+    write_replacing(path, text)  # the old file or the new one, whole
 
 
 def plot_validation(identification: Identification, path: Path, title: str) -> None:

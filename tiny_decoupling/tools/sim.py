@@ -401,8 +401,9 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
     if not str(out_dir):
         raise ConfigurationError('--out must name a directory (an empty one writes here)')
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigurationError(f'--out {out_dir}: {cannot_write_in(out_dir)}')
+    why = cannot_write_in(out_dir)
+    if why is not None:
+        raise ConfigurationError(f'--out {out_dir}: {why}')
     # Its bag/ is replaced: only when it holds a bag, not a user's files.
     bag = out_dir / 'bag'
     strangers = sorted(path.name for path in (bag.iterdir() if bag.is_dir() else ()) if not (
@@ -412,9 +413,6 @@ def check_configuration(params_file: str, duration: float, out_dir: str) -> List
         raise ConfigurationError(
             f'--out {out_dir}: {bag} holds what is no bag ({", ".join(strangers[:3]) or "a file"}'
             f'{", ..." if len(strangers) > 3 else ""}): not replaced; give another --out')
-    why = cannot_write_in(out_dir)
-    if why is not None:
-        raise ConfigurationError(f'--out {out_dir}: {why}')
     out_dir.mkdir(parents=True, exist_ok=True)
     return configuration_warnings(params_file) + odometry_consistency(params_file)
 

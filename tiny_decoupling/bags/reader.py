@@ -120,7 +120,7 @@ def check_mcap_bag(directory) -> None:
     if not directory.is_dir():
         return
     try:
-        information = yaml.safe_load((directory / METADATA_FILE).read_text())
+        information = load_yaml((directory / METADATA_FILE).read_text())
         storage = information['rosbag2_bagfile_information']['storage_identifier']
     except Exception:  # no metadata.yaml, or not one that says: the files tell
         storage = None
